@@ -1,0 +1,35 @@
+# flowswarm: the two commands a new user runs are `make demo` and `make test`.
+# Each creates .venv with the project installed (editable, with test extras) when it is missing
+# or older than pyproject.toml, so they work on a fresh machine with only Python 3.11 and make.
+
+PYTHON ?= $(shell command -v python3.11 2>/dev/null || command -v python3)
+VENV   := .venv
+PY     := $(VENV)/bin/python
+STAMP  := $(VENV)/.installed-stamp
+OUT    ?= runs/demo
+
+.PHONY: venv demo test lint bench clean
+
+venv: $(STAMP)
+
+$(STAMP): pyproject.toml
+	@$(PYTHON) -c 'import sys; assert sys.version_info >= (3, 11), "flowswarm needs Python >= 3.11, found " + sys.version' 
+	test -x $(PY) || $(PYTHON) -m venv $(VENV)
+	$(PY) -m pip install --quiet --upgrade pip
+	$(PY) -m pip install --quiet -e '.[test]'
+	touch $(STAMP)
+
+demo: venv
+	MPLBACKEND=Agg $(PY) -m companion.demo --out $(OUT)
+
+lint: venv
+	$(VENV)/bin/ruff check .
+
+test: venv lint
+	MPLBACKEND=Agg $(PY) -m pytest -q
+
+bench: venv
+	$(PY) -m companion.bench
+
+clean:
+	rm -rf $(VENV) runs .pytest_cache .ruff_cache

@@ -1,0 +1,262 @@
+"""Scenario files (``configs/<scenario>.yaml``) as plain data.
+
+A scenario names the vehicle parameter file, the formation shape (slots), the vehicles' start, the
+formation-centre trajectory, the guidance gains and the obstacles. The same file drives the
+point-mass demo, the batch runner, the simulator and the launcher. Vectors are ENU (z up), SI.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from companion.config import (
+    CONFIG_DIR,
+    ConfigError,
+    VehicleParams,
+    _vector,
+    load_vehicle,
+    load_yaml,
+)
+
+FORMATIONS_FILE = CONFIG_DIR / "formations.yaml"
+
+
+@dataclass(frozen=True)
+class ObstacleSpec:
+    """One obstacle of the world: a sphere or an ellipsoid moving at constant velocity or along
+    waypoints (piecewise-linear in time)."""
+
+    name: str
+    shape: str  # "sphere" | "ellipsoid"
+    semi_axes_m: np.ndarray  # (3,) body-axis semi-axes; a sphere has three equal ones
+    rotation: np.ndarray  # (3, 3) body axes -> inertial (ENU)
+    position_m: np.ndarray  # (3,) at t = 0
+    velocity_mps: np.ndarray  # (3,) constant velocity (ignored when waypoints are given)
+    waypoint_times_s: np.ndarray | None = None  # (K,)
+    waypoints_m: np.ndarray | None = None  # (K, 3)
+
+    @property
+    def bounding_radius_m(self) -> float:
+        return float(np.max(self.semi_axes_m))
+
+    def state_at(self, t_s: float) -> tuple[np.ndarray, np.ndarray]:
+        """True position and velocity (ENU, m and m/s) at time ``t_s``."""
+        if self.waypoints_m is None:
+            return self.position_m + self.velocity_mps * t_s, self.velocity_mps.copy()
+        times, wps = self.waypoint_times_s, self.waypoints_m
+        if t_s <= times[0]:
+            return wps[0].copy(), np.zeros(3)
+        if t_s >= times[-1]:
+            return wps[-1].copy(), np.zeros(3)
+        k = int(np.searchsorted(times, t_s, side="right")) - 1
+        span = times[k + 1] - times[k]
+        vel = (wps[k + 1] - wps[k]) / span
+        return wps[k] + vel * (t_s - times[k]), vel
+
+
+@dataclass(frozen=True)
+class GuidanceParams:
+    """Gains of the avoidance law and the formation (paper Table 3 names)."""
+
+    k_h: float = 0.3  # N/(m/s): f_h = k_h (v_h - v)
+    buffer_m: float = 1.0  # epsilon, added to the obstacle's size
+    freestream: str = "reference"  # "reference" (v_d) | "vehicle" (Algorithm 1 literally: v_i)
+    ellipsoid_model: str = "lamb"  # "lamb" | "rankine"
+    kp: float = 0.5  # slot tracking, 1/s^2 (per unit mass)
+    kd: float = 1.2  # slot tracking, 1/s
+    alpha: float = 1.0  # Baumgarte
+    beta: float = 1.0
+    gamma: float = 0.0
+    min_freestream_mps: float = 0.2
+
+
+@dataclass(frozen=True)
+class SensingSpec:
+    noise_std_m: float = 0.0
+    rate_hz: float = 20.0
+    kalman_filter: bool = False
+
+
+@dataclass(frozen=True)
+class Scenario:
+    name: str
+    description: str
+    path: Path | None
+    vehicle: VehicleParams
+    model: str  # "point_mass" | "quadcopter"
+    duration_s: float
+    dt_s: float
+    slots_local_m: np.ndarray  # (N, 3) formation-frame slots, centroid at 0 (N = 1: [[0,0,0]])
+    formation_shape: str | None
+    initial_positions_m: np.ndarray  # (N, 3)
+    trajectory: dict[str, Any]
+    guidance: GuidanceParams
+    sensing: SensingSpec
+    obstacles: tuple[ObstacleSpec, ...] = field(default_factory=tuple)
+    raw: dict[str, Any] = field(default_factory=dict, repr=False)
+
+    @property
+    def n_vehicles(self) -> int:
+        return int(self.slots_local_m.shape[0])
+
+
+def load_formation(shape: str, path: Path = FORMATIONS_FILE) -> np.ndarray:
+    """Slots of a named formation shape, (N, 3) in the formation frame, centroid removed."""
+    shapes = load_yaml(path)
+    if shape not in shapes:
+        raise ConfigError(f"unknown formation shape '{shape}' (known: {', '.join(shapes)})")
+    slots = np.asarray(shapes[shape]["slots_m"], dtype=float)
+    if slots.ndim != 2 or slots.shape[1] != 3 or not np.all(np.isfinite(slots)):
+        raise ConfigError(f"formation '{shape}': slots_m must be a list of [x, y, z]")
+    return slots - slots.mean(axis=0)
+
+
+def _rotation_from(d: dict[str, Any], where: str) -> np.ndarray:
+    if "rotation" in d:
+        rot = np.asarray(d["rotation"], dtype=float)
+        if rot.shape != (3, 3) or not np.allclose(rot @ rot.T, np.eye(3), atol=1e-6):
+            raise ConfigError(f"{where}: rotation must be a proper 3x3 rotation matrix")
+        return rot
+    ypr = _vector(d.get("yaw_pitch_roll_deg", [0.0, 0.0, 0.0]), "yaw_pitch_roll_deg", where)
+    # Intrinsic z-y'-x'' (yaw, pitch, roll) from the inertial frame to the body axes.
+    return Rotation.from_euler("ZYX", ypr, degrees=True).as_matrix()
+
+
+def _obstacle_from(d: dict[str, Any], k: int) -> ObstacleSpec:
+    where = f"obstacles[{k}]"
+    shape = d.get("shape", "sphere")
+    if shape == "sphere":
+        r = float(d.get("radius_m", 1.0))
+        if not r > 0:
+            raise ConfigError(f"{where}: radius_m must be > 0")
+        axes = np.full(3, r)
+        rot = np.eye(3)
+    elif shape == "ellipsoid":
+        axes = _vector(d.get("semi_axes_m"), "semi_axes_m", where)
+        if np.any(axes <= 0):
+            raise ConfigError(f"{where}: semi_axes_m must be > 0")
+        rot = _rotation_from(d, where)
+    else:
+        raise ConfigError(f"{where}: shape must be 'sphere' or 'ellipsoid', got {shape!r}")
+    times = wps = None
+    if "waypoints_m" in d:
+        wps = np.asarray(d["waypoints_m"], dtype=float)
+        times = np.asarray(d["waypoint_times_s"], dtype=float)
+        if wps.ndim != 2 or wps.shape[1] != 3 or times.shape != (wps.shape[0],):
+            raise ConfigError(f"{where}: waypoints_m (K,3) and waypoint_times_s (K,) must match")
+        if np.any(np.diff(times) <= 0):
+            raise ConfigError(f"{where}: waypoint_times_s must increase")
+        pos = wps[0]
+        vel = np.zeros(3)
+    else:
+        pos = _vector(_require_key(d, "position_m", where), "position_m", where)
+        vel = _vector(d.get("velocity_mps", [0.0, 0.0, 0.0]), "velocity_mps", where)
+    return ObstacleSpec(
+        name=str(d.get("name", f"obstacle {k + 1}")),
+        shape=shape,
+        semi_axes_m=axes,
+        rotation=rot,
+        position_m=pos,
+        velocity_mps=vel,
+        waypoint_times_s=times,
+        waypoints_m=wps,
+    )
+
+
+def _require_key(d: dict[str, Any], key: str, where: str) -> Any:
+    if key not in d:
+        raise ConfigError(f"{where}: missing key '{key}'")
+    return d[key]
+
+
+def _initial_positions(
+    vd: dict[str, Any], slots: np.ndarray, trajectory: dict[str, Any], where: str
+) -> np.ndarray:
+    n = slots.shape[0]
+    if "initial_positions_m" in vd:
+        pos = np.asarray(vd["initial_positions_m"], dtype=float)
+        if pos.shape != (n, 3):
+            raise ConfigError(f"{where}: initial_positions_m must be {n} x 3")
+        return pos
+    if "random_start" in vd:
+        rs = vd["random_start"]
+        rng = np.random.default_rng(int(rs.get("seed", 0)))
+        centre = _vector(rs["centre_m"], "centre_m", where)
+        half = _vector(rs["half_extent_m"], "half_extent_m", where)
+        return centre + rng.uniform(-1.0, 1.0, size=(n, 3)) * half
+    # "formed": slots placed around the trajectory's start, oriented along its initial heading.
+    from companion.guidance.reference import trajectory_from_dict, vehicle_references
+
+    ref = trajectory_from_dict(trajectory).state(0.0)
+    r_d, _, _ = vehicle_references(ref, slots)
+    return r_d
+
+
+def scenario_from_dict(d: dict[str, Any], path: Path | None = None) -> Scenario:
+    where = str(path) if path else "scenario"
+    vehicle_file = d.get("vehicle", "vehicles/quad_table2.yaml")
+    vehicle = load_vehicle(CONFIG_DIR / vehicle_file)
+    fd = d.get("formation") or {}
+    vd = d.get("vehicles") or {}
+    if "shape" in fd:
+        slots = load_formation(fd["shape"])
+    elif "slots_m" in fd:
+        slots = np.asarray(fd["slots_m"], dtype=float)
+        slots = slots - slots.mean(axis=0)
+    else:
+        n = int(vd.get("count", len(vd.get("initial_positions_m", [[0, 0, 0]]))))
+        if n != 1:
+            raise ConfigError(f"{where}: {n} vehicles need a formation (shape or slots_m)")
+        slots = np.zeros((1, 3))
+    if "count" in vd and int(vd["count"]) != slots.shape[0]:
+        raise ConfigError(
+            f"{where}: vehicles.count = {vd['count']} but the formation has {slots.shape[0]} slots"
+        )
+    trajectory = dict(_require_key(d, "trajectory", where))
+    gd = d.get("guidance") or {}
+    known = set(GuidanceParams.__dataclass_fields__)
+    unknown = set(gd) - known
+    if unknown:
+        raise ConfigError(f"{where}: unknown guidance keys {sorted(unknown)}")
+    guidance = GuidanceParams(**gd)
+    if guidance.freestream not in ("reference", "vehicle"):
+        raise ConfigError(f"{where}: guidance.freestream must be 'reference' or 'vehicle'")
+    sd = d.get("sensing") or {}
+    sensing = SensingSpec(
+        noise_std_m=float(sd.get("noise_std_m", 0.0)),
+        rate_hz=float(sd.get("rate_hz", 20.0)),
+        kalman_filter=bool(sd.get("kalman_filter", False)),
+    )
+    obstacles = tuple(_obstacle_from(o, k) for k, o in enumerate(d.get("obstacles") or []))
+    return Scenario(
+        name=str(d.get("name", path.stem if path else "scenario")),
+        description=str(d.get("description", "")),
+        path=path,
+        vehicle=vehicle,
+        model=str(d.get("model", "point_mass")),
+        duration_s=float(d.get("duration_s", 30.0)),
+        dt_s=float(d.get("dt_s", 0.01)),
+        slots_local_m=slots,
+        formation_shape=fd.get("shape"),
+        initial_positions_m=_initial_positions(vd, slots, trajectory, where),
+        trajectory=trajectory,
+        guidance=guidance,
+        sensing=sensing,
+        obstacles=obstacles,
+        raw=d,
+    )
+
+
+def load_scenario(path: str | Path) -> Scenario:
+    """Load ``configs/<name>.yaml`` (a bare name such as ``paper_delta_obstacles`` works too)."""
+    p = Path(path)
+    if not p.suffix:
+        p = CONFIG_DIR / f"{p.name}.yaml"
+    elif not p.exists() and (CONFIG_DIR / p.name).exists():
+        p = CONFIG_DIR / p.name
+    return scenario_from_dict(load_yaml(p), path=p)
