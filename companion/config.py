@@ -88,7 +88,9 @@ def vehicle_from_dict(d: dict[str, Any], where: str = "vehicle") -> VehicleParam
     sensing_d = d.get("sensing", {}) or {}
     sensing = SensingParams(
         radius_m=_positive(sensing_d.get("radius_m", 10.0), "sensing.radius_m", where),
-        half_height_m=_positive(sensing_d.get("half_height_m", 3.0), "sensing.half_height_m", where),
+        half_height_m=_positive(
+            sensing_d.get("half_height_m", 3.0), "sensing.half_height_m", where
+        ),
         noise_std_m=float(sensing_d.get("noise_std_m", 0.05)),
         rate_hz=_positive(sensing_d.get("rate_hz", 20.0), "sensing.rate_hz", where),
     )

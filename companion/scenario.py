@@ -192,7 +192,7 @@ def _initial_positions(
     # "formed": slots placed around the trajectory's start, oriented along its initial heading.
     from companion.guidance.reference import trajectory_from_dict, vehicle_references
 
-    ref = trajectory_from_dict(trajectory).state(0.0)
+    ref = trajectory_from_dict(trajectory)(0.0)
     r_d, _, _ = vehicle_references(ref, slots)
     return r_d
 

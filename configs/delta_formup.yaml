@@ -15,9 +15,12 @@ vehicles:
   random_start: {seed: 7, centre_m: [0.0, 0.0, 20.0], half_extent_m: [8.0, 8.0, 2.0]}
 trajectory:
   kind: waypoints
-  waypoints_m: [[0.0, 0.0, 20.0], [0.0, 0.0, 20.0], [0.0, 15.0, 20.0]]
-  times_s: [0.0, 35.0, 50.0]
-  yaw_schedule: {times_s: [0.0, 20.0, 35.0, 50.0], yaw_deg: [0.0, 0.0, 90.0, 90.0]}
+  t0_s: 35.0                     # hover until 35 s, then cruise north
+  waypoints_m: [[0.0, 0.0, 20.0], [0.0, 15.0, 20.0]]
+  cruise_speed_mps: 1.0
+  max_accel_mps2: 0.5
+  # yaw (rad, ENU: 0 = east, pi/2 = north): hold 0, turn to north between 20 s and 35 s
+  yaw_schedule: [[0.0, 0.0], [20.0, 0.0], [35.0, 1.5707963267948966]]
 guidance:
   k_h: 0.3
   buffer_m: 1.0

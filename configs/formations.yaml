@@ -22,7 +22,7 @@ square_pyramid5:
     - [-2.0,  2.0, 0.0]
     - [ 0.0,  0.0, 2.0]
 cube8:
-  description: 3-D cube of 8, 3 m edges (not flat: infinitesimally rigid with 3N-6 edges)
+  description: "3-D cube of 8, 3 m edges (not flat, so infinitesimally rigid with 3N-6 edges)"
   slots_m:
     - [ 1.5,  1.5, -1.5]
     - [ 1.5, -1.5, -1.5]

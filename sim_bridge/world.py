@@ -78,8 +78,12 @@ class ObstacleWorld:
         :func:`ellipsoid_surface_distance`."""
         st = self.states(t_s)
         d = points[:, None, :] - st.position_m[None, :, :]  # (N, M, 3)
-        body = np.einsum("mji,nmj->nmi", st.rotation, d)  # R^T d: body axes
-        return ellipsoid_surface_distance(body, st.semi_axes_m[None, :, :])
+        out = np.linalg.norm(d, axis=-1) - st.semi_axes_m[None, :, 0]  # exact for spheres
+        ell = ~st.is_sphere
+        if np.any(ell):
+            body = np.einsum("mji,nmj->nmi", st.rotation[ell], d[:, ell])  # R^T d: body axes
+            out[:, ell] = ellipsoid_surface_distance(body, st.semi_axes_m[None, ell, :])
+        return out
 
 
 def lo_start(a2min: np.ndarray) -> np.ndarray:

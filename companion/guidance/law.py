@@ -1,0 +1,282 @@
+"""Algorithm 1 of the paper in one place: from vehicle states, the formation reference and the
+obstacle estimates to the commanded force of every vehicle.
+
+    f_cmd = f_h + f_s + f_g + f_c
+
+* ``f_s``: slot tracking towards ``r_i,d = r_f + T_L^I s_i`` (:func:`command.slot_force`);
+* ``f_h = K_h (v_h - v_i)``: tracking of the flow induced by the obstacles
+  (:func:`flow.induced_velocity`); the freestream is the reference velocity ``v_i,d`` by default
+  (NOTES.md 17; ``freestream: vehicle`` gives Algorithm 1 literally, ``v_inf = v_i``);
+* ``f_g = [0, 0, m g]``: gravity compensation;
+* ``f_c``: the VRB constraint force (:func:`vrb.constraint_forces`) computed from the applied force
+  ``f_e = f_u - f_g = f_h + f_s`` (Algorithm 1; gravity cancels, see ``vrb``).
+
+Pure: every input is an argument, nothing is kept between calls except what the caller keeps (the
+slot assignment in :class:`Formation` and the constraint integral). ENU (z up), SI units.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from companion.guidance.command import gravity_force, slot_force
+from companion.guidance.flow import FlowGains, FlowResult, ObstacleSet, induced_velocity
+from companion.guidance.reference import FormationState, vehicle_references
+from companion.guidance.slots import assign_slots
+from companion.guidance.vrb import (
+    as_edge_array,
+    constraint_errors,
+    constraint_forces,
+    edge_lengths,
+    rigid_edges_for_slots,
+)
+
+
+@dataclass(frozen=True)
+class LawGains:
+    """The gains of Algorithm 1 (paper Table 3 names; SI)."""
+
+    k_h: float = 0.3  # N/(m/s)
+    buffer_m: float = 1.0
+    freestream: str = "reference"  # "reference" | "vehicle"
+    ellipsoid_model: str = "lamb"
+    kp: float = 0.5  # 1/s^2, per unit mass
+    kd: float = 1.2  # 1/s
+    alpha: float = 1.0
+    beta: float = 1.0
+    gamma: float = 0.0
+    min_freestream_mps: float = 0.05
+    sensing_radius_m: float = 10.0
+    sensing_half_height_m: float = 3.0
+    # Relative Tikhonov damping of J M^-1 J^T. In flight, vehicles pass through near-flat and
+    # near-collinear configurations (forming up from random starts) where a tiny damping lets f_c
+    # grow without bound. 1e-3 caps it at a bias below 1e-3 relative (measured on delta_formup with
+    # the flow term: identical form-up for 1e-4 .. 1e-2; 1e-6 diverged within 1 s).
+    vrb_damping: float = 1e-3
+    # Avoidance blending (see formation_command): "paper" sums f_h and f_s as Algorithm 1 does;
+    # "blend" hands an avoiding vehicle from its slot to the flow.
+    blending: str = "blend"
+    activity_scale: float = 0.05  # deflection / |U| at which a vehicle counts as fully avoiding
+    activity_decay_s: float = 2.0  # time constant of the hand-back to the slot
+    edge_hold_fraction: float = 0.75  # a released edge is re-taken below this fraction of length
+    release_slot_error_m: tuple[float, float] = (0.3, 1.0)  # edge release latched beyond 1.0 m
+    release_decay_s: float = 1.0
+
+    @property
+    def flow_gains(self) -> FlowGains:
+        return FlowGains(
+            k_h=self.k_h,
+            buffer_m=self.buffer_m,
+            sensing_radius_m=self.sensing_radius_m,
+            sensing_half_height_m=self.sensing_half_height_m,
+            min_freestream_mps=self.min_freestream_mps,
+            ellipsoid_model=self.ellipsoid_model,  # type: ignore[arg-type]
+        )
+
+
+@dataclass(frozen=True)
+class Formation:
+    """A formation as flown: the slot of each vehicle and the rigid graph over the vehicles.
+
+    ``slots_local_m[i]`` is vehicle i's slot in the formation frame; ``edges`` (3N-6, 2) are
+    vehicle pairs chosen rigid for this geometry; ``lengths`` the desired distances along them.
+    """
+
+    slots_local_m: np.ndarray  # (N, 3)
+    edges: np.ndarray  # (m, 2) intp
+    lengths: np.ndarray  # (m,)
+
+    @property
+    def n(self) -> int:
+        return int(self.slots_local_m.shape[0])
+
+    @classmethod
+    def allocate(
+        cls, slots_local_m: np.ndarray, positions: np.ndarray, reference: FormationState
+    ) -> Formation:
+        """Optimal slot allocation (eq. total_min_slot_allocation) of the vehicles at
+        ``positions`` (N, 3, inertial) to ``slots_local_m`` (K >= N, formation frame), then the
+        rigid graph of the assigned slots. Deterministic: every companion that runs it on the same
+        data gets the same formation."""
+        local = (positions - reference.position) @ reference.rotation  # T_L^I^T (r - r_f)
+        assignment = assign_slots(local, slots_local_m)
+        return cls.from_slots(np.asarray(slots_local_m, dtype=float)[assignment])
+
+    @classmethod
+    def from_slots(cls, slots_local_m: np.ndarray) -> Formation:
+        """The formation with vehicle i in slot ``slots_local_m[i]``."""
+        s = np.asarray(slots_local_m, dtype=float)
+        edges = as_edge_array(rigid_edges_for_slots(s)) if s.shape[0] > 1 else np.zeros((0, 2), int)
+        return cls(s, edges, edge_lengths(s, edges))
+
+
+@dataclass(frozen=True, eq=False)
+class LawState:
+    """What the law carries from one tick to the next (the caller keeps it; nothing is hidden).
+
+    * ``integral`` (m,) m s: running integral of the constraint errors (Baumgarte gamma term);
+    * ``activity`` (N,) in [0, 1]: how much each vehicle is avoiding (see :func:`avoidance_activity`);
+    * ``release`` (N,) in [0, 1]: how far each vehicle's rigid-graph edges are released; it follows
+      ``activity`` up at once, and comes down only once the vehicle is back near its slot.
+    """
+
+    integral: np.ndarray
+    activity: np.ndarray
+    release: np.ndarray
+
+    @classmethod
+    def initial(cls, formation: Formation) -> LawState:
+        n, m = formation.n, formation.edges.shape[0]
+        return cls(np.zeros(m), np.zeros(n), np.zeros(n))
+
+
+@dataclass(frozen=True, eq=False)
+class LawOutput:
+    """Every term of one tick (N vehicles; inertial, SI), and the state for the next tick."""
+
+    f_cmd: np.ndarray
+    f_h: np.ndarray
+    f_s: np.ndarray
+    f_g: np.ndarray
+    f_c: np.ndarray
+    r_d: np.ndarray
+    v_d: np.ndarray
+    a_d: np.ndarray
+    flow: FlowResult
+    c: np.ndarray  # (m,) constraint errors, m
+    c_dot: np.ndarray  # (m,) m/s
+    edge_weights: np.ndarray  # (m,) in [0, 1]
+    state: LawState  # for the next tick
+
+
+def avoidance_activity(
+    flow: FlowResult,
+    freestream: np.ndarray,
+    gains: LawGains,
+    previous: np.ndarray | None = None,
+    dt_s: float = 0.0,
+) -> np.ndarray:
+    """How much each vehicle is avoiding, (N,) in [0, 1].
+
+    Instantaneous: the flow's deflection ``|v_h - v_inf|`` relative to ``activity_scale`` times the
+    freestream speed (at least 0.5 m/s), clipped to 1 (1 also whenever the vehicle is inside a
+    buffered body). It rises at once and decays with ``activity_decay_s``, so a vehicle is handed
+    back to its slot gradually after the obstacle has passed and its flow switched off.
+    """
+    speed = np.maximum(np.linalg.norm(freestream, axis=1), 0.5)
+    inst = np.clip(flow.deflection / (gains.activity_scale * speed), 0.0, 1.0)
+    inst = np.where(flow.inside.any(axis=1), 1.0, inst)
+    if previous is None:
+        return inst
+    return np.maximum(inst, previous * np.exp(-dt_s / gains.activity_decay_s))
+
+
+def edge_release(
+    activity: np.ndarray,
+    previous: np.ndarray,
+    slot_error_m: np.ndarray,
+    gains: LawGains,
+    dt_s: float,
+) -> np.ndarray:
+    """(N,) release of each vehicle's edges: at least its avoidance activity, and latched while
+    the vehicle is far from its slot. With ``s = clip((e - e_lo) / (e_hi - e_lo), 0, 1)`` of the
+    slot error ``e``, the latch decays as ``exp(-dt (1 - s) / release_decay_s)``: not at all beyond
+    ``e_hi``, with ``release_decay_s`` within ``e_lo``.
+
+    Why: after an avoidance the rigid graph would hold whatever shape the formation was pushed
+    into (a distance graph fixes shape only up to flips and folds), fighting the slot force for
+    tens of seconds. Released, the vehicle returns to its slot on ``f_s`` and the graph takes it
+    back there.
+    """
+    lo, hi = gains.release_slot_error_m
+    s = np.clip((slot_error_m - lo) / (hi - lo), 0.0, 1.0)
+    latched = previous * np.exp(-dt_s * (1.0 - s) / gains.release_decay_s)
+    return np.maximum(activity, latched)
+
+
+def _edge_weights(
+    positions: np.ndarray, formation: Formation, release: np.ndarray, hold_fraction: float
+) -> np.ndarray:
+    """Weight of each rigid-graph edge in [0, 1]: ``1 - max(release_i, release_j)`` releases the
+    edges of an avoiding vehicle, but an edge whose length drops below ``hold_fraction`` of its
+    desired length is taken back (fully at half that), so released vehicles cannot close on each
+    other."""
+    e = formation.edges
+    weight = 1.0 - np.maximum(release[e[:, 0]], release[e[:, 1]])
+    dist = np.linalg.norm(positions[e[:, 0]] - positions[e[:, 1]], axis=1)
+    d_hold = hold_fraction * formation.lengths
+    hold = np.clip((d_hold - dist) / (0.5 * d_hold), 0.0, 1.0)
+    return np.maximum(weight, hold)
+
+
+def formation_command(
+    reference: FormationState,
+    positions: np.ndarray,
+    velocities: np.ndarray,
+    masses: np.ndarray,
+    formation: Formation,
+    obstacles: ObstacleSet,
+    gains: LawGains,
+    gravity_mps2: float = 9.81,
+    state: LawState | None = None,
+    dt_s: float = 0.0,
+) -> LawOutput:
+    """One tick of Algorithm 1 for every vehicle of ``formation``.
+
+    ``state`` is the previous tick's ``out.state`` (None on the first tick) and ``dt_s`` the time
+    since it. The constraint integral is advanced here (``integral += c dt``).
+
+    Blending. Summed as the paper does (``blending="paper"``), ``f_s`` pulls an avoiding vehicle
+    back towards its slot, which the obstacle is crossing, and ``f_c`` spreads the avoiding
+    vehicle's ``f_h`` over the rigid formation (1/N of it reaches the vehicle): with Table 3's gains
+    the delta flies through both obstacles (tests/test_law.py shows it). With ``"blend"`` (default),
+    a vehicle's avoidance activity ``a`` (:func:`avoidance_activity`) hands it from the slot to the
+    flow: ``f_s = m (a_d + (1 - a) kp (r_d - r) + kd (v_h - v))`` tracks the induced velocity
+    instead of the slot's, and its rigid-graph edges are released (:func:`edge_release`); the
+    formation re-forms as ``a`` decays and the vehicle regains its slot.
+    """
+    prev = LawState.initial(formation) if state is None else state
+    r_d, v_d, a_d = vehicle_references(reference, formation.slots_local_m)
+    freestream = v_d if gains.freestream == "reference" else velocities
+    flow = induced_velocity(positions, velocities, freestream, obstacles, gains.flow_gains)
+    f_h = flow.force
+    if gains.blending == "paper":
+        act = release = np.zeros(formation.n)
+        f_s = slot_force(positions, velocities, r_d, v_d, a_d, masses, gains.kp, gains.kd)
+    else:
+        act = avoidance_activity(flow, freestream, gains, prev.activity, dt_s)
+        slot_error = np.linalg.norm(positions - r_d, axis=1)
+        release = edge_release(act, prev.release, slot_error, gains, dt_s)
+        kp = gains.kp * (1.0 - act)
+        f_s = slot_force(positions, velocities, r_d, flow.velocity, a_d, masses, kp, gains.kd)
+    f_g = gravity_force(masses, gravity_mps2)
+    if formation.edges.shape[0]:
+        edge_w = (
+            np.ones(formation.edges.shape[0])
+            if gains.blending == "paper"
+            else _edge_weights(positions, formation, release, gains.edge_hold_fraction)
+        )
+        f_c = constraint_forces(
+            positions,
+            velocities,
+            masses,
+            formation.edges,
+            formation.lengths,
+            f_h + f_s,
+            gains.alpha,
+            gains.beta,
+            gains.gamma,
+            prev.integral,
+            damping=gains.vrb_damping,
+            edge_weights=None if gains.blending == "paper" else edge_w,
+        )
+        c, c_dot = constraint_errors(positions, velocities, formation.edges, formation.lengths)
+    else:
+        f_c = np.zeros_like(f_s)
+        c = c_dot = edge_w = np.zeros(0)
+    nxt = LawState(prev.integral + c * dt_s, act, release)
+    return LawOutput(
+        f_h + f_s + f_g + f_c, f_h, f_s, f_g, f_c, r_d, v_d, a_d, flow, c, c_dot, edge_w, nxt
+    )

@@ -1,0 +1,400 @@
+"""Obstacle tracking: one constant-velocity Kalman filter (filterpy) per obstacle.
+
+Paper section III (noise paragraph) and NOTES 16: obstacle positions are measured with zero-mean
+Gaussian noise of standard deviation 0.05 m and filtered with a constant-velocity Kalman filter;
+Algorithm 1 uses the estimates ``r_o_hat, v_o_hat``. Frame: the paper's z-up inertial frame (ENU);
+units SI. Time is an argument (``t_s``, seconds on any monotonic clock), never read from a clock.
+
+Model (per obstacle, state ``x = [p_x, p_y, p_z, v_x, v_y, v_z]``)::
+
+    x(t + dt) = F(dt) x(t) + w,   F = [[I, dt I], [0, I]]
+    Q(dt)     = q [[dt^3/3 I, dt^2/2 I], [dt^2/2 I, dt I]]    (continuous white acceleration)
+    z         = p + v_meas,        R = sigma_meas^2 I
+
+``q`` is the white-acceleration power spectral density (m^2/s^3). Because ``Q(dt)`` is the exact
+discretisation of the continuous model, predicting in two steps equals predicting in one, so tracks
+can be predicted to any query time and coasted across missed detections consistently.
+
+Association, per update batch:
+
+1. detections with an id (>= 0) go to the track with that id (a new id opens a new track);
+2. the others are matched to the remaining tracks by global nearest neighbour: a
+   ``linear_sum_assignment`` on the squared Mahalanobis distance ``y^T S^-1 y`` of the innovation
+   (``S = H P H^T + R``), gated twice: ``y^T S^-1 y <= gate_chi2`` AND ``|y| <= gate_max_m``;
+3. each unmatched detection opens a new track (position = detection, velocity 0 with a large
+   variance); tracks not detected for more than ``coast_timeout_s`` are deleted.
+
+Track ids: a detection's own id (>= 0) becomes its track's id; tracks opened by anonymous
+detections get negative ids (-1, -2, ... never reused), so the two kinds never collide.
+
+Size/shape (``semi_axes``, ``rotations``) is carried through unfiltered: the latest finite value
+wins. Bad values never raise inside the tracker: non-finite detections, duplicate ids and batches
+stamped earlier than the latest accepted batch are dropped and counted in :attr:`rejected` (arrays
+of the wrong shape are a programming error and do raise). A batch should hold at most one
+detection per obstacle: two anonymous detections of one obstacle in one batch open a second track
+(several sensors seeing one obstacle at one instant: one batch each, same ``t_s``, is fine).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+from filterpy.kalman import KalmanFilter
+from numpy.typing import ArrayLike, NDArray
+from scipy.optimize import linear_sum_assignment
+
+FloatArray = NDArray[np.float64]
+IntArray = NDArray[np.int64]
+
+#: chi-square quantile for 3 degrees of freedom (the innovation is 3-D) at 1 - 1e-6.
+CHI2_3DOF_1E6 = 30.665
+
+_H = np.hstack([np.eye(3), np.zeros((3, 3))])
+
+#: Keys of :attr:`ObstacleTracker.rejected`.
+REJECT_REASONS = ("non_finite", "non_finite_shape", "duplicate_id", "out_of_order", "bad_time")
+
+
+@dataclass(frozen=True)
+class TrackerConfig:
+    """Tuning of :class:`ObstacleTracker`.
+
+    Attributes:
+        measurement_std_m: position measurement noise standard deviation, m (NOTES 16:
+            the paper's "variance of sigma_meas = 0.05 m" read as a standard deviation).
+        accel_psd_m2ps3: white-acceleration spectral density q, m^2/s^3 = (m/s^2)^2/Hz.
+            Default 0.01, chosen for the paper's constant-velocity obstacles and the flow field's
+            need for a clean obstacle velocity. With sigma = 0.05 m at 20 Hz the loop bandwidth
+            is ~3 rad/s; the velocity error of a constant-velocity target is ~0.035 m/s per axis
+            (0.06 m/s 3-D RMS, seeded Monte-Carlo), the filter's own 1-sigma ~0.07 m/s per axis,
+            and the velocity lags an accelerating obstacle by ~0.47 s x its acceleration (0.24 m/s
+            at 0.5 m/s^2). q = 0.5 would cut the lag to 0.18 s x a but raise the velocity noise to
+            0.15 m/s per axis (0.26 m/s 3-D): a 20 deg wobble of a 0.75 m/s relative freestream.
+        initial_velocity_std_mps: velocity standard deviation of a new track, m/s (obstacles
+            in the paper move at 0.75 m/s; 2 m/s covers slow drones and birds).
+        gate_chi2: Mahalanobis gate on the squared innovation distance (3 dof). Default 30.7,
+            the 1 - 1e-6 quantile (~5.5 sigma): the 99.9 % gate (16.3) drops one valid detection
+            in a thousand - at 20 Hz a spurious duplicate track every ~50 s per obstacle, which
+            then competes for the obstacle's detections. The Euclidean gate bounds it anyway.
+        gate_max_m: Euclidean gate on the innovation, m (caps the gate of uncertain tracks).
+        coast_timeout_s: a track without detections for longer than this is deleted, s.
+    """
+
+    measurement_std_m: float = 0.05
+    accel_psd_m2ps3: float = 0.01
+    initial_velocity_std_mps: float = 2.0
+    gate_chi2: float = CHI2_3DOF_1E6
+    gate_max_m: float = 2.0
+    coast_timeout_s: float = 1.0
+
+    def __post_init__(self) -> None:
+        for name in (
+            "measurement_std_m",
+            "accel_psd_m2ps3",
+            "initial_velocity_std_mps",
+            "gate_chi2",
+            "gate_max_m",
+            "coast_timeout_s",
+        ):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value > 0.0):
+                raise ValueError(f"TrackerConfig.{name} must be finite and > 0, got {value}")
+
+
+@dataclass(frozen=True)
+class Detections:
+    """One sensor batch of K obstacle detections (inertial frame, m).
+
+    Attributes:
+        positions: (K, 3) measured obstacle centres, m.
+        ids: (K,) integer obstacle ids, or None. An id < 0 means "unknown" (nearest-neighbour
+            association for that detection).
+        semi_axes: (K, 3) ellipsoid semi-axes, m, or None (carried through to the track).
+        rotations: (K, 3, 3) body-to-inertial rotations of the ellipsoids, or None.
+    """
+
+    positions: ArrayLike
+    ids: ArrayLike | None = None
+    semi_axes: ArrayLike | None = None
+    rotations: ArrayLike | None = None
+
+
+@dataclass(frozen=True)
+class TrackSet:
+    """All live tracks, predicted to ``t_s``, as stacked arrays (M tracks, ascending id).
+
+    Attributes:
+        t_s: the time the states refer to, s.
+        ids: (M,) track ids (>= 0: the sensor's id; < 0: assigned by the tracker).
+        positions: (M, 3) estimated positions, m.
+        velocities: (M, 3) estimated velocities, m/s.
+        semi_axes: (M, 3) latest semi-axes, m (NaN where never reported).
+        rotations: (M, 3, 3) latest rotations (identity where never reported).
+        has_shape: (M,) whether semi_axes / rotations were ever reported.
+        position_covariances: (M, 3, 3) position covariance, m^2.
+        position_cov_trace_m2: (M,) trace of the position covariance, m^2.
+        velocity_cov_trace_m2ps2: (M,) trace of the velocity covariance, m^2/s^2.
+        last_update_s: (M,) time of the last detection, s.
+        n_updates: (M,) number of detections absorbed.
+    """
+
+    t_s: float
+    ids: IntArray
+    positions: FloatArray
+    velocities: FloatArray
+    semi_axes: FloatArray
+    rotations: FloatArray
+    has_shape: NDArray[np.bool_]
+    position_covariances: FloatArray
+    position_cov_trace_m2: FloatArray
+    velocity_cov_trace_m2ps2: FloatArray
+    last_update_s: FloatArray
+    n_updates: IntArray
+
+    def __len__(self) -> int:
+        return int(self.ids.size)
+
+
+@dataclass
+class _Track:
+    id: int
+    kf: KalmanFilter
+    t_state_s: float
+    last_update_s: float
+    n_updates: int = 1
+    semi_axes: FloatArray = field(default_factory=lambda: np.full(3, np.nan))
+    rotation: FloatArray = field(default_factory=lambda: np.eye(3))
+    has_shape: bool = False
+
+
+def transition(dt_s: float) -> FloatArray:
+    """Constant-velocity state transition ``F(dt)`` (6 x 6) for ``[p, v]``."""
+    f = np.eye(6)
+    f[0:3, 3:6] = dt_s * np.eye(3)
+    return f
+
+
+def process_noise(dt_s: float, accel_psd_m2ps3: float) -> FloatArray:
+    """Discretised continuous white-acceleration noise ``Q(dt)`` (6 x 6) for ``[p, v]``, m^2.
+
+    Equal to filterpy's ``Q_continuous_white_noise(dim=2, dt, q, block_size=3,
+    order_by_dim=False)`` (tested), in closed form. A negative ``dt_s`` (backward extrapolation)
+    uses ``|dt_s|``: covariance only grows.
+    """
+    return _process_noise_stacked(np.array([dt_s]), accel_psd_m2ps3)[0]
+
+
+def _process_noise_stacked(dt_s: FloatArray, q: float) -> FloatArray:
+    """``Q(dt)`` for every entry of ``dt_s`` (M,), shape (M, 6, 6)."""
+    dt = np.abs(dt_s)[:, None, None]
+    eye = np.eye(3)[None]
+    top = np.concatenate([dt**3 / 3.0 * eye, dt**2 / 2.0 * eye], axis=2)
+    bottom = np.concatenate([dt**2 / 2.0 * eye, dt * eye], axis=2)
+    return q * np.concatenate([top, bottom], axis=1)
+
+
+class ObstacleTracker:
+    """Multi-obstacle tracker: a filterpy constant-velocity Kalman filter per obstacle.
+
+    ``update(t_s, detections)`` absorbs one batch; ``tracks_at(t_s)`` (alias ``predict``)
+    returns every live track predicted to ``t_s`` without changing the tracker.
+    """
+
+    def __init__(self, config: TrackerConfig | None = None) -> None:
+        self.config = config if config is not None else TrackerConfig()
+        self._tracks: dict[int, _Track] = {}
+        self._next_anon_id = 0  # anonymous tracks get -1, -2, ...
+        self._t_latest_s: float | None = None
+        self._rejected = dict.fromkeys(REJECT_REASONS, 0)
+        self._r = self.config.measurement_std_m**2 * np.eye(3)
+
+    # ------------------------------------------------------------------ queries
+    @property
+    def rejected(self) -> dict[str, int]:
+        """Counts of dropped input, by reason (a copy): ``non_finite`` detections,
+        ``non_finite_shape`` (position kept, shape ignored), ``duplicate_id`` (later duplicates
+        in one batch), ``out_of_order`` detections (batch older than the latest accepted one),
+        ``bad_time`` batches (non-finite ``t_s``)."""
+        return dict(self._rejected)
+
+    @property
+    def latest_time_s(self) -> float | None:
+        """Time of the latest accepted batch, s (None before the first)."""
+        return self._t_latest_s
+
+    def __len__(self) -> int:
+        return len(self._tracks)
+
+    def tracks_at(self, t_s: float) -> TrackSet:
+        """Live tracks predicted (coasted) to ``t_s``; the tracker is not modified.
+
+        Tracks whose last detection is more than ``coast_timeout_s`` before ``t_s`` are left out.
+        A ``t_s`` before a track's state time extrapolates backwards (covariance still grows).
+        """
+        t_s = float(t_s)
+        live = [
+            tr
+            for _, tr in sorted(self._tracks.items())
+            if t_s - tr.last_update_s <= self.config.coast_timeout_s
+        ]
+        m = len(live)
+        # Predict every track at once: x' = F x, P' = F P F^T + Q (F = [[I, dt I], [0, I]]).
+        dt = np.array([t_s - tr.t_state_s for tr in live], dtype=float)
+        x0 = np.array([tr.kf.x[:, 0] for tr in live]).reshape(m, 6)
+        p0 = np.array([tr.kf.P for tr in live]).reshape(m, 6, 6)
+        f = np.broadcast_to(np.eye(6), (m, 6, 6)).copy()
+        f[:, 0:3, 3:6] = dt[:, None, None] * np.eye(3)
+        xs = np.einsum("mij,mj->mi", f, x0)
+        ps = f @ p0 @ f.transpose(0, 2, 1) + _process_noise_stacked(dt, self.config.accel_psd_m2ps3)
+        return TrackSet(
+            t_s=t_s,
+            ids=np.array([tr.id for tr in live], dtype=np.int64),
+            positions=xs[:, 0:3].copy(),
+            velocities=xs[:, 3:6].copy(),
+            semi_axes=np.array([tr.semi_axes for tr in live]).reshape(m, 3),
+            rotations=np.array([tr.rotation for tr in live]).reshape(m, 3, 3),
+            has_shape=np.array([tr.has_shape for tr in live], dtype=bool),
+            position_covariances=ps[:, 0:3, 0:3].copy(),
+            position_cov_trace_m2=np.trace(ps[:, 0:3, 0:3], axis1=1, axis2=2),
+            velocity_cov_trace_m2ps2=np.trace(ps[:, 3:6, 3:6], axis1=1, axis2=2),
+            last_update_s=np.array([tr.last_update_s for tr in live], dtype=float),
+            n_updates=np.array([tr.n_updates for tr in live], dtype=np.int64),
+        )
+
+    predict = tracks_at
+
+    # ------------------------------------------------------------------ update
+    def update(
+        self,
+        t_s: float,
+        detections: Detections | ArrayLike,
+        ids: ArrayLike | None = None,
+        semi_axes: ArrayLike | None = None,
+        rotations: ArrayLike | None = None,
+    ) -> TrackSet:
+        """Absorb one batch of detections stamped ``t_s`` (s); return the tracks at ``t_s``.
+
+        ``detections`` is a :class:`Detections`, or a bare (K, 3) position array (m) with the
+        optional ``ids`` (K,), ``semi_axes`` (K, 3) m and ``rotations`` (K, 3, 3) given as
+        keywords. An empty batch just advances time (coasting, deleting stale tracks). Several
+        batches may carry the same ``t_s`` (e.g. one per vehicle's sensor); a batch stamped
+        earlier than the latest accepted one is dropped whole (counted per detection as
+        ``out_of_order``).
+        """
+        if isinstance(detections, Detections):
+            det = detections
+        else:
+            det = Detections(detections, ids=ids, semi_axes=semi_axes, rotations=rotations)
+        z = np.asarray(det.positions, dtype=float).reshape(-1, 3)
+        k = z.shape[0]
+        t_s = float(t_s)
+        if not math.isfinite(t_s):
+            self._rejected["bad_time"] += 1
+            return self.tracks_at(self._t_latest_s if self._t_latest_s is not None else 0.0)
+        if self._t_latest_s is not None and t_s < self._t_latest_s:
+            self._rejected["out_of_order"] += k
+            return self.tracks_at(self._t_latest_s)
+
+        ids = (
+            np.full(k, -1, dtype=np.int64)
+            if det.ids is None
+            else np.asarray(det.ids).astype(np.int64).reshape(k)
+        )
+        axes, rots, shape_ok = self._shapes(det, k)
+        keep = np.all(np.isfinite(z), axis=1)
+        self._rejected["non_finite"] += int(np.count_nonzero(~keep))
+        # Duplicate ids inside one batch: the first one counts.
+        known = ids >= 0
+        _, first = np.unique(ids[known & keep], return_index=True)
+        dup = np.zeros(k, dtype=bool)
+        cand = np.flatnonzero(known & keep)
+        dup[cand] = True
+        dup[cand[first]] = False
+        self._rejected["duplicate_id"] += int(np.count_nonzero(dup))
+        keep &= ~dup
+
+        # Delete stale tracks before association, then predict the rest to t_s.
+        timeout = self.config.coast_timeout_s
+        for tid in [tid for tid, tr in self._tracks.items() if t_s - tr.last_update_s > timeout]:
+            del self._tracks[tid]
+        for tr in self._tracks.values():
+            self._predict_track(tr, t_s)
+
+        matched: dict[int, int] = {}  # detection index -> track id
+        for d in np.flatnonzero(keep & known):
+            matched[int(d)] = int(ids[d])
+        anon = np.flatnonzero(keep & ~known)
+        taken = set(matched.values())
+        free_tracks = [tid for tid in sorted(self._tracks) if tid not in taken]
+        if anon.size and free_tracks:
+            for d, tid in self._associate(z[anon], free_tracks):
+                matched[int(anon[d])] = tid
+
+        for d in np.flatnonzero(keep):
+            d = int(d)
+            tid = matched.get(d)
+            if tid is not None and tid in self._tracks:
+                tr = self._tracks[tid]
+                tr.kf.update(z[d].reshape(3, 1), R=self._r)
+                tr.last_update_s = t_s
+                tr.n_updates += 1
+            else:
+                tr = self._new_track(z[d], t_s, tid)
+            if shape_ok[d]:
+                tr.semi_axes, tr.rotation, tr.has_shape = axes[d].copy(), rots[d].copy(), True
+        self._t_latest_s = t_s
+        return self.tracks_at(t_s)
+
+    # ------------------------------------------------------------------ internals
+    def _shapes(self, det: Detections, k: int) -> tuple[FloatArray, FloatArray, NDArray[np.bool_]]:
+        axes = np.full((k, 3), np.nan)
+        rots = np.broadcast_to(np.eye(3), (k, 3, 3)).copy()
+        ok = np.zeros(k, dtype=bool)
+        if det.semi_axes is None and det.rotations is None:
+            return axes, rots, ok
+        if det.semi_axes is not None:
+            axes = np.asarray(det.semi_axes, dtype=float).reshape(k, 3)
+        if det.rotations is not None:
+            rots = np.asarray(det.rotations, dtype=float).reshape(k, 3, 3)
+        ok = np.all(np.isfinite(axes), axis=1) & np.all(np.isfinite(rots), axis=(1, 2))
+        pos_ok = np.all(np.isfinite(np.asarray(det.positions, dtype=float).reshape(k, 3)), axis=1)
+        self._rejected["non_finite_shape"] += int(np.count_nonzero(~ok & pos_ok))
+        return axes, rots, ok
+
+    def _predict_track(self, tr: _Track, t_s: float) -> None:
+        dt = t_s - tr.t_state_s
+        if dt > 0.0:
+            tr.kf.predict(F=transition(dt), Q=process_noise(dt, self.config.accel_psd_m2ps3))
+            tr.t_state_s = t_s
+
+    def _associate(self, z: FloatArray, track_ids: list[int]) -> list[tuple[int, int]]:
+        """Gated global-nearest-neighbour pairs (detection row in z, track id)."""
+        x = np.array([self._tracks[t].kf.x[0:3, 0] for t in track_ids])  # (T, 3)
+        s = np.array([self._tracks[t].kf.P[0:3, 0:3] for t in track_ids]) + self._r  # (T, 3, 3)
+        y = z[None, :, :] - x[:, None, :]  # (T, K, 3)
+        d2 = np.einsum("tki,tij,tkj->tk", y, np.linalg.inv(s), y)
+        dist = np.sqrt(np.einsum("tki,tki->tk", y, y))
+        ok = (d2 <= self.config.gate_chi2) & (dist <= self.config.gate_max_m)
+        if not np.any(ok):
+            return []
+        # Gated pairs cost more than any set of valid pairs: the number of matches comes first.
+        big = 1.0 + self.config.gate_chi2 * (min(len(track_ids), z.shape[0]) + 1)
+        rows, cols = linear_sum_assignment(np.where(ok, d2, big))
+        return [(int(c), track_ids[r]) for r, c in zip(rows, cols, strict=True) if ok[r, c]]
+
+    def _new_track(self, z: FloatArray, t_s: float, track_id: int | None) -> _Track:
+        if track_id is None:
+            self._next_anon_id -= 1
+            track_id = self._next_anon_id
+        kf = KalmanFilter(dim_x=6, dim_z=3)
+        kf.x = np.concatenate([z, np.zeros(3)]).reshape(6, 1)
+        kf.P = np.diag(
+            [self.config.measurement_std_m**2] * 3 + [self.config.initial_velocity_std_mps**2] * 3
+        )
+        kf.H = _H.copy()
+        kf.R = self._r.copy()
+        tr = _Track(id=track_id, kf=kf, t_state_s=t_s, last_update_s=t_s)
+        self._tracks[track_id] = tr
+        return tr

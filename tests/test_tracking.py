@@ -1,0 +1,307 @@
+"""Obstacle tracker: constant-velocity Kalman filter accuracy, consistency, association, coasting,
+deletion and input rejection. Noise 0.05 m (std), 20 Hz, obstacles at 0.75 m/s (paper Table 3).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from companion.guidance import tracking
+from companion.guidance.tracking import (
+    Detections,
+    ObstacleTracker,
+    TrackerConfig,
+    process_noise,
+    transition,
+)
+
+SIGMA = 0.05
+RATE_HZ = 20.0
+
+
+def fly_constant_velocity(seed, config=None, duration_s=6.0, v=(0.0, -0.75, 0.0), ids=True):
+    """One obstacle from [14, 37, 20] m at v (m/s); returns (t, velocity error) after t >= 2 s."""
+    rng = np.random.default_rng(seed)
+    tr = ObstacleTracker(config)
+    p0 = np.array([14.0, 37.0, 20.0])
+    v = np.asarray(v)
+    errs = []
+    for k in range(int(duration_s * RATE_HZ) + 1):
+        t = k / RATE_HZ
+        z = (p0 + v * t)[None] + rng.normal(0.0, SIGMA, (1, 3))
+        ts = tr.update(t, z, ids=[4] if ids else None)
+        assert len(ts) == 1
+        if t >= 2.0:
+            errs.append(ts.velocities[0] - v)
+    return np.array(errs)
+
+
+def velocity_rms(config=None, runs=20):
+    """RMS of the 3-D velocity-error norm, pooled over samples t in [2, 6] s of 20 seeded runs."""
+    e = np.concatenate([fly_constant_velocity(s, config) for s in range(runs)])
+    return float(np.sqrt(np.mean(np.sum(e**2, axis=1))))
+
+
+def test_constant_velocity_estimate_within_0p1_mps():
+    """Paper-like obstacle (0.75 m/s, sigma 0.05 m, 20 Hz): 3-D velocity RMS < 0.1 m/s after 2 s.
+
+    Measured 0.06 m/s with the default q = 0.01 m^2/s^3.
+    """
+    assert velocity_rms() < 0.1
+
+
+def test_velocity_metric_detects_a_wrong_model(monkeypatch):
+    """The metric above fails for a broken filter: F without the dt coupling, R 100x too small."""
+    monkeypatch.setattr(tracking, "transition", lambda dt_s: np.eye(6))
+    assert velocity_rms(runs=3) > 0.5
+    monkeypatch.undo()
+    assert velocity_rms(TrackerConfig(measurement_std_m=SIGMA / 10.0), runs=5) > 0.1
+
+
+def test_filter_is_consistent_nees():
+    """Truth drawn from the filter's own model (white acceleration, q): the mean normalised
+    estimation error squared over 30 runs x samples after 2 s is 6 +- 1 (6 states)."""
+    q = 0.01
+    dt = 1.0 / RATE_HZ
+    f = transition(dt)
+    chol = np.linalg.cholesky(process_noise(dt, q))
+    nees = []
+    for seed in range(30):
+        rng = np.random.default_rng(seed)
+        tr = ObstacleTracker(TrackerConfig(accel_psd_m2ps3=q))
+        x = np.array([0.0, 0.0, 20.0, 0.5, -0.5, 0.0])
+        for k in range(121):
+            if k:
+                x = f @ x + chol @ rng.normal(size=6)
+            ts = tr.update(k * dt, x[None, :3] + rng.normal(0.0, SIGMA, (1, 3)), ids=[0])
+            if k * dt >= 2.0:
+                kf = tr._tracks[0].kf
+                e = kf.x[:, 0] - x
+                nees.append(e @ np.linalg.solve(kf.P, e))
+                # The public covariance summary matches the filter.
+                assert ts.position_cov_trace_m2[0] == pytest.approx(np.trace(kf.P[:3, :3]))
+    assert 5.0 < np.mean(nees) < 7.0
+
+
+def test_wrong_measurement_noise_breaks_consistency():
+    """Same check with R off by 2x in std: NEES leaves the 6 +- 1 band (the test has teeth)."""
+    dt = 1.0 / RATE_HZ
+    f = transition(dt)
+    chol = np.linalg.cholesky(process_noise(dt, 0.01))
+    for std, low, high in ((SIGMA / 2, 7.0, np.inf), (SIGMA * 2, 0.0, 5.0)):
+        nees = []
+        for seed in range(10):
+            rng = np.random.default_rng(seed)
+            tr = ObstacleTracker(TrackerConfig(measurement_std_m=std))
+            x = np.array([0.0, 0.0, 20.0, 0.5, -0.5, 0.0])
+            for k in range(121):
+                if k:
+                    x = f @ x + chol @ rng.normal(size=6)
+                tr.update(k * dt, x[None, :3] + rng.normal(0.0, SIGMA, (1, 3)), ids=[0])
+                if k * dt >= 2.0:
+                    kf = tr._tracks[0].kf
+                    e = kf.x[:, 0] - x
+                    nees.append(e @ np.linalg.solve(kf.P, e))
+        assert low < np.mean(nees) < high, std
+
+
+@pytest.mark.parametrize("closest_m", [2.5, 1.0])
+@pytest.mark.parametrize("seed", range(4))
+def test_crossing_obstacles_keep_their_identities_without_ids(closest_m, seed):
+    """Two obstacles (0.75 m/s) on perpendicular paths crossing with a vertical offset of
+    ``closest_m`` (2.5 m: beyond the 2 m gate; 1.0 m: inside it), detections in random order,
+    no ids: each keeps its track id for 20 s and no spurious track appears."""
+    rng = np.random.default_rng(seed)
+    tr = ObstacleTracker()
+    speed = 0.75
+    a0, va = np.array([-7.5, 0.0, 20.0]), np.array([speed, 0.0, 0.0])
+    b0, vb = np.array([0.0, -7.5, 20.0 + closest_m]), np.array([0.0, speed, 0.0])
+    id_a = id_b = None
+    for k in range(401):
+        t = k / RATE_HZ
+        truth = np.array([a0 + va * t, b0 + vb * t])
+        z = truth + rng.normal(0.0, SIGMA, (2, 3))
+        ts = tr.update(t, z[rng.permutation(2)])
+        assert len(ts) == 2
+        near = np.argmin(np.linalg.norm(ts.positions[None] - truth[:, None], axis=-1), axis=1)
+        ia, ib = ts.ids[near]
+        if id_a is None:
+            id_a, id_b = ia, ib
+        assert (ia, ib) == (id_a, id_b)
+        if t >= 1.0:
+            assert np.max(np.linalg.norm(ts.positions[near] - truth, axis=1)) < 0.15
+    assert id_a < 0 and id_b < 0 and id_a != id_b  # tracker-assigned ids
+    assert sum(tr.rejected.values()) == 0
+
+
+def test_association_by_id():
+    """With ids, association ignores geometry: swapped order, and a jump far beyond the gate."""
+    tr = ObstacleTracker()
+    p = {7: np.array([0.0, 0.0, 20.0]), 3: np.array([5.0, 0.0, 20.0])}
+    tr.update(0.0, Detections(np.array([p[7], p[3]]), ids=[7, 3]))
+    tr.update(0.05, Detections(np.array([p[3], p[7]]), ids=[3, 7]))
+    ts = tr.update(0.1, Detections(np.array([p[7] + [30.0, 0.0, 0.0]]), ids=[7]))
+    assert ts.ids.tolist() == [3, 7]
+    assert ts.n_updates.tolist() == [2, 3]
+    # The id-7 filter took the 30 m jump (no new track, no gate).
+    assert ts.positions[1, 0] > 10.0
+    # A detection with an unknown id (-1) is associated by nearest neighbour.
+    ts = tr.update(0.15, Detections(np.array([p[3] + [0.02, 0.0, 0.0]]), ids=[-1]))
+    assert ts.ids.tolist() == [3, 7] and ts.n_updates.tolist() == [3, 3]
+    # A new id opens a new track.
+    ts = tr.update(0.2, Detections(np.array([[50.0, 50.0, 20.0]]), ids=[11]))
+    assert ts.ids.tolist() == [3, 7, 11]
+
+
+def establish(tracker, seed=0, duration_s=3.0, v=(0.75, 0.0, 0.0)):
+    rng = np.random.default_rng(seed)
+    p0 = np.array([0.0, 0.0, 20.0])
+    v = np.asarray(v)
+    t = 0.0
+    for k in range(int(duration_s * RATE_HZ) + 1):
+        t = k / RATE_HZ
+        tracker.update(t, (p0 + v * t)[None] + rng.normal(0.0, SIGMA, (1, 3)))
+    return t, p0, v
+
+
+def test_coasting_continues_at_the_estimated_velocity():
+    tr = ObstacleTracker()
+    t_last, p0, v = establish(tr)
+    now = tr.tracks_at(t_last)
+    later = tr.tracks_at(t_last + 0.5)
+    np.testing.assert_allclose(
+        later.positions, now.positions + 0.5 * now.velocities, rtol=0, atol=1e-12
+    )
+    np.testing.assert_array_equal(later.velocities, now.velocities)
+    # ... which is the truth to within the estimation error (< 0.1 m after 0.5 s).
+    assert np.linalg.norm(later.positions[0] - (p0 + v * (t_last + 0.5))) < 0.1
+    assert later.position_cov_trace_m2[0] > now.position_cov_trace_m2[0]
+    # Coasting through empty batches equals one prediction (exact Q discretisation).
+    for k in range(1, 11):
+        tr.update(t_last + 0.05 * k, np.zeros((0, 3)))
+    coasted = tr.tracks_at(t_last + 0.5)
+    np.testing.assert_allclose(coasted.positions, later.positions, atol=1e-12)
+    np.testing.assert_allclose(
+        coasted.position_covariances, later.position_covariances, rtol=1e-10, atol=1e-15
+    )
+
+
+def test_tracks_at_does_not_modify_the_tracker():
+    tr = ObstacleTracker()
+    t_last, _, _ = establish(tr)
+    before = tr.tracks_at(t_last)
+    tr.tracks_at(t_last + 0.7)
+    tr.predict(t_last + 0.2)
+    after = tr.tracks_at(t_last)
+    np.testing.assert_array_equal(after.positions, before.positions)
+    np.testing.assert_array_equal(after.position_covariances, before.position_covariances)
+
+
+def test_deletion_after_the_coast_timeout():
+    tr = ObstacleTracker(TrackerConfig(coast_timeout_s=1.0))
+    t_last, _, _ = establish(tr)
+    assert len(tr.tracks_at(t_last + 1.0)) == 1  # exactly at the timeout: still alive
+    assert len(tr.tracks_at(t_last + 1.01)) == 0  # query: left out
+    assert len(tr) == 1  # ... but a query deletes nothing
+    tr.update(t_last + 1.01, np.zeros((0, 3)))
+    assert len(tr) == 0
+    # A later detection at the old place opens a fresh track.
+    ts = tr.update(t_last + 1.05, np.array([[2.25, 0.0, 20.0]]))
+    assert len(ts) == 1 and ts.n_updates[0] == 1
+
+
+def test_non_finite_detections_are_rejected_and_counted():
+    tr = ObstacleTracker()
+    z = np.array([[0.0, 0.0, 20.0], [np.nan, 1.0, 20.0], [5.0, np.inf, 20.0]])
+    ts = tr.update(0.0, z)
+    assert len(ts) == 1
+    assert tr.rejected["non_finite"] == 2
+    ts = tr.update(0.05, np.array([[0.01, 0.0, 20.0], [np.nan, np.nan, np.nan]]))
+    assert len(ts) == 1 and ts.n_updates[0] == 2
+    assert tr.rejected["non_finite"] == 3
+    assert np.all(np.isfinite(ts.positions)) and np.all(np.isfinite(ts.velocities))
+    # Non-finite time: the whole batch is dropped.
+    tr.update(float("nan"), np.array([[0.0, 0.0, 20.0]]))
+    assert tr.rejected["bad_time"] == 1 and tr.latest_time_s == 0.05
+
+
+def test_out_of_order_batches_are_rejected_and_counted():
+    tr = ObstacleTracker()
+    t_last, _, _ = establish(tr)
+    before = tr.tracks_at(t_last)
+    ts = tr.update(t_last - 0.2, np.array([[100.0, 0.0, 20.0], [0.0, 0.0, 20.0]]))
+    assert tr.rejected["out_of_order"] == 2
+    assert len(ts) == 1 and tr.latest_time_s == t_last
+    np.testing.assert_array_equal(tr.tracks_at(t_last).positions, before.positions)
+    # Same-time batches (several sensors at one instant) are accepted.
+    tr.update(t_last, np.array([before.positions[0] + 0.01]))
+    assert tr.rejected["out_of_order"] == 2
+    assert tr.tracks_at(t_last).n_updates[0] == before.n_updates[0] + 1
+
+
+def test_unmatched_detection_beyond_the_gate_opens_a_new_track():
+    tr = ObstacleTracker()
+    t_last, _, _ = establish(tr)
+    pos = tr.tracks_at(t_last + 0.05).positions[0]
+    ts = tr.update(t_last + 0.05, np.array([pos + [0.0, 2.5, 0.0], pos + [0.01, 0.0, 0.0]]))
+    assert len(ts) == 2
+    assert ts.n_updates.tolist() == [1, int(RATE_HZ * 3.0) + 2]  # ids -2 (new), -1 (old)
+
+
+def test_shape_is_carried_through_latest_wins():
+    tr = ObstacleTracker()
+    rot = np.array([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])
+    tr.update(0.0, Detections(np.array([[0.0, 0.0, 20.0]]), ids=[1]))
+    ts = tr.tracks_at(0.0)
+    assert not ts.has_shape[0] and np.all(np.isnan(ts.semi_axes[0]))
+    np.testing.assert_array_equal(ts.rotations[0], np.eye(3))
+    z = np.array([[0.0, 0.0, 20.0]])
+    tr.update(0.05, z, ids=[1], semi_axes=[[1.0, 2.0, 3.0]], rotations=rot[None])
+    tr.update(0.1, np.array([[0.0, 0.0, 20.0]]), ids=[1], semi_axes=[[1.5, 1.5, 1.5]])
+    ts = tr.tracks_at(0.1)
+    assert ts.has_shape[0]
+    np.testing.assert_array_equal(ts.semi_axes[0], [1.5, 1.5, 1.5])
+    np.testing.assert_array_equal(ts.rotations[0], np.eye(3))  # latest batch: no rotation given
+    # Non-finite shape: the position is used, the shape ignored and counted.
+    ts = tr.update(0.15, np.array([[0.0, 0.0, 20.0]]), ids=[1], semi_axes=[[np.nan, 1.0, 1.0]])
+    assert ts.n_updates[0] == 4 and tr.rejected["non_finite_shape"] == 1
+    np.testing.assert_array_equal(ts.semi_axes[0], [1.5, 1.5, 1.5])
+
+
+def test_duplicate_ids_in_one_batch():
+    tr = ObstacleTracker()
+    ts = tr.update(0.0, np.array([[0.0, 0.0, 20.0], [9.0, 0.0, 20.0]]), ids=[5, 5])
+    assert len(ts) == 1 and tr.rejected["duplicate_id"] == 1
+    np.testing.assert_array_equal(ts.positions[0], [0.0, 0.0, 20.0])
+
+
+def test_outputs_are_stacked_arrays():
+    tr = ObstacleTracker()
+    empty = tr.tracks_at(0.0)
+    assert empty.positions.shape == (0, 3) and empty.rotations.shape == (0, 3, 3)
+    ts = tr.update(0.0, np.array([[0.0, 0.0, 20.0], [5.0, 0.0, 20.0], [0.0, 5.0, 20.0]]))
+    assert ts.positions.shape == (3, 3) and ts.velocities.shape == (3, 3)
+    assert ts.semi_axes.shape == (3, 3) and ts.rotations.shape == (3, 3, 3)
+    assert ts.ids.shape == ts.position_cov_trace_m2.shape == ts.velocity_cov_trace_m2ps2.shape
+    assert ts.position_covariances.shape == (3, 3, 3)
+    assert ts.ids.tolist() == [-3, -2, -1]
+
+
+def test_config_validation():
+    with pytest.raises(ValueError):
+        TrackerConfig(measurement_std_m=0.0)
+    with pytest.raises(ValueError):
+        TrackerConfig(coast_timeout_s=float("nan"))
+
+
+@pytest.mark.parametrize("dt", [0.0, 0.05, 0.37, -0.2])
+def test_process_noise_matches_filterpy(dt):
+    from filterpy.common import Q_continuous_white_noise
+
+    expected = Q_continuous_white_noise(
+        dim=2, dt=abs(dt), spectral_density=0.3, block_size=3, order_by_dim=False
+    )
+    np.testing.assert_allclose(process_noise(dt, 0.3), expected, rtol=1e-14, atol=0.0)
+    f = transition(dt)
+    np.testing.assert_array_equal(f[:3, 3:], dt * np.eye(3))
