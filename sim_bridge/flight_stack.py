@@ -38,13 +38,16 @@ measured step responses; the promised envelope is in :data:`PROMISED_RESPONSE`.
 
 from __future__ import annotations
 
+import hashlib
 import math
 from dataclasses import dataclass, replace
+from pathlib import Path
 
 import numpy as np
 from numba import njit
 
 from companion.config import VehicleParams
+from sim_bridge import dynamics as _dynamics_module
 from sim_bridge.dynamics import (
     IX_QUAT,
     P_G,
@@ -546,7 +549,7 @@ class Swarm:
 # ==========================================================================================
 # Compiled controller (numba, scalar)
 # ==========================================================================================
-@njit(cache=True)
+@njit(cache=False)  # compiled into (and cached with) the kernel
 def _lp_alpha(dt, fc):  # pragma: no cover - compiled
     if fc <= 0.0:
         return 1.0
@@ -554,7 +557,7 @@ def _lp_alpha(dt, fc):  # pragma: no cover - compiled
     return dt / (dt + rc)
 
 
-@njit(cache=True)
+@njit(cache=False)  # compiled into (and cached with) the kernel
 def _qmul(aw, ax, ay, az, bw, bx, by, bz):  # pragma: no cover - compiled
     return (
         aw * bw - ax * bx - ay * by - az * bz,
@@ -564,7 +567,7 @@ def _qmul(aw, ax, ay, az, bw, bx, by, bz):  # pragma: no cover - compiled
     )
 
 
-@njit(cache=True)
+@njit(cache=False)  # compiled into (and cached with) the kernel
 def _canon(w, x, y, z):  # pragma: no cover - compiled
     """PX4 Quaternion::canonical(): sign of the first component with |.| > FLT_EPSILON."""
     if abs(w) > _FLT_EPS:
@@ -580,7 +583,7 @@ def _canon(w, x, y, z):  # pragma: no cover - compiled
     return w * s, x * s, y * s, z * s
 
 
-@njit(cache=True)
+@njit(cache=False)  # compiled into (and cached with) the kernel
 def _quat_from_dcm(r00, r01, r02, r10, r11, r12, r20, r21, r22):  # pragma: no cover
     """PX4 Quaternion(Dcm) (Shepperd)."""
     t = r00 + r11 + r22
@@ -605,7 +608,7 @@ def _quat_from_dcm(r00, r01, r02, r10, r11, r12, r20, r21, r22):  # pragma: no c
     return (r10 - r01) * t, (r02 + r20) * t, (r21 + r12) * t, z
 
 
-@njit(cache=True)
+@njit(cache=False)  # compiled into (and cached with) the kernel
 def _bodyz_to_attitude(bx, by, bz, yaw):  # pragma: no cover - compiled
     """PX4 ControlMath::bodyzToAttitude in ENU/FLU: body z along (bx, by, bz), heading yaw."""
     if bx * bx + by * by + bz * bz < _FLT_EPS:
@@ -635,7 +638,7 @@ def _bodyz_to_attitude(bx, by, bz, yaw):  # pragma: no cover - compiled
     return _quat_from_dcm(xx, yx, bx, xy, yy, by, xz, yz, bz)
 
 
-@njit(cache=True)
+@njit(cache=False)  # compiled into (and cached with) the kernel
 def _attitude_control(qw, qx, qy, qz, dw, dx, dy, dz, yaw_rate_ff, g):  # pragma: no cover
     """PX4 AttitudeControl::update: body-rate setpoint (FLU, rad/s) from attitude error."""
     ezx = 2.0 * (qx * qz + qw * qy)
@@ -707,12 +710,12 @@ def _attitude_control(qw, qx, qy, qz, dw, dx, dy, dz, yaw_rate_ff, g):  # pragma
     return rp, rq, rr
 
 
-@njit(cache=True)
+@njit(cache=False)  # compiled into (and cached with) the kernel
 def _wrap_pi(a):  # pragma: no cover - compiled
     return (a + math.pi) % (2.0 * math.pi) - math.pi
 
 
-@njit(cache=True)
+@njit(cache=False)  # compiled into (and cached with) the kernel
 def _control_vehicle(s, landed, c, kind, mask, sv, g, ph, ainv, dt, wcmd):  # pragma: no cover
     """One controller step for one vehicle: updates controller memory ``c`` and writes the
     motor speed commands ``wcmd`` (4,) rad/s. Mirrors :func:`_control_one_reference`."""
@@ -1094,22 +1097,40 @@ def _control_vehicle(s, landed, c, kind, mask, sv, g, ph, ainv, dt, wcmd):  # pr
     c[C_TORQUE_SP + 2] = tau2
 
 
-@njit(cache=True)
-def _step_kernel(x, landed, ctrl, wcmd, sp_kind, sp_mask, sp_val, phys, alloc, alloc_inv,
-                 gains, dt, n_steps):  # pragma: no cover - compiled
-    n = x.shape[0]
-    s = np.empty(STATE_DIM)
-    k1 = np.empty(STATE_DIM)
-    k2 = np.empty(STATE_DIM)
-    k3 = np.empty(STATE_DIM)
-    k4 = np.empty(STATE_DIM)
-    tmp = np.empty(STATE_DIM)
-    for _ in range(n_steps):
-        for i in range(n):
-            _control_vehicle(x[i], landed[i], ctrl[i], sp_kind[i], sp_mask[i], sp_val[i],
-                             gains[i], phys[i], alloc_inv[i], dt, wcmd[i])
-            _rk4_vehicle(x, i, wcmd[i], phys[i], alloc[i], dt, s, k1, k2, k3, k4, tmp)
-            landed[i] = _ground_contact(x[i], phys[i], alloc[i])
+def _dependency_digest() -> str:
+    """sha256 of dynamics.py: the kernel inlines its functions and constants, and numba's cache
+    only watches the file a cached function is defined in."""
+    return hashlib.sha256(Path(_dynamics_module.__file__).read_bytes()).hexdigest()
+
+
+def _build_step_kernel(deps_digest: str):
+    """The compiled swarm step. ``deps_digest`` is a closure variable, so numba hashes it into
+    the cache index key: an edit to dynamics.py recompiles the kernel instead of loading a
+    stale one."""
+
+    @njit(cache=True)
+    def step_kernel(x, landed, ctrl, wcmd, sp_kind, sp_mask, sp_val, phys, alloc, alloc_inv,
+                    gains, dt, n_steps):  # pragma: no cover - compiled
+        if len(deps_digest) == 0:
+            return
+        n = x.shape[0]
+        s = np.empty(STATE_DIM)
+        k1 = np.empty(STATE_DIM)
+        k2 = np.empty(STATE_DIM)
+        k3 = np.empty(STATE_DIM)
+        k4 = np.empty(STATE_DIM)
+        tmp = np.empty(STATE_DIM)
+        for _ in range(n_steps):
+            for i in range(n):
+                _control_vehicle(x[i], landed[i], ctrl[i], sp_kind[i], sp_mask[i], sp_val[i],
+                                 gains[i], phys[i], alloc_inv[i], dt, wcmd[i])
+                _rk4_vehicle(x, i, wcmd[i], phys[i], alloc[i], dt, s, k1, k2, k3, k4, tmp)
+                landed[i] = _ground_contact(x[i], phys[i], alloc[i])
+
+    return step_kernel
+
+
+_step_kernel = _build_step_kernel(_dependency_digest())
 
 
 def step_many(swarm: Swarm, commands: Setpoints, dt_s: float, n_steps: int) -> None:

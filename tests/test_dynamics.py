@@ -29,6 +29,7 @@ from sim_bridge.dynamics import (
     step_dynamics_reference,
     transform_inertial_to_body,
 )
+from sim_bridge.flight_stack import ControllerSetpoint, Swarm, step_many
 
 VP = load_vehicle()
 MODEL = VehicleModel.from_params(VP)
@@ -198,6 +199,23 @@ def test_quaternion_unit_and_momentum_kept_over_ten_minutes():
     assert s.t_s == pytest.approx(600.0)
     assert worst < 1e-9
     np.testing.assert_allclose(momentum(), l0, rtol=1e-6, atol=1e-9)
+
+
+def test_quaternion_unit_over_ten_minutes_closed_loop_step_many():
+    """600,000 steps of the full kernel (controller + physics) flying a turning climb-and-hold:
+    |q| = 1 within 1e-9 at every check."""
+    sw = Swarm(VP, n=2, positions_enu_m=np.array([[0.0, 0.0, 0.0], [5.0, 0.0, 0.0]]))
+    sw.setpoints.set(0, ControllerSetpoint.trajectory(
+        position_enu_m=[0.0, 0.0, 5.0], velocity_enu_mps=[0.0, 0.0, 0.0], yaw_rate_radps=0.8))
+    sw.setpoints.set(1, ControllerSetpoint.trajectory(velocity_enu_mps=[1.0, 0.5, 0.0]))
+    worst = 0.0
+    for _ in range(60):
+        step_many(sw, sw.setpoints, DT, 10_000)
+        worst = max(worst, np.abs(np.linalg.norm(sw.state.quat, axis=1) - 1.0).max())
+    assert sw.state.t_s == pytest.approx(600.0)
+    assert worst < 1e-9
+    assert sw.state.pos[0, 2] == pytest.approx(5.0, abs=0.01)
+    assert sw.state.omega[0, 2] == pytest.approx(0.8, abs=0.01)
 
 
 def test_drop_from_one_metre_ends_landed_without_penetration():

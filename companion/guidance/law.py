@@ -117,7 +117,7 @@ class LawState:
     """What the law carries from one tick to the next (the caller keeps it; nothing is hidden).
 
     * ``integral`` (m,) m s: running integral of the constraint errors (Baumgarte gamma term);
-    * ``activity`` (N,) in [0, 1]: how much each vehicle is avoiding (see :func:`avoidance_activity`);
+    * ``activity`` (N,) in [0, 1]: how much each vehicle is avoiding (:func:`avoidance_activity`);
     * ``release`` (N,) in [0, 1]: how far each vehicle's rigid-graph edges are released; it follows
       ``activity`` up at once, and comes down only once the vehicle is back near its slot.
     """
