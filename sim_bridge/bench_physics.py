@@ -76,6 +76,18 @@ def bench_physics(
     }
 
 
+def bench_rows() -> list[tuple[str, str, str, str]]:
+    """Rows ``(benchmark, size, time/call, target)`` for ``companion.bench``'s table: one kernel
+    step (all vehicles) at 1 kHz for 1, 8 and 64 vehicles, with the multiple of real time."""
+    rows = []
+    for n in (1, 8, 64):
+        r = bench_physics(n, steps=10_000 if n <= 8 else 2_000)
+        target = f"{r['realtime_factor']:.0f}x real time" + (" (need >= 100x)" if n == 8 else "")
+        rows.append(("sim physics+flight stack 1 kHz step", f"{n} vehicles",
+                     f"{r['us_per_step']:.2f} us", target))
+    return rows
+
+
 def main() -> None:
     print(f"{'vehicles':>8} {'us/step':>9} {'us/veh-step':>12} {'x real time':>12}")
     for n in (1, 8, 64):
