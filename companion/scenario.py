@@ -22,8 +22,10 @@ from companion.config import (
     load_vehicle,
     load_yaml,
 )
+from companion.guidance.law import LawGains
 
 FORMATIONS_FILE = CONFIG_DIR / "formations.yaml"
+_SENSING_GAINS = {"sensing_radius_m", "sensing_half_height_m"}  # from the vehicle file
 
 
 @dataclass(frozen=True)
@@ -60,22 +62,6 @@ class ObstacleSpec:
 
 
 @dataclass(frozen=True)
-class GuidanceParams:
-    """Gains of the avoidance law and the formation (paper Table 3 names)."""
-
-    k_h: float = 0.3  # N/(m/s): f_h = k_h (v_h - v)
-    buffer_m: float = 1.0  # epsilon, added to the obstacle's size
-    freestream: str = "reference"  # "reference" (v_d) | "vehicle" (Algorithm 1 literally: v_i)
-    ellipsoid_model: str = "lamb"  # "lamb" | "rankine"
-    kp: float = 0.5  # slot tracking, 1/s^2 (per unit mass)
-    kd: float = 1.2  # slot tracking, 1/s
-    alpha: float = 1.0  # Baumgarte
-    beta: float = 1.0
-    gamma: float = 0.0
-    min_freestream_mps: float = 0.2
-
-
-@dataclass(frozen=True)
 class SensingSpec:
     noise_std_m: float = 0.0
     rate_hz: float = 20.0
@@ -95,7 +81,7 @@ class Scenario:
     formation_shape: str | None
     initial_positions_m: np.ndarray  # (N, 3)
     trajectory: dict[str, Any]
-    guidance: GuidanceParams
+    guidance: LawGains  # the scenario's gains, sensing cylinder from the vehicle file
     sensing: SensingSpec
     obstacles: tuple[ObstacleSpec, ...] = field(default_factory=tuple)
     raw: dict[str, Any] = field(default_factory=dict, repr=False)
@@ -218,14 +204,21 @@ def scenario_from_dict(d: dict[str, Any], path: Path | None = None) -> Scenario:
             f"{where}: vehicles.count = {vd['count']} but the formation has {slots.shape[0]} slots"
         )
     trajectory = dict(_require_key(d, "trajectory", where))
-    gd = d.get("guidance") or {}
-    known = set(GuidanceParams.__dataclass_fields__)
-    unknown = set(gd) - known
+    gd = dict(d.get("guidance") or {})
+    unknown = set(gd) - (set(LawGains.__dataclass_fields__) - _SENSING_GAINS)
     if unknown:
         raise ConfigError(f"{where}: unknown guidance keys {sorted(unknown)}")
-    guidance = GuidanceParams(**gd)
-    if guidance.freestream not in ("reference", "vehicle"):
-        raise ConfigError(f"{where}: guidance.freestream must be 'reference' or 'vehicle'")
+    if "release_slot_error_m" in gd:
+        gd["release_slot_error_m"] = tuple(gd["release_slot_error_m"])
+    try:
+        guidance = LawGains(
+            **gd,
+            sensing_radius_m=vehicle.sensing.radius_m,
+            sensing_half_height_m=vehicle.sensing.half_height_m,
+        )
+        guidance.flow_gains  # noqa: B018  (validates the flow gains)
+    except (TypeError, ValueError) as exc:
+        raise ConfigError(f"{where}: guidance: {exc}") from exc
     sd = d.get("sensing") or {}
     sensing = SensingSpec(
         noise_std_m=float(sd.get("noise_std_m", 0.0)),

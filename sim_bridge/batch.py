@@ -16,7 +16,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from companion.guidance.flow import ObstacleSet
-from companion.guidance.law import Formation, LawGains, formation_command
+from companion.guidance.law import Formation, formation_command
 from companion.guidance.reference import trajectory_from_dict
 from companion.guidance.vrb import formation_rms_error
 from companion.scenario import Scenario
@@ -74,24 +74,6 @@ def _obstacle_set(states: ObstacleStates) -> ObstacleSet:
     )
 
 
-def law_gains(sc: Scenario) -> LawGains:
-    g = sc.guidance
-    return LawGains(
-        k_h=g.k_h,
-        buffer_m=g.buffer_m,
-        freestream=g.freestream,
-        ellipsoid_model=g.ellipsoid_model,
-        kp=g.kp,
-        kd=g.kd,
-        alpha=g.alpha,
-        beta=g.beta,
-        gamma=g.gamma,
-        min_freestream_mps=g.min_freestream_mps,
-        sensing_radius_m=sc.vehicle.sensing.radius_m,
-        sensing_half_height_m=sc.vehicle.sensing.half_height_m,
-    )
-
-
 def _pairwise_min_distance(p: np.ndarray) -> float:
     n = p.shape[0]
     if n < 2:
@@ -110,7 +92,7 @@ def run_point_mass(
     rng = np.random.default_rng(seed)
     world = ObstacleWorld(sc.obstacles)
     traj = trajectory_from_dict(sc.trajectory)
-    gains = law_gains(sc)
+    gains = sc.guidance
     vp = sc.vehicle
     swarm = PointMassSwarm.at_rest(sc.initial_positions_m, vp.mass_kg, vp.gravity_mps2)
     masses = swarm.mass_kg

@@ -16,7 +16,7 @@ from companion.guidance.law import Formation, LawGains, LawState, formation_comm
 from companion.guidance.reference import trajectory_from_dict
 from companion.guidance.vrb import constraint_forces, edge_lengths, rigid_edges_for_slots
 from companion.scenario import load_formation, load_scenario
-from sim_bridge.batch import law_gains, run_point_mass
+from sim_bridge.batch import run_point_mass
 
 
 def _ideal(sc, **guidance):
@@ -136,15 +136,8 @@ def test_state_carries_the_constraint_integral():
 def test_paper_literal_sum_flies_the_delta_through_table_3_obstacles():
     """Algorithm 1 summed literally, Table 3 gains: the rigid formation barely deflects and
     vehicles enter both obstacles. This is the behaviour the blended law exists to fix."""
-    sc = _ideal(load_scenario("paper_delta_obstacles"))
-    import sim_bridge.batch as batch
-
-    original = batch.law_gains
-    batch.law_gains = lambda s: dataclasses.replace(original(s), blending="paper")
-    try:
-        rec = run_point_mass(sc, record_every=5)
-    finally:
-        batch.law_gains = original
+    sc = _ideal(load_scenario("paper_delta_obstacles"), blending="paper")
+    rec = run_point_mass(sc, record_every=5)
     assert rec.collisions > 0
     assert np.all(rec.min_clearance_m < 0.0)  # inside the R_d surface of both
 
@@ -152,7 +145,7 @@ def test_paper_literal_sum_flies_the_delta_through_table_3_obstacles():
 def test_blended_law_clears_table_3_obstacles_and_reforms():
     sc = _ideal(load_scenario("paper_delta_obstacles"))
     sc = dataclasses.replace(sc, duration_s=45.0)
-    assert law_gains(sc).blending == "blend" and sc.guidance.k_h == 0.3  # Table 3's gain
+    assert sc.guidance.blending == "blend" and sc.guidance.k_h == 0.3  # Table 3's gain
     rec = run_point_mass(sc, record_every=5)
     assert rec.collisions == 0
     # measured 0.64 / 0.71 m to the R_d surfaces; vehicle radius 0.22 m

@@ -64,6 +64,17 @@ class LawGains:
     release_slot_error_m: tuple[float, float] = (0.3, 1.0)  # edge release latched beyond 1.0 m
     release_decay_s: float = 1.0
 
+    def __post_init__(self) -> None:
+        if self.freestream not in ("reference", "vehicle"):
+            raise ValueError(
+                f"freestream must be 'reference' or 'vehicle', got {self.freestream!r}"
+            )
+        if self.blending not in ("paper", "blend"):
+            raise ValueError(f"blending must be 'paper' or 'blend', got {self.blending!r}")
+        lo, hi = self.release_slot_error_m
+        if not 0.0 <= lo < hi:
+            raise ValueError(f"release_slot_error_m must be 0 <= lo < hi, got {(lo, hi)}")
+
     @property
     def flow_gains(self) -> FlowGains:
         return FlowGains(
