@@ -3,7 +3,8 @@
 1. one point mass past a moving doublet (sphere);
 2. one point mass past a moving, tilted triaxial ellipsoid (exact Lamb flow);
 3. the 8-vehicle delta forming up from random starts and re-orienting, no obstacles;
-4. the 8-vehicle delta through Table 3's two moving obstacles, noisy sensing + Kalman filter.
+4. the 8-vehicle delta through Table 3's two moving obstacles, noisy sensing + Kalman filter;
+5. case 4 again with Table 2 quadcopters under the emulated PX4-style flight stack (batch).
 
 Writes PNG figures and ``results.json`` into ``--out`` and prints a results table.
 """
@@ -18,13 +19,14 @@ from pathlib import Path
 import numpy as np
 
 from companion.scenario import load_scenario
-from sim_bridge.batch import RunRecord, run_point_mass
+from sim_bridge.batch import RunRecord, run_batch
 
-DEMO_SCENARIOS = (
-    "point_mass_doublet",
-    "point_mass_ellipsoid",
-    "delta_formup",
-    "paper_delta_obstacles",
+DEMO_RUNS = (
+    ("point_mass_doublet", "point_mass"),
+    ("point_mass_ellipsoid", "point_mass"),
+    ("delta_formup", "point_mass"),
+    ("paper_delta_obstacles", "point_mass"),
+    ("paper_delta_obstacles", "quadcopter"),
 )
 
 
@@ -32,6 +34,7 @@ def summarise(rec: RunRecord) -> dict:
     max_c = np.abs(rec.edge_distance_m[-1] - rec.lengths_m).max() if len(rec.edges) else 0.0
     return {
         "scenario": rec.scenario,
+        "model": rec.model,
         "vehicles": int(rec.position_m.shape[1]),
         "obstacles": int(rec.obstacle_position_m.shape[1]),
         "collisions": rec.collisions,
@@ -48,7 +51,7 @@ def summarise(rec: RunRecord) -> dict:
 
 def print_table(rows: list[dict], out=sys.stdout) -> None:
     head = (
-        f"{'scenario':<24}{'N':>3}{'M':>3}{'collisions':>11}{'min clearance (m)':>20}"
+        f"{'scenario':<24}{'model':<12}{'N':>3}{'M':>3}{'collisions':>11}{'min clearance (m)':>20}"
         f"{'min sep (m)':>12}{'final RMS (m)':>14}{'final max|c| (m)':>17}{'x real time':>12}"
     )
     print(head, file=out)
@@ -58,29 +61,31 @@ def print_table(rows: list[dict], out=sys.stdout) -> None:
         sep = "-" if r["min_separation_m"] is None else f"{r['min_separation_m']:.2f}"
         speed = r["simulated_s"] / max(r["wall_s"], 1e-9)
         print(
-            f"{r['scenario']:<24}{r['vehicles']:>3}{r['obstacles']:>3}{r['collisions']:>11}"
+            f"{r['scenario']:<24}{r['model']:<12}{r['vehicles']:>3}{r['obstacles']:>3}{r['collisions']:>11}"
             f"{clear:>20}{sep:>12}{r['final_formation_rms_m']:>14.3g}"
             f"{r['final_max_constraint_error_m']:>17.3g}{speed:>12.0f}",
             file=out,
         )
 
 
-def run(out_dir: str | Path = "runs/demo", scenarios=DEMO_SCENARIOS, seed: int = 0) -> list[dict]:
-    """Fly ``scenarios``, write figures and results.json into ``out_dir``; returns the rows."""
+def run(out_dir: str | Path = "runs/demo", runs=DEMO_RUNS, seed: int = 0) -> list[dict]:
+    """Fly ``runs`` ((scenario, model) pairs), write figures and results.json into ``out_dir``;
+    returns the rows."""
     from sim_bridge.plots import plot_clearance, plot_distances, plot_trajectories
 
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     rows = []
-    for name in scenarios:
+    for name, model in runs:
         sc = load_scenario(name)
-        rec = run_point_mass(sc, seed=seed, progress=True)
+        rec = run_batch(sc, model, seed=seed, progress=True)
         radii = np.array([o.bounding_radius_m for o in sc.obstacles])
-        plot_trajectories(rec, out / f"{name}_trajectories.png", radii)
+        stem = name if model == "point_mass" else f"{name}_{model}"
+        plot_trajectories(rec, out / f"{stem}_trajectories.png", radii)
         if len(sc.obstacles):
-            plot_clearance(rec, out / f"{name}_clearance.png")
+            plot_clearance(rec, out / f"{stem}_clearance.png")
         if len(rec.edges):
-            plot_distances(rec, out / f"{name}_distances.png")
+            plot_distances(rec, out / f"{stem}_distances.png")
         rows.append(summarise(rec))
     (out / "results.json").write_text(json.dumps(rows, indent=2) + "\n")
     return rows
@@ -93,8 +98,17 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument(
         "--scenario", action="append", help="run only this scenario (repeatable)", default=None
     )
+    ap.add_argument(
+        "--model",
+        choices=("point_mass", "quadcopter"),
+        help="with --scenario: the vehicle model (default: the scenario's)",
+    )
     args = ap.parse_args(argv)
-    rows = run(args.out, tuple(args.scenario) if args.scenario else DEMO_SCENARIOS, args.seed)
+    if args.scenario:
+        runs = tuple((s, args.model or load_scenario(s).model) for s in args.scenario)
+    else:
+        runs = DEMO_RUNS
+    rows = run(args.out, runs, args.seed)
     print()
     print_table(rows)
     print(f"\nfigures and results.json in {args.out}/")

@@ -22,7 +22,9 @@ from companion.config import (
     load_vehicle,
     load_yaml,
 )
+from companion.guidance.command import CommandLimits
 from companion.guidance.law import LawGains
+from companion.guidance.setpoints import SetpointMapping
 
 FORMATIONS_FILE = CONFIG_DIR / "formations.yaml"
 _SENSING_GAINS = {"sensing_radius_m", "sensing_half_height_m"}  # from the vehicle file
@@ -84,6 +86,7 @@ class Scenario:
     guidance: LawGains  # the scenario's gains, sensing cylinder from the vehicle file
     sensing: SensingSpec
     obstacles: tuple[ObstacleSpec, ...] = field(default_factory=tuple)
+    setpoints: SetpointMapping = field(default_factory=SetpointMapping)
     raw: dict[str, Any] = field(default_factory=dict, repr=False)
 
     @property
@@ -226,6 +229,14 @@ def scenario_from_dict(d: dict[str, Any], path: Path | None = None) -> Scenario:
         kalman_filter=bool(sd.get("kalman_filter", False)),
     )
     obstacles = tuple(_obstacle_from(o, k) for k, o in enumerate(d.get("obstacles") or []))
+    spd = dict(d.get("setpoints") or {})
+    limits = CommandLimits.from_vehicle(
+        vehicle, **{k: float(v) for k, v in (spd.pop("limits", None) or {}).items()}
+    )
+    try:
+        setpoints = SetpointMapping(**spd, limits=limits)
+    except (TypeError, ValueError) as exc:
+        raise ConfigError(f"{where}: setpoints: {exc}") from exc
     return Scenario(
         name=str(d.get("name", path.stem if path else "scenario")),
         description=str(d.get("description", "")),
@@ -241,6 +252,7 @@ def scenario_from_dict(d: dict[str, Any], path: Path | None = None) -> Scenario:
         guidance=guidance,
         sensing=sensing,
         obstacles=obstacles,
+        setpoints=setpoints,
         raw=d,
     )
 

@@ -2,9 +2,11 @@
 sockets and no processes, as fast as the CPU allows.
 
 The same scenario files and the same guidance code (:func:`companion.guidance.law.
-formation_command`) as the live system. Vehicle model here: the paper's point mass. Sensing is
-ideal (true obstacle states) or noisy detections fused by one obstacle tracker (the swarm shares
-its detections, as the companions do over Zenoh). ENU, SI.
+formation_command`, :func:`companion.guidance.setpoints.setpoints_from_force`) as the live system.
+Vehicle models: the paper's point mass (``f_cmd`` applied directly), or the full quadcopter with
+its emulated PX4-style flight stack (``f_cmd`` -> the scenario's setpoint mode -> cascaded
+controllers -> motors, 1 kHz). Sensing is ideal (true obstacle states) or noisy detections fused by
+one obstacle tracker (the swarm shares its detections, as the companions do over Zenoh). ENU, SI.
 """
 
 from __future__ import annotations
@@ -18,6 +20,7 @@ import numpy as np
 from companion.guidance.flow import ObstacleSet
 from companion.guidance.law import Formation, formation_command
 from companion.guidance.reference import trajectory_from_dict
+from companion.guidance.setpoints import setpoints_from_force
 from companion.guidance.vrb import formation_rms_error
 from companion.scenario import Scenario
 from sim_bridge.pointmass import PointMassSwarm
@@ -32,6 +35,7 @@ class RunRecord:
     t_s: np.ndarray  # (T,)
     position_m: np.ndarray  # (T, N, 3)
     velocity_mps: np.ndarray  # (T, N, 3)
+    attitude_wxyz: np.ndarray  # (T, N, 4) body -> ENU (identity for point masses)
     reference_m: np.ndarray  # (T, N, 3) r_i,d
     obstacle_position_m: np.ndarray  # (T, M, 3) true
     clearance_m: np.ndarray  # (T, N, M) vehicle centre to the obstacle's (physical) surface
@@ -44,6 +48,7 @@ class RunRecord:
     obstacle_names: list[str] = field(default_factory=list)
     vehicle_radius_m: float = 0.0
     wall_time_s: float = 0.0
+    model: str = "point_mass"
 
     @property
     def min_clearance_m(self) -> np.ndarray:
@@ -82,39 +87,148 @@ def _pairwise_min_distance(p: np.ndarray) -> float:
     return float(d[np.triu_indices(n, 1)].min())
 
 
-def run_point_mass(
-    sc: Scenario, seed: int = 0, progress: bool = False, record_every: int = 1
-) -> RunRecord:
-    """Fly ``sc`` with point-mass vehicles; returns the time histories."""
-    if sc.sensing.kalman_filter:
-        from companion.guidance.tracking import ObstacleTracker, TrackerConfig
+class _PointMasses:
+    """The paper's point masses: ``f_cmd`` integrated directly at the guidance rate."""
 
+    def __init__(self, sc: Scenario):
+        vp = sc.vehicle
+        self.swarm = PointMassSwarm.at_rest(sc.initial_positions_m, vp.mass_kg, vp.gravity_mps2)
+        self.masses = self.swarm.mass_kg
+        self.tick_s = sc.dt_s
+
+    @property
+    def positions(self) -> np.ndarray:
+        return self.swarm.position_m
+
+    @property
+    def velocities(self) -> np.ndarray:
+        return self.swarm.velocity_mps
+
+    @property
+    def attitudes(self) -> np.ndarray:
+        return np.tile([1.0, 0.0, 0.0, 0.0], (self.swarm.position_m.shape[0], 1))
+
+    def apply(self, f_cmd: np.ndarray, yaw: float) -> None:
+        self.swarm.step(f_cmd, self.tick_s)
+
+
+class _Quadcopters:
+    """Table 2 quadcopters under the emulated flight stack, hovering at the initial positions at
+    t = 0 (in OFFBOARD, as after take-off); each guidance tick maps ``f_cmd`` to the scenario's
+    setpoint mode and runs the 1 kHz kernel for one setpoint period."""
+
+    def __init__(self, sc: Scenario, yaw0: float):
+        from sim_bridge.flight_stack import Swarm
+
+        vp = sc.vehicle
+        n = sc.n_vehicles
+        self.vp = vp
+        self.mapping = sc.setpoints
+        self.swarm = Swarm(vp, n, positions_enu_m=sc.initial_positions_m, yaw_rad=yaw0)
+        self.swarm.state.motor_speed[:] = vp.hover_motor_speed_radps
+        self.swarm.state.landed[:] = False
+        self.masses = np.full(n, vp.mass_kg)
+        self.tick_s = self.mapping.period_s
+        self.steps_per_tick = int(round(self.tick_s / self.swarm.dt_s))
+        if abs(self.steps_per_tick * self.swarm.dt_s - self.tick_s) > 1e-9:
+            raise ValueError("setpoints.period_s must be a whole number of 1 ms physics steps")
+
+    @property
+    def positions(self) -> np.ndarray:
+        return self.swarm.state.pos.copy()
+
+    @property
+    def velocities(self) -> np.ndarray:
+        return self.swarm.state.vel.copy()
+
+    @property
+    def attitudes(self) -> np.ndarray:
+        return self.swarm.state.quat.copy()
+
+    def apply(self, f_cmd: np.ndarray, yaw: float) -> None:
+        from sim_bridge.flight_stack import ControllerSetpoint
+
+        sp = setpoints_from_force(
+            f_cmd,
+            self.swarm.state.pos,
+            self.swarm.state.vel,
+            yaw,
+            self.masses,
+            self.mapping,
+            self.vp.max_thrust_n,
+            self.vp.gravity_mps2,
+        )
+        for i in range(len(sp)):  # per vehicle: the same conversion a MAVLink link makes
+            if sp.mode == "attitude_thrust":
+                csp = ControllerSetpoint.attitude(sp.quaternion_wxyz[i], float(sp.thrust_norm[i]))
+            else:
+                csp = ControllerSetpoint.trajectory(
+                    None if np.isnan(sp.position_m[i, 0]) else sp.position_m[i],
+                    None if np.isnan(sp.velocity_mps[i, 0]) else sp.velocity_mps[i],
+                    None if np.isnan(sp.acceleration_mps2[i, 0]) else sp.acceleration_mps2[i],
+                    yaw_rad=float(sp.yaw_rad[i]),
+                )
+            self.swarm.setpoints.set(i, csp)
+        self.swarm.step(self.steps_per_tick)
+
+
+def _tracks_to_obstacles(tracks) -> ObstacleSet:
+    return ObstacleSet(
+        position=tracks.positions,
+        velocity=tracks.velocities,
+        semi_axes=tracks.semi_axes,
+        rotation=tracks.rotations,
+        is_sphere=np.ptp(tracks.semi_axes, axis=1) == 0 if len(tracks.ids) else np.zeros(0, bool),
+        ids=tracks.ids,
+    )
+
+
+def run_batch(
+    sc: Scenario,
+    model: str | None = None,
+    seed: int = 0,
+    progress: bool = False,
+    record_period_s: float = 0.05,
+) -> RunRecord:
+    """Fly ``sc`` in-process with ``model`` ("point_mass" | "quadcopter"; default: the
+    scenario's) and return the time histories (sampled every ``record_period_s``)."""
+    model = sc.model if model is None else model
     rng = np.random.default_rng(seed)
     world = ObstacleWorld(sc.obstacles)
     traj = trajectory_from_dict(sc.trajectory)
     gains = sc.guidance
     vp = sc.vehicle
-    swarm = PointMassSwarm.at_rest(sc.initial_positions_m, vp.mass_kg, vp.gravity_mps2)
-    masses = swarm.mass_kg
-    formation = Formation.allocate(sc.slots_local_m, swarm.position_m, traj(0.0))
+    ref0 = traj(0.0)
+    if model == "point_mass":
+        vehicles: _PointMasses | _Quadcopters = _PointMasses(sc)
+    elif model == "quadcopter":
+        vehicles = _Quadcopters(sc, float(ref0.yaw))
+    else:
+        raise ValueError(f"unknown vehicle model {model!r} (point_mass | quadcopter)")
+    masses = vehicles.masses
+    formation = Formation.allocate(sc.slots_local_m, vehicles.positions, ref0)
     law_state = None
 
-    use_kf = sc.sensing.kalman_filter
-    tracker = (
-        ObstacleTracker(TrackerConfig(measurement_std_m=max(sc.sensing.noise_std_m, 1e-3)))
-        if use_kf
-        else None
-    )
+    tracker = None
+    if sc.sensing.kalman_filter:
+        from companion.guidance.tracking import ObstacleTracker, TrackerConfig
+
+        tracker = ObstacleTracker(
+            TrackerConfig(measurement_std_m=max(sc.sensing.noise_std_m, 1e-3))
+        )
     sense_period = 1.0 / sc.sensing.rate_hz
     next_sense = 0.0
 
-    steps = int(round(sc.duration_s / sc.dt_s))
+    tick = vehicles.tick_s
+    steps = int(round(sc.duration_s / tick))
+    record_every = max(1, int(round(record_period_s / tick)))
     n_rec = steps // record_every + 1
     n, m, ne = sc.n_vehicles, len(world), formation.edges.shape[0]
     rec = {
         "t": np.zeros(n_rec),
         "p": np.zeros((n_rec, n, 3)),
         "v": np.zeros((n_rec, n, 3)),
+        "q": np.zeros((n_rec, n, 4)),
         "rd": np.zeros((n_rec, n, 3)),
         "op": np.zeros((n_rec, m, 3)),
         "cl": np.zeros((n_rec, n, m)),
@@ -127,15 +241,16 @@ def run_point_mass(
     last_print = t0
     k_rec = 0
     for k in range(steps + 1):
-        t = k * sc.dt_s
+        t = k * tick
         ref = traj(t)
         truth = world.states(t)
+        pos, vel = vehicles.positions, vehicles.velocities
         if tracker is not None:
             if t + 1e-9 >= next_sense:
                 next_sense += sense_period
                 dets = sense(
                     world,
-                    swarm.position_m,
+                    pos,
                     t,
                     rng,
                     vp.sensing.radius_m,
@@ -151,60 +266,43 @@ def run_point_mass(
                             semi_axes=det.semi_axes_m,
                             rotations=det.rotation,
                         )
-            tracks = tracker.tracks_at(t)
-            obstacles = ObstacleSet(
-                position=tracks.positions,
-                velocity=tracks.velocities,
-                semi_axes=tracks.semi_axes,
-                rotation=tracks.rotations,
-                is_sphere=np.ptp(tracks.semi_axes, axis=1) == 0
-                if len(tracks.ids)
-                else np.zeros(0, bool),
-                ids=tracks.ids,
-            )
+            obstacles = _tracks_to_obstacles(tracker.tracks_at(t))
         else:
             obstacles = _obstacle_set(truth)
         out = formation_command(
-            ref,
-            swarm.position_m,
-            swarm.velocity_mps,
-            masses,
-            formation,
-            obstacles,
-            gains,
-            vp.gravity_mps2,
-            law_state,
-            sc.dt_s,
+            ref, pos, vel, masses, formation, obstacles, gains, vp.gravity_mps2, law_state, tick
         )
         law_state = out.state
         if k % record_every == 0:
             rec["t"][k_rec] = t
-            rec["p"][k_rec] = swarm.position_m
-            rec["v"][k_rec] = swarm.velocity_mps
+            rec["p"][k_rec] = pos
+            rec["v"][k_rec] = vel
+            rec["q"][k_rec] = vehicles.attitudes
             rec["rd"][k_rec] = out.r_d
             rec["op"][k_rec] = truth.position_m
-            rec["cl"][k_rec] = world.surface_distance(swarm.position_m, t)
-            rec["sep"][k_rec] = _pairwise_min_distance(swarm.position_m)
+            rec["cl"][k_rec] = world.surface_distance(pos, t)
+            rec["sep"][k_rec] = _pairwise_min_distance(pos)
             rec["ed"][k_rec] = out.c + formation.lengths
-            rec["rms"][k_rec] = formation_rms_error(
-                swarm.position_m, formation.edges, formation.lengths
-            )
+            rec["rms"][k_rec] = formation_rms_error(pos, formation.edges, formation.lengths)
             rec["fh"][k_rec] = np.linalg.norm(out.f_h, axis=1)
             k_rec += 1
         if k == steps:
             break
-        swarm.step(out.f_cmd, sc.dt_s)
+        vehicles.apply(out.f_cmd, float(ref.yaw))
         if progress and time.perf_counter() - last_print > 0.5:
             last_print = time.perf_counter()
-            sys.stderr.write(f"\r  {sc.name}: t = {t:6.1f} / {sc.duration_s:.0f} s")
+            sys.stderr.write(f"\r  {sc.name} ({model}): t = {t:6.1f} / {sc.duration_s:.0f} s")
             sys.stderr.flush()
     if progress:
-        sys.stderr.write(f"\r  {sc.name}: t = {sc.duration_s:6.1f} / {sc.duration_s:.0f} s done\n")
+        sys.stderr.write(
+            f"\r  {sc.name} ({model}): t = {sc.duration_s:6.1f} / {sc.duration_s:.0f} s done\n"
+        )
     return RunRecord(
         scenario=sc.name,
         t_s=rec["t"][:k_rec],
         position_m=rec["p"][:k_rec],
         velocity_mps=rec["v"][:k_rec],
+        attitude_wxyz=rec["q"][:k_rec],
         reference_m=rec["rd"][:k_rec],
         obstacle_position_m=rec["op"][:k_rec],
         clearance_m=rec["cl"][:k_rec],
@@ -217,4 +315,10 @@ def run_point_mass(
         obstacle_names=[o.name for o in sc.obstacles],
         vehicle_radius_m=vp.radius_m,
         wall_time_s=time.perf_counter() - t0,
+        model=model,
     )
+
+
+def run_point_mass(sc: Scenario, seed: int = 0, progress: bool = False) -> RunRecord:
+    """:func:`run_batch` with the paper's point masses."""
+    return run_batch(sc, "point_mass", seed, progress)

@@ -137,7 +137,7 @@ def test_paper_literal_sum_flies_the_delta_through_table_3_obstacles():
     """Algorithm 1 summed literally, Table 3 gains: the rigid formation barely deflects and
     vehicles enter both obstacles. This is the behaviour the blended law exists to fix."""
     sc = _ideal(load_scenario("paper_delta_obstacles"), blending="paper")
-    rec = run_point_mass(sc, record_every=5)
+    rec = run_point_mass(sc)
     assert rec.collisions > 0
     assert np.all(rec.min_clearance_m < 0.0)  # inside the R_d surface of both
 
@@ -146,7 +146,7 @@ def test_blended_law_clears_table_3_obstacles_and_reforms():
     sc = _ideal(load_scenario("paper_delta_obstacles"))
     sc = dataclasses.replace(sc, duration_s=45.0)
     assert sc.guidance.blending == "blend" and sc.guidance.k_h == 0.3  # Table 3's gain
-    rec = run_point_mass(sc, record_every=5)
+    rec = run_point_mass(sc)
     assert rec.collisions == 0
     # measured 0.64 / 0.71 m to the R_d surfaces; vehicle radius 0.22 m
     assert np.all(rec.min_clearance_m > 0.4)
@@ -160,14 +160,14 @@ def test_blended_law_clears_table_3_obstacles_and_reforms():
 def test_table_3_with_noisy_sensing_and_kalman_filter():
     sc = load_scenario("paper_delta_obstacles")
     assert sc.sensing.kalman_filter and sc.sensing.noise_std_m == 0.05
-    rec = run_point_mass(sc, seed=1, record_every=5)
+    rec = run_point_mass(sc, seed=1)
     assert rec.collisions == 0
     assert np.all(rec.min_clearance_m > 0.3)
 
 
 def test_delta_forms_up_from_random_starts_and_reorients():
     sc = load_scenario("delta_formup")
-    rec = run_point_mass(sc, record_every=10)
+    rec = run_point_mass(sc)
     assert rec.collisions == 0
     assert rec.formation_rms_m[0] > 1.0  # random start
     t20 = np.searchsorted(rec.t_s, 20.0)
