@@ -30,4 +30,8 @@ guidance:
   alpha: 1.0
   beta: 1.0
   gamma: 0.0
+mission:
+  takeoff_at_s: 2.0
+  offboard_at_s: 8.0
+  trajectory_at_s: 20.0
 obstacles: []

@@ -33,6 +33,11 @@ sensing:
   noise_std_m: 0.05 # section III (sigma_meas, read as a standard deviation)
   rate_hz: 20.0
   kalman_filter: true
+mission:                # live runs (flowswarm up): mission time of each phase, s
+  takeoff_at_s: 2.0
+  offboard_at_s: 8.0    # form up over the take-off points, climbing to 20 m
+  trajectory_at_s: 30.0 # the obstacles' clock starts here
+  # land_at_s defaults to trajectory_at_s + duration_s
 obstacles:
   - name: obstacle 1
     shape: sphere

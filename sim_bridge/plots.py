@@ -104,3 +104,24 @@ def plot_distances(rec: RunRecord, path: Path) -> Path:
     fig.savefig(path, dpi=110)
     plt.close(fig)
     return path
+
+
+def plot_attitudes(rec: RunRecord, path: Path) -> Path:
+    """Roll, pitch and yaw (ENU/FLU, 3-2-1) of every vehicle over time."""
+    from companion.guidance.rotations import quat_to_euler
+
+    eul = np.degrees(quat_to_euler(rec.attitude_wxyz))  # (T, N, 3) roll, pitch, yaw
+    fig, axes = plt.subplots(3, 1, figsize=(9, 8), sharex=True)
+    for a, name in enumerate(("roll", "pitch", "yaw")):
+        for v in range(eul.shape[1]):
+            axes[a].plot(rec.t_s, eul[:, v, a], lw=0.9, label=f"vehicle {v + 1}")
+        axes[a].set_ylabel(f"{name} (deg)")
+        axes[a].grid(alpha=0.3)
+    axes[0].set_title(f"{rec.scenario}: attitudes")
+    axes[-1].set_xlabel("t (s)")
+    if eul.shape[1] <= 10:
+        axes[0].legend(fontsize=7, ncol=4)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
