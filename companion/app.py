@@ -1,0 +1,570 @@
+"""The companion process: one per vehicle (``python -m companion`` / ``flowswarm-companion``).
+
+Per tick (default 50 Hz, the scenario's setpoint period), Algorithm 1 end to end:
+
+1. own state from the autopilot (MAVLink telemetry, :mod:`companion.autopilot`);
+2. peers' states from the Zenoh bus (latest wins, stale dropped, liveliness followed);
+3. obstacle tracks from the Kalman filter fed with every vehicle's detections (the swarm shares
+   its sensors over the bus);
+4. the law (:func:`companion.guidance.law.formation_command`) over the formation's present
+   members, the own row mapped to a setpoint (:mod:`companion.guidance.setpoints`) and sent;
+5. the own state published for the peers.
+
+The mission (take off, form up, fly the trajectory, land) follows mission time
+``tau = time.time() - epoch`` (:mod:`companion.mission`), so every companion agrees on the phase
+and the reference without talking. Bad input (a garbled or stale peer message, an unknown id, a
+NaN, a detection far outside the sensing region, a message from another system) is rejected and
+counted, and the loop keeps flying.
+
+Outputs in ``--out``: ``vehicle_<id>.tlog`` (MAVLink, both directions),
+``vehicle_<id>.events.jsonl`` (structured events), ``vehicle_<id>.ticks.npz`` (per-tick records).
+"""
+
+from __future__ import annotations
+
+import argparse
+import collections
+import json
+import logging
+import math
+import os
+import signal
+import sys
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from companion import wire
+from companion.autopilot import AutopilotLink, LinkError
+from companion.bus import BusConfig, SwarmBus
+from companion.frames import MapProjection
+from companion.guidance.flow import ObstacleSet
+from companion.guidance.law import formation_command
+from companion.guidance.reference import trajectory_from_dict
+from companion.guidance.setpoints import setpoints_from_force
+from companion.guidance.tracking import ObstacleTracker, TrackerConfig
+from companion.mission import Membership, MissionTimeline, Phase, formation_reference
+from companion.scenario import Scenario, load_scenario
+
+log = logging.getLogger("flowswarm.companion")
+
+MAV_LANDED_ON_GROUND = 1
+#: A departed peer is assumed to hold its last position (PX4's offboard-loss failsafe) and is
+#: kept as a stationary sphere obstacle of this many vehicle radii for ``ghost_timeout_s``.
+GHOST_RADIUS_FACTOR = 2.0
+
+
+@dataclass
+class CompanionConfig:
+    scenario: Scenario
+    vehicle_id: int  # 0-based; MAVLink system id = vehicle_id + 1
+    fc: str  # pymavlink connection string
+    epoch_s: float  # wall-clock instant of mission time 0
+    bus: BusConfig | None
+    out_dir: Path
+    baud: int = 57600
+    max_peer_age_s: float = 0.5
+    ghost_timeout_s: float = 120.0
+    detection_margin_m: float = 3.0  # slack on the sensing cylinder when validating detections
+    stop_when_landed: bool = True
+    # Geodetic origin (lat deg, lon deg, alt m AMSL) of the swarm's shared ENU frame: the
+    # scenario's frame. Default: PX4 SITL's home, which the built-in simulator also uses.
+    home: tuple[float, float, float] = (47.397742, 8.545594, 488.0)
+
+
+@dataclass
+class _Counters:
+    ticks: int = 0
+    late_ticks: int = 0
+    rejected: dict[str, int] = field(default_factory=dict)
+
+    def reject(self, reason: str) -> None:
+        self.rejected[reason] = self.rejected.get(reason, 0) + 1
+
+
+class Companion:
+    """The per-vehicle guidance process (everything but argument parsing)."""
+
+    def __init__(self, cfg: CompanionConfig):
+        self.cfg = cfg
+        sc = cfg.scenario
+        self.sc = sc
+        self.vid = int(cfg.vehicle_id)
+        if not 0 <= self.vid < sc.n_vehicles:
+            raise ValueError(f"--id {self.vid} outside the scenario's 0..{sc.n_vehicles - 1}")
+        self.vp = sc.vehicle
+        self.timeline = MissionTimeline.from_dict(sc.raw.get("mission"), sc.duration_s)
+        self.trajectory = trajectory_from_dict(sc.trajectory)
+        self.membership = Membership(sc.slots_local_m)
+        self.tick_s = sc.setpoints.period_s
+        self.counters = _Counters()
+        self.tracker = ObstacleTracker(
+            TrackerConfig(measurement_std_m=max(sc.sensing.noise_std_m, 1e-3))
+        )
+        self._detections: collections.deque = collections.deque(maxlen=1000)
+        self._ghosts: dict[int, tuple[np.ndarray, float]] = {}  # id -> (position, since tau)
+        self._last_peers: dict[int, wire.VehicleState] = {}
+        self._lock = threading.Lock()
+        self._stop = threading.Event()
+        self._seq = 0
+        self._records: dict[str, list] = collections.defaultdict(list)
+        self._requested: dict[str, float] = {}
+        self.done = False
+        self._t_start = time.monotonic()
+        cfg.out_dir.mkdir(parents=True, exist_ok=True)
+        stem = cfg.out_dir / f"vehicle_{self.vid}"
+        self._events = open(f"{stem}.events.jsonl", "w", encoding="utf-8")  # noqa: SIM115
+        self._ticks_path = Path(f"{stem}.ticks.npz")
+        self.link = AutopilotLink(
+            cfg.fc,
+            target_system=self.vid + 1,
+            baud=cfg.baud,
+            tlog_path=f"{stem}.tlog",
+            swarm_origin=MapProjection(*cfg.home),
+        )
+        self.bus: SwarmBus | None = None
+        if cfg.bus is not None:
+            self.bus = SwarmBus(cfg.bus, self.vid, max_age_s=cfg.max_peer_age_s)
+            self.bus.subscribe_states()
+            self.bus.subscribe_liveliness(on_join=self._on_join, on_leave=self._on_leave)
+            self.bus.subscribe_detections(self._on_detections, include_local=True)
+            self.bus.declare_alive(self.vid)
+        self.event("start", fc=cfg.fc, epoch=cfg.epoch_s, scenario=sc.name)
+
+    # --- events and bus callbacks (zenoh threads) ------------------------------------------
+    def event(self, kind: str, **fields) -> None:
+        rec = {"wall_s": round(time.time(), 4), "tau_s": round(self.tau(), 4), "event": kind}
+        rec.update(fields)
+        with self._lock:
+            self._events.write(json.dumps(rec) + "\n")
+            self._events.flush()
+        log.info("vehicle %d: %s %s", self.vid, kind, fields or "")
+
+    def _on_join(self, vid: int) -> None:
+        if vid >= self.sc.n_vehicles:
+            with self._lock:
+                self.counters.reject("unknown_id")
+            return
+        with self._lock:
+            self._ghosts.pop(vid, None)
+        self.event("peer_join", peer=vid)
+
+    def _on_leave(self, vid: int) -> None:
+        last = self._last_peers.get(vid)
+        if last is not None:
+            with self._lock:
+                self._ghosts[vid] = (last.position, self.tau())
+        self.event("peer_leave", peer=vid)
+
+    def _on_detections(self, batch: wire.DetectionBatch) -> None:
+        with self._lock:
+            self._detections.append(batch)
+
+    # --- time ------------------------------------------------------------------------------------
+    def tau(self) -> float:
+        return time.time() - self.cfg.epoch_s
+
+    def stop(self) -> None:
+        self._stop.set()
+
+    # --- the loop --------------------------------------------------------------------------------
+    def run(self) -> int:
+        try:
+            self.link.wait_heartbeat(timeout_s=60.0)
+            self.event("autopilot", flavour=self.link.flavour, system=self.vid + 1)
+            self.link.set_message_interval(32, 50.0)  # LOCAL_POSITION_NED
+            self.link.set_message_interval(31, 50.0)  # ATTITUDE_QUATERNION
+            next_tick = time.monotonic()
+            last_hb = 0.0
+            while not self._stop.is_set() and not self.done:
+                now = time.monotonic()
+                if now < next_tick:  # drain the link until the tick is due
+                    self.link.poll(next_tick - now)
+                    continue
+                if now - last_hb >= 1.0:
+                    self.link.send_heartbeat()
+                    last_hb = now
+                lateness = now - next_tick
+                if lateness > self.tick_s:
+                    self.counters.late_ticks += 1
+                    next_tick = now  # do not try to catch up a backlog
+                t0 = time.perf_counter()
+                self.tick(lateness)
+                self._records["tick_ms"].append((time.perf_counter() - t0) * 1e3)
+                self._records["late_ms"].append(max(lateness, 0.0) * 1e3)
+                next_tick += self.tick_s
+            return 0
+        except LinkError as exc:
+            self.event("error", message=str(exc))
+            return 2
+        finally:
+            self.close()
+
+    def close(self) -> None:
+        self.event(
+            "stop",
+            counters=self.counters.rejected,
+            link_rejected=self.link.rejected,
+            ticks=self.counters.ticks,
+            late_ticks=self.counters.late_ticks,
+            cpu_s=round(time.process_time(), 3),
+            wall_s=round(time.monotonic() - self._t_start, 3),
+        )
+        try:
+            self._save_records()
+        finally:
+            if self.bus is not None:
+                self.bus.close()
+            self.link.close()
+            self._events.close()
+
+    def _save_records(self) -> None:
+        arrays = {}
+        for k, v in self._records.items():
+            try:
+                arrays[k] = np.asarray(v, dtype=float)
+            except (TypeError, ValueError):
+                continue
+        np.savez_compressed(self._ticks_path, **arrays)
+
+    # --- one tick ----------------------------------------------------------------------------
+    def _once(self, key: str, period_s: float = 2.0) -> bool:
+        """True at most once per ``period_s`` for ``key`` (command pacing)."""
+        now = time.monotonic()
+        if now - self._requested.get(key, -math.inf) < period_s:
+            return False
+        self._requested[key] = now
+        return True
+
+    def tick(self, lateness_s: float = 0.0) -> None:
+        self.link.poll(0.0)
+        self.counters.ticks += 1
+        tau = self.tau()
+        phase = self.timeline.phase(tau)
+        st = self.link.state
+        if self.link.origin_offset_enu_m is None and self._once("origin", 1.0):
+            self.link.request_origin()
+        if not self.link.link_ok:
+            if self._once("link_lost_event", 5.0):
+                self.event("link_lost")
+            self._publish(phase)
+            return
+        if phase is Phase.WAIT:
+            self._publish(phase)
+            return
+        if phase is Phase.TAKEOFF:
+            self._takeoff()
+        elif phase in (Phase.FORM_UP, Phase.TRAJECTORY):
+            if not st.armed and not st.in_air:
+                self._takeoff()  # a late start or a failed take-off: try again
+            else:
+                self._guide(tau)
+        elif phase is Phase.LAND:
+            if st.armed and self._once("land", 3.0):
+                self.link.land()
+                self.event("land")
+            if not st.armed and st.landed_state in (0, MAV_LANDED_ON_GROUND):
+                if self.cfg.stop_when_landed:
+                    self.event("landed")
+                    self.done = True
+        self._publish(phase)
+
+    def _takeoff(self) -> None:
+        st, link = self.link.state, self.link
+        if link.flavour == "ardupilot" and not link.in_offboard:
+            if self._once("guided"):
+                link.set_offboard()
+            return
+        if not st.armed:
+            if self._once("arm"):
+                link.arm(on_done=lambda r: self.event("arm_ack", result=r))
+            return
+        if not st.in_air and self._once("takeoff", 3.0):
+            link.takeoff(self.timeline.takeoff_altitude_m)
+            self.event("takeoff")
+
+    # --- guidance ----------------------------------------------------------------------------
+    def _peers(self) -> dict[int, wire.VehicleState]:
+        if self.bus is None:
+            return {}
+        snap = self.bus.peers_snapshot(time.time())
+        alive = self.bus.alive_peers()
+        peers = {}
+        for vid, s in snap.items():
+            if vid >= self.sc.n_vehicles:
+                self.counters.reject("unknown_id")
+                continue
+            if vid not in alive:
+                continue
+            if not s.health & wire.Health.IN_AIR:
+                continue
+            peers[vid] = s
+        self._last_peers.update(peers)
+        return peers
+
+    def _drain_detections(self, positions: dict[int, np.ndarray]) -> None:
+        with self._lock:
+            batches = list(self._detections)
+            self._detections.clear()
+        sens = self.vp.sensing
+        t_max, pos_l, ids_l, axes_l, rot_l = -math.inf, [], [], [], []
+        for b in batches:
+            seer = positions.get(b.vehicle_id)
+            if seer is None:
+                self.counters.reject("detections_unknown_vehicle")
+                continue
+            det = b.to_detections()
+            d = det.position_m - seer
+            reach = det.semi_axes_m.max(axis=1) + self.cfg.detection_margin_m
+            ok = (np.hypot(d[:, 0], d[:, 1]) <= sens.radius_m + reach) & (
+                np.abs(d[:, 2]) <= sens.half_height_m + reach
+            )
+            if not np.all(ok):
+                self.counters.rejected["detection_outside_sensing"] = (
+                    self.counters.rejected.get("detection_outside_sensing", 0) + int(np.sum(~ok))
+                )
+            t_max = max(t_max, b.t_s)
+            pos_l.append(det.position_m[ok])
+            ids_l.append(det.ids[ok])
+            axes_l.append(det.semi_axes_m[ok])
+            rot_l.append(det.rotation[ok])
+        if not pos_l or not sum(len(i) for i in ids_l):
+            return
+        # One tracker update per tick: the swarm's sensors see the same obstacle several times
+        # per tick; measurements of one id are averaged (k of them: noise / sqrt(k), so the
+        # filter's sigma stays conservative), unknown ids (-1) pass one by one.
+        pos, ids = np.concatenate(pos_l), np.concatenate(ids_l)
+        axes, rot = np.concatenate(axes_l), np.concatenate(rot_l)
+        known = ids >= 0
+        uniq, inv = np.unique(ids[known], return_inverse=True)
+        counts = np.bincount(inv, minlength=uniq.size)
+        mean = np.zeros((uniq.size, 3))
+        np.add.at(mean, inv, pos[known])
+        mean /= counts[:, None]
+        first = np.array([np.flatnonzero(inv == j)[0] for j in range(uniq.size)], dtype=int)
+        self.tracker.update(
+            t_max - self.cfg.epoch_s,
+            np.concatenate([mean, pos[~known]]),
+            ids=np.concatenate([uniq, ids[~known]]),
+            semi_axes=np.concatenate([axes[known][first], axes[~known]]),
+            rotations=np.concatenate([rot[known][first], rot[~known]]),
+        )
+
+    def _obstacles(self, tau: float) -> ObstacleSet:
+        tracks = self.tracker.tracks_at(max(tau, self.tracker.latest_time_s or tau))
+        sets = []
+        if len(tracks):
+            sets.append(
+                ObstacleSet(
+                    position=tracks.positions,
+                    velocity=tracks.velocities,
+                    semi_axes=np.where(np.isfinite(tracks.semi_axes), tracks.semi_axes, 1.0),
+                    rotation=tracks.rotations,
+                    is_sphere=np.ptp(np.nan_to_num(tracks.semi_axes, nan=1.0), axis=1) == 0,
+                    ids=tracks.ids,
+                )
+            )
+        with self._lock:
+            ghosts = {
+                k: v for k, v in self._ghosts.items() if tau - v[1] < self.cfg.ghost_timeout_s
+            }
+        if ghosts:
+            pos = np.array([g[0] for g in ghosts.values()])
+            sets.append(
+                ObstacleSet.spheres(
+                    pos,
+                    np.zeros_like(pos),
+                    GHOST_RADIUS_FACTOR * self.vp.radius_m,
+                    ids=[10_000 + k for k in ghosts],
+                )
+            )
+        return ObstacleSet.concat(*sets) if sets else ObstacleSet.empty()
+
+    def _guide(self, tau: float) -> None:
+        t_start = time.perf_counter()
+        st = self.link.state
+        if not st.valid:
+            self.counters.reject("own_state_invalid")
+            return
+        peers = self._peers()
+        members = tuple(sorted({self.vid, *peers}))
+        formation = self.membership.formation_for(members)
+        if members != getattr(self, "_members_logged", None):
+            self._members_logged = members
+            self.event("formation", members=list(members))
+        idx = {vid: k for k, vid in enumerate(members)}
+        pos = np.empty((len(members), 3))
+        vel = np.empty((len(members), 3))
+        for vid, k in idx.items():
+            if vid == self.vid:
+                pos[k], vel[k] = st.position_m, st.velocity_mps
+            else:
+                pos[k], vel[k] = peers[vid].position, peers[vid].velocity
+        self._drain_detections({vid: pos[k] for vid, k in idx.items()})
+        ref = formation_reference(self.trajectory, self.timeline, tau)
+        masses = np.full(len(members), self.vp.mass_kg)
+        out = formation_command(
+            ref,
+            pos,
+            vel,
+            masses,
+            formation,
+            self._obstacles(tau),
+            self.sc.guidance,
+            self.vp.gravity_mps2,
+            self.membership.law_state,
+            self.tick_s,
+        )
+        self.membership.law_state = out.state
+        k = idx[self.vid]
+        sp = setpoints_from_force(
+            out.f_cmd[k : k + 1],
+            pos[k : k + 1],
+            vel[k : k + 1],
+            float(ref.yaw),
+            masses[k : k + 1],
+            self.sc.setpoints,
+            self.vp.max_thrust_n,
+            self.vp.gravity_mps2,
+        )
+        self._records["compute_ms"].append((time.perf_counter() - t_start) * 1e3)
+        if not self.link.send_setpoint(sp, 0):
+            self.counters.reject("non_finite_setpoint")
+        if not self.link.in_offboard and self._once("offboard", 1.0):
+            self.link.set_offboard(on_done=lambda r: self.event("offboard_ack", result=r))
+        self._applied = out.f_h[k] + out.f_s[k]
+        self._activity = float(out.state.activity[k])
+        r = self._records
+        r["tau"].append(tau)
+        r["members"].append(len(members))
+        r["position"].append(pos[k].copy())
+        r["velocity"].append(vel[k].copy())
+        r["r_d"].append(out.r_d[k].copy())
+        r["f_h"].append(out.f_h[k].copy())
+        r["f_s"].append(out.f_s[k].copy())
+        r["f_c"].append(out.f_c[k].copy())
+        r["activity"].append(self._activity)
+        r["formation_rms"].append(float(np.sqrt(np.mean(out.c**2))) if out.c.size else 0.0)
+
+    def _publish(self, phase: Phase) -> None:
+        if self.bus is None:
+            return
+        st, link = self.link.state, self.link
+        health = wire.Health.NONE
+        if link.link_ok:
+            health |= wire.Health.LINK_OK
+        if st.armed:
+            health |= wire.Health.ARMED
+        if st.in_air:
+            health |= wire.Health.IN_AIR
+        if st.valid:
+            health |= wire.Health.POSITION_OK
+        if len(self.tracker):
+            health |= wire.Health.TRACKING
+        if getattr(self, "_activity", 0.0) > 0.0:
+            health |= wire.Health.AVOIDING
+        if link.in_offboard:
+            health |= wire.Health.IN_FORMATION
+        mode = {
+            Phase.WAIT: wire.Mode.STANDBY,
+            Phase.TAKEOFF: wire.Mode.TAKEOFF,
+            Phase.FORM_UP: wire.Mode.OFFBOARD,
+            Phase.TRAJECTORY: wire.Mode.OFFBOARD,
+            Phase.LAND: wire.Mode.LAND,
+        }[phase]
+        if not st.valid:
+            return
+        self._seq = (self._seq + 1) & 0xFFFFFFFF
+        q = st.quaternion_wxyz / np.linalg.norm(st.quaternion_wxyz)
+        try:
+            self.bus.publish_state(
+                wire.VehicleState(
+                    vehicle_id=self.vid,
+                    seq=self._seq,
+                    send_time_s=time.time(),
+                    position_enu_m=tuple(st.position_m),
+                    velocity_enu_mps=tuple(st.velocity_mps),
+                    attitude_wxyz=tuple(q),
+                    mode=mode,
+                    health=health,
+                    force_enu_n=tuple(getattr(self, "_applied", np.zeros(3))),
+                    avoidance=min(max(getattr(self, "_activity", 0.0), 0.0), 1.0),
+                )
+            )
+        except wire.WireError as exc:
+            self.counters.reject(f"publish_{exc.reason}")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(prog="flowswarm-companion", description=__doc__.split("\n")[0])
+    ap.add_argument("--config", required=True, help="scenario file (configs/<scenario>.yaml)")
+    ap.add_argument("--id", type=int, required=True, help="vehicle id, 0-based (sysid = id + 1)")
+    ap.add_argument(
+        "--fc",
+        help="flight controller connection (pymavlink/MAVProxy syntax; default "
+        "udpin:127.0.0.1:<14540 + id>, where the simulator and PX4 SITL send)",
+    )
+    ap.add_argument("--baud", type=int, default=57600, help="serial baud rate")
+    ap.add_argument(
+        "--epoch", type=float, help="wall-clock time (s) of mission time 0 (default now)"
+    )
+    ap.add_argument("--swarm", default="flowswarm", help="swarm name (Zenoh key prefix)")
+    ap.add_argument("--zenoh-mode", default="peer", choices=("peer", "client"))
+    ap.add_argument("--zenoh-listen", action="append", default=[], help="endpoint to listen on")
+    ap.add_argument("--zenoh-connect", action="append", default=[], help="endpoint to connect to")
+    ap.add_argument("--no-zenoh", action="store_true", help="fly alone, without the swarm bus")
+    ap.add_argument(
+        "--home",
+        default="47.397742,8.545594,488.0",
+        help="LAT,LON,ALT of the swarm frame's origin (the simulator's --home)",
+    )
+    ap.add_argument("--out", default="runs/companion", help="folder for logs and records")
+    ap.add_argument("-v", "--verbose", action="store_true")
+    return ap
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    logging.basicConfig(
+        level=logging.INFO if args.verbose else logging.WARNING,
+        format="%(asctime)s %(name)s %(levelname)s %(message)s",
+        stream=sys.stderr,
+    )
+    sc = load_scenario(args.config)
+    bus = None
+    if not args.no_zenoh:
+        bus = BusConfig(
+            swarm=args.swarm,
+            mode=args.zenoh_mode,
+            listen=tuple(args.zenoh_listen),
+            connect=tuple(args.zenoh_connect),
+        )
+    cfg = CompanionConfig(
+        scenario=sc,
+        vehicle_id=args.id,
+        fc=args.fc or f"udpin:127.0.0.1:{14540 + args.id}",
+        epoch_s=args.epoch if args.epoch is not None else time.time(),
+        bus=bus,
+        out_dir=Path(args.out),
+        baud=args.baud,
+        home=tuple(float(x) for x in args.home.split(",")),
+    )
+    comp = Companion(cfg)
+    signal.signal(signal.SIGTERM, lambda *_: comp.stop())
+    signal.signal(signal.SIGINT, lambda *_: comp.stop())
+    if os.environ.get("FLOWSWARM_PROFILE"):  # developer aid: a cProfile dump per companion
+        import cProfile
+
+        prof = cProfile.Profile()
+        try:
+            return prof.runcall(comp.run)
+        finally:
+            prof.dump_stats(str(cfg.out_dir / f"vehicle_{cfg.vehicle_id}.prof"))
+    return comp.run()
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

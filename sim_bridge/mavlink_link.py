@@ -1,0 +1,1808 @@
+"""MAVLink 2 endpoints of the simulated vehicles, as PX4 SITL (or ArduCopter SITL) presents them.
+
+One :class:`VehicleEndpoint` per vehicle (system id ``index + 1``, component 1) is the handler
+shared by all of that vehicle's links; each link is its own MAVLink channel (own sequence
+numbers, own stream rates, own parser), exactly as PX4 runs one ``mavlink`` instance per link:
+
+- :class:`UdpLink` ``"api"`` (PX4's onboard/offboard link): sends to ``127.0.0.1:14540+i``
+  (clients listen there with ``udpin``), bound locally to ``14580+i``; onboard stream rates;
+- :class:`UdpLink` ``"gcs"``: sends to ``127.0.0.1:14550`` (QGroundControl), bound to
+  ``18570+i``; PX4 "normal" stream rates;
+- :class:`TcpListener` (optional, ``tcpin``-style): each accepted client is a :class:`TcpLink`
+  with onboard rates.
+
+A UDP link replies to whichever address last sent to it (until then: its default remote).
+Telemetry is pushed unprompted; several messages due in the same simulator chunk go out in one
+datagram (PX4 buffers a loop's messages into one datagram as well).
+
+Frames: the simulator is ENU/FLU inside; every conversion to NED/FRD goes through
+:mod:`companion.frames`. Local NED positions are relative to the vehicle's *local origin*
+(PX4: where the vehicle booted; see :mod:`sim_bridge.server`), GPS positions come from the
+shared ENU frame through the home :class:`~companion.frames.MapProjection`.
+
+Bad input never stops the simulator: every byte goes through :class:`FrameScanner`
+(resynchronises after garbage, truncated or CRC-broken frames; a valid frame right after
+garbage is still parsed), every decoded message is checked, and each rejection is counted by
+reason in the link's :attr:`Link.rejected` counter (and, rate limited, reported in a
+STATUSTEXT and the log). Setpoints that fail are dropped; the vehicle keeps its last good one.
+"""
+
+from __future__ import annotations
+
+import errno
+import hashlib
+import logging
+import math
+import os
+import re
+import socket
+import struct
+from collections import Counter
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Protocol
+
+import numpy as np
+from numba import njit
+
+os.environ.setdefault("MAVLINK20", "1")  # for any mavutil import after us: MAVLink 2 framing
+
+from pymavlink.dialects.v20 import common as mavlink2  # noqa: E402  (after MAVLINK20)
+from pymavlink.generator.mavcrc import x25crc  # noqa: E402
+
+from companion import frames  # noqa: E402
+from sim_bridge.commander import AckResult, Commander  # noqa: E402
+from sim_bridge.flight_stack import (  # noqa: E402
+    KIND_TRAJECTORY,
+    M_ACC_XY,
+    M_ACC_Z,
+    M_POS_XY,
+    M_POS_Z,
+    M_VEL_XY,
+    M_VEL_Z,
+    M_YAW,
+    M_YAW_RATE,
+    SP_DIM,
+    SV_ACC,
+    SV_POS,
+    SV_VEL,
+    SV_YAW,
+    SV_YAW_RATE,
+    ControllerSetpoint,
+)
+from sim_bridge.params import (  # noqa: E402
+    ParamError,
+    ParamType,
+    SimParams,
+    decode_param_value,
+    encode_param_value,
+)
+
+log = logging.getLogger(__name__)
+
+MAV = mavlink2
+COMPONENT_ID = 1  # MAV_COMP_ID_AUTOPILOT1
+GCS_BROADCAST = 0
+
+# --- message ids -------------------------------------------------------------------------
+ID_HEARTBEAT = MAV.MAVLINK_MSG_ID_HEARTBEAT  # 0
+ID_SYS_STATUS = MAV.MAVLINK_MSG_ID_SYS_STATUS  # 1
+ID_GPS_RAW_INT = MAV.MAVLINK_MSG_ID_GPS_RAW_INT  # 24
+ID_ATTITUDE = MAV.MAVLINK_MSG_ID_ATTITUDE  # 30
+ID_ATTITUDE_QUATERNION = MAV.MAVLINK_MSG_ID_ATTITUDE_QUATERNION  # 31
+ID_LOCAL_POSITION_NED = MAV.MAVLINK_MSG_ID_LOCAL_POSITION_NED  # 32
+ID_GLOBAL_POSITION_INT = MAV.MAVLINK_MSG_ID_GLOBAL_POSITION_INT  # 33
+ID_GPS_GLOBAL_ORIGIN = MAV.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN  # 49
+ID_VFR_HUD = MAV.MAVLINK_MSG_ID_VFR_HUD  # 74
+ID_ALTITUDE = MAV.MAVLINK_MSG_ID_ALTITUDE  # 141
+ID_BATTERY_STATUS = MAV.MAVLINK_MSG_ID_BATTERY_STATUS  # 147
+ID_AUTOPILOT_VERSION = MAV.MAVLINK_MSG_ID_AUTOPILOT_VERSION  # 148
+ID_HOME_POSITION = MAV.MAVLINK_MSG_ID_HOME_POSITION  # 242
+ID_EXTENDED_SYS_STATE = MAV.MAVLINK_MSG_ID_EXTENDED_SYS_STATE  # 245
+ID_PROTOCOL_VERSION = 300  # not in this pymavlink's dialects: encoded by hand
+
+# --- commands ----------------------------------------------------------------------------
+CMD_NAV_RETURN_TO_LAUNCH = 20
+CMD_NAV_LAND = 21
+CMD_NAV_TAKEOFF = 22
+CMD_DO_SET_MODE = 176
+CMD_COMPONENT_ARM_DISARM = 400
+CMD_GET_HOME_POSITION = 410
+CMD_GET_MESSAGE_INTERVAL = 510
+CMD_SET_MESSAGE_INTERVAL = 511
+CMD_REQUEST_MESSAGE = 512
+CMD_REQUEST_PROTOCOL_VERSION = 519
+CMD_REQUEST_AUTOPILOT_CAPABILITIES = 520
+ARM_FORCE_MAGIC = 21196
+
+# --- SYS_STATUS sensor bits (MAV_SYS_STATUS_SENSOR) --------------------------------------
+SENSOR_GYRO = 0x1
+SENSOR_ACCEL = 0x2
+SENSOR_MAG = 0x4
+SENSOR_ABS_PRESSURE = 0x8
+SENSOR_GPS = 0x20
+SENSOR_MOTOR_OUTPUTS = 0x8000
+SENSOR_AHRS = 0x200000
+SENSOR_BATTERY = 0x2000000
+SENSOR_PREARM_CHECK = 0x10000000
+SENSORS_PRESENT = (
+    SENSOR_GYRO
+    | SENSOR_ACCEL
+    | SENSOR_MAG
+    | SENSOR_ABS_PRESSURE
+    | SENSOR_GPS
+    | SENSOR_MOTOR_OUTPUTS
+    | SENSOR_AHRS
+    | SENSOR_BATTERY
+    | SENSOR_PREARM_CHECK
+)
+
+# --- AUTOPILOT_VERSION capabilities (MAV_PROTOCOL_CAPABILITY) ------------------------------
+CAP_PARAM_FLOAT = 2
+CAP_MISSION_INT = 4
+CAP_COMMAND_INT = 8
+CAP_PARAM_ENCODE_BYTEWISE = 16
+CAP_SET_ATTITUDE_TARGET = 64
+CAP_SET_POSITION_TARGET_LOCAL_NED = 128
+CAP_MAVLINK2 = 8192
+CAP_PARAM_ENCODE_C_CAST = 131072
+CAPABILITIES_COMMON = (
+    CAP_PARAM_FLOAT
+    | CAP_MISSION_INT
+    | CAP_COMMAND_INT
+    | CAP_SET_ATTITUDE_TARGET
+    | CAP_SET_POSITION_TARGET_LOCAL_NED
+    | CAP_MAVLINK2
+)
+#: PX4 v1.14.0 release as PX4 encodes it (major << 24 | minor << 16 | patch << 8 | 255);
+#: ArduCopter 4.5.0 official.
+FLIGHT_SW_VERSION = {
+    "px4": (1 << 24) | (14 << 16) | (0 << 8) | 255,
+    "ardupilot": (4 << 24) | (5 << 16) | (0 << 8) | 255,
+}
+
+# --- SET_POSITION_TARGET_LOCAL_NED type_mask bits (set = ignore) ---------------------------
+TM_X, TM_Y, TM_Z = 1, 2, 4
+TM_VX, TM_VY, TM_VZ = 8, 16, 32
+TM_AX, TM_AY, TM_AZ = 64, 128, 256
+TM_FORCE = 512
+TM_YAW = 1024
+TM_YAW_RATE = 2048
+# --- SET_ATTITUDE_TARGET type_mask bits ---------------------------------------------------
+ATM_ROLL_RATE, ATM_PITCH_RATE, ATM_YAW_RATE = 1, 2, 4
+ATM_THRUST_BODY = 32
+ATM_THROTTLE = 64
+ATM_ATTITUDE = 128
+
+FRAME_LOCAL_NED = 1
+FRAME_LOCAL_OFFSET_NED = 7
+FRAME_BODY_NED = 8
+FRAME_BODY_OFFSET_NED = 9
+
+SEVERITY_CRITICAL = 2
+SEVERITY_WARNING = 4
+SEVERITY_INFO = 6
+
+#: Default stream rates (Hz) per link mode: PX4 ``configure_streams_to_default`` for
+#: ``MAVLINK_MODE_ONBOARD`` (API link) and ``MAVLINK_MODE_NORMAL`` (GCS link), restricted to the
+#: messages the simulator produces. GPS_RAW_INT: PX4 onboard sends every GPS update (5 Hz
+#: here). ATTITUDE at PX4's 100 Hz (the simulator's loop keeps the average rate; lower it with
+#: the server's ``--stream ATTITUDE=50`` to save CPU). At most one message per stream per chunk.
+STREAM_RATES_HZ: dict[str, dict[int, float]] = {
+    "onboard": {
+        ID_HEARTBEAT: 1.0,
+        ID_SYS_STATUS: 5.0,
+        ID_ATTITUDE: 100.0,
+        ID_ATTITUDE_QUATERNION: 50.0,
+        ID_LOCAL_POSITION_NED: 30.0,
+        ID_GLOBAL_POSITION_INT: 50.0,
+        ID_EXTENDED_SYS_STATE: 5.0,
+        ID_HOME_POSITION: 0.5,
+        ID_BATTERY_STATUS: 0.5,
+        ID_GPS_RAW_INT: 5.0,
+        ID_VFR_HUD: 10.0,
+        ID_ALTITUDE: 10.0,
+        ID_GPS_GLOBAL_ORIGIN: 1.0,
+    },
+    "normal": {
+        ID_HEARTBEAT: 1.0,
+        ID_SYS_STATUS: 1.0,
+        ID_ATTITUDE: 15.0,
+        ID_ATTITUDE_QUATERNION: 10.0,
+        ID_LOCAL_POSITION_NED: 1.0,
+        ID_GLOBAL_POSITION_INT: 5.0,
+        ID_EXTENDED_SYS_STATE: 1.0,
+        ID_HOME_POSITION: 0.5,
+        ID_BATTERY_STATUS: 0.5,
+        ID_GPS_RAW_INT: 1.0,
+        ID_VFR_HUD: 4.0,
+        ID_ALTITUDE: 1.0,
+        ID_GPS_GLOBAL_ORIGIN: 1.0,
+    },
+}
+
+#: Streamable messages by name (for stream-rate options).
+STREAM_IDS: dict[str, int] = {
+    "HEARTBEAT": ID_HEARTBEAT,
+    "SYS_STATUS": ID_SYS_STATUS,
+    "ATTITUDE": ID_ATTITUDE,
+    "ATTITUDE_QUATERNION": ID_ATTITUDE_QUATERNION,
+    "LOCAL_POSITION_NED": ID_LOCAL_POSITION_NED,
+    "GLOBAL_POSITION_INT": ID_GLOBAL_POSITION_INT,
+    "EXTENDED_SYS_STATE": ID_EXTENDED_SYS_STATE,
+    "HOME_POSITION": ID_HOME_POSITION,
+    "BATTERY_STATUS": ID_BATTERY_STATUS,
+    "GPS_RAW_INT": ID_GPS_RAW_INT,
+    "VFR_HUD": ID_VFR_HUD,
+    "ALTITUDE": ID_ALTITUDE,
+    "GPS_GLOBAL_ORIGIN": ID_GPS_GLOBAL_ORIGIN,
+}
+
+#: Largest UDP payload the links send (several MAVLink frames per datagram up to this).
+UDP_PAYLOAD_MAX = 1400
+#: PARAM_VALUE messages sent per chunk while answering PARAM_REQUEST_LIST.
+PARAM_LIST_BURST = 8
+#: Unsent TCP bytes kept per client before dropping (a client that stopped reading).
+TCP_BACKLOG_MAX = 512 * 1024
+#: A STATUSTEXT about the same rejection reason at most this often per link, s (sim time).
+STATUSTEXT_PERIOD_S = 1.0
+
+
+# ==========================================================================================
+# Robust framing
+# ==========================================================================================
+_MAGIC = re.compile(rb"[\xfd\xfe]")
+_KNOWN_INCOMPAT = 0x01  # MAVLINK_IFLAG_SIGNED
+
+
+class FrameScanner:
+    """Splits received bytes into MAVLink frames and decodes them with pymavlink.
+
+    Never raises. Anything that is not a valid frame is skipped and counted in ``rejected``:
+    ``garbage`` (bytes before a magic byte; one count per run, ``garbage_bytes`` their
+    number), ``bad_header`` (unknown incompatibility flags), ``bad_crc``, ``truncated`` (a
+    datagram ends inside a frame), ``unknown_msgid`` (a frame of a message this dialect does not
+    know, skipped whole), ``bad_payload``. After a bad frame it resumes one byte after the bad
+    frame's start, so a valid frame that follows (or hides inside the bad one's claimed length)
+    is still found.
+
+    ``datagram=True`` (UDP): each call is one datagram, a frame cut by its end is dropped.
+    ``datagram=False`` (TCP): a stream, an incomplete tail waits for more bytes.
+    """
+
+    def __init__(self, rejected: Counter, mav: MAV.MAVLink | None = None) -> None:
+        self.rejected = rejected
+        self.mav = mav if mav is not None else MAV.MAVLink(None, 0, 0)
+        self._buf = bytearray()
+
+    def feed(self, data: bytes, datagram: bool) -> list[Any]:
+        if datagram:
+            buf = bytearray(data)
+        else:
+            self._buf += data
+            buf = self._buf
+        out: list[Any] = []
+        pos = 0
+        n = len(buf)
+        while pos < n:
+            m = _MAGIC.search(buf, pos)
+            if m is None:
+                self._garbage(n - pos)
+                pos = n
+                break
+            start = m.start()
+            if start > pos:
+                self._garbage(start - pos)
+            pos = start
+            if buf[pos] == 0xFD:
+                if n - pos < 3:
+                    if datagram:
+                        self.rejected["truncated"] += 1
+                        pos = n
+                    break
+                incompat = buf[pos + 2]
+                if incompat & ~_KNOWN_INCOMPAT:
+                    self.rejected["bad_header"] += 1
+                    pos += 1
+                    continue
+                total = 12 + buf[pos + 1] + (13 if incompat & 1 else 0)
+            else:
+                if n - pos < 2:
+                    if datagram:
+                        self.rejected["truncated"] += 1
+                        pos = n
+                    break
+                total = 8 + buf[pos + 1]
+            if n - pos < total:
+                if not datagram:
+                    break  # wait for the rest (if it is bogus, its CRC fails later)
+                self.rejected["truncated"] += 1
+                pos += 1
+                continue
+            frame = buf[pos : pos + total]
+            msg = self._decode(frame)
+            if msg is None:
+                pos += 1
+                continue
+            if msg == "unknown":
+                # A frame of a message we do not know: skip it whole when it is followed by
+                # another frame (or the end), else it may be garbage: resynchronise.
+                end = pos + total
+                pos = end if (end >= n or buf[end] in (0xFD, 0xFE)) else pos + 1
+                continue
+            out.append(msg)
+            pos += total
+        if not datagram:
+            del self._buf[:pos]
+            if len(self._buf) > 4096:  # never buffer without bound
+                self._garbage(len(self._buf))
+                self._buf.clear()
+        return out
+
+    def _garbage(self, nbytes: int) -> None:
+        self.rejected["garbage"] += 1
+        self.rejected["garbage_bytes"] += nbytes
+
+    def _decode(self, frame: bytearray) -> Any:
+        try:
+            msg = self.mav.decode(frame)
+        except MAV.MAVError as exc:
+            text = str(exc)
+            if "CRC" in text:
+                self.rejected["bad_crc"] += 1
+            elif "length" in text or "Bad message" in text or "unpack" in text:
+                self.rejected["bad_payload"] += 1
+            elif "signature" in text:
+                self.rejected["bad_signature"] += 1
+            else:
+                self.rejected["bad_header"] += 1
+            return None
+        except Exception:  # noqa: BLE001 - the boundary: nothing from the wire may raise
+            self.rejected["decode_error"] += 1
+            return None
+        if isinstance(msg, MAV.MAVLink_unknown):
+            self.rejected["unknown_msgid"] += 1
+            return "unknown"
+        return msg
+
+
+# ==========================================================================================
+# Telemetry snapshot (computed once per chunk for all vehicles, vectorised)
+# ==========================================================================================
+# Float fields of a snapshot (TelemetrySnapshot.f): NED/FRD, rad, m, m/s
+(
+    F_ROLL,
+    F_PITCH,
+    F_YAW,
+    F_P,
+    F_Q,
+    F_R,
+    F_QW,
+    F_QX,
+    F_QY,
+    F_QZ,
+    F_X,
+    F_Y,
+    F_Z,
+    F_VX,
+    F_VY,
+    F_VZ,
+    F_ALT_AMSL,
+    F_ALT_REL,
+    F_HEIGHT,
+    F_GROUNDSPEED,
+    F_CLIMB,
+    F_HOME_X,
+    F_HOME_Y,
+    F_HOME_Z,
+) = range(24)
+# Integer fields (TelemetrySnapshot.i): MAVLink's scaled integers
+(
+    I_LAT_E7,
+    I_LON_E7,
+    I_ALT_MM,
+    I_REL_ALT_MM,
+    I_VX_CMS,
+    I_VY_CMS,
+    I_VZ_CMS,
+    I_HDG_CDEG,
+    I_HEADING_DEG,
+    I_COG_CDEG,
+    I_THROTTLE_PCT,
+    I_GS_CMS,
+    I_HOME_LAT_E7,
+    I_HOME_LON_E7,
+    I_HOME_ALT_MM,
+    I_ORIGIN_LAT_E7,
+    I_ORIGIN_LON_E7,
+    I_ORIGIN_ALT_MM,
+) = range(18)
+
+
+class TelemetrySnapshot:
+    """One vehicle's telemetry at one instant, already in MAVLink's frames and units.
+
+    ``f``: floats indexed by the ``F_*`` constants (angles rad NED/FRD, local NED position
+    relative to the vehicle's local origin m, velocities m/s, altitudes m); ``i``: integers
+    indexed by ``I_*`` (degE7, mm, cm/s, cdeg, %); plus the commander's status and the
+    simulated time (``time_boot_ms``, ``time_usec``).
+    """
+
+    __slots__ = (
+        "f",
+        "i",
+        "armed",
+        "base_mode",
+        "custom_mode",
+        "system_status",
+        "landed_state",
+        "autopilot",
+        "battery_pct",
+        "time_boot_ms",
+        "time_usec",
+    )
+
+    def __init__(
+        self, f: list[float], i: list[int], commander: Commander, t_ms: int, t_us: int
+    ) -> None:
+        self.f = f
+        self.i = i
+        self.armed = commander.armed
+        self.base_mode = commander.base_mode
+        self.custom_mode = commander.custom_mode
+        self.system_status = int(commander.system_status)
+        self.landed_state = int(commander.landed_state)
+        self.autopilot = commander.autopilot
+        self.battery_pct = 100
+        self.time_boot_ms = t_ms
+        self.time_usec = t_us
+
+
+def _frames_digest() -> str:
+    """sha256 of companion/frames.py: the snapshot kernel compiles its scalar functions in, and
+    numba's cache only watches the file a cached function is defined in."""
+    return hashlib.sha256(Path(frames.__file__).read_bytes()).hexdigest()
+
+
+# compiled into (and cached with) the kernel
+_q_ned_frd = njit(cache=False)(frames.scalar_quat_enu_flu_to_ned_frd)
+_euler = njit(cache=False)(frames.scalar_euler_from_quat)
+_reproject = njit(cache=False)(frames.scalar_map_reproject)
+
+
+def _build_snapshot_kernel(deps_digest: str):
+    """The compiled telemetry kernel (``deps_digest``: a closure variable, so an edit to
+    frames.py recompiles it instead of loading a stale cache)."""
+
+    @njit(cache=True)
+    def snapshot_kernel(
+        x, thrust, origins, home_ned, home_alt, ref_lat_rad, ref_lon_rad, ref_alt, fout, iout
+    ):  # pragma: no cover - compiled
+        if len(deps_digest) == 0:
+            return
+        for k in range(x.shape[0]):
+            px, py, pz = x[k, 0], x[k, 1], x[k, 2]
+            vx, vy, vz = x[k, 3], x[k, 4], x[k, 5]
+            qw, qx, qy, qz = _q_ned_frd(x[k, 6], x[k, 7], x[k, 8], x[k, 9])
+            roll, pitch, yaw = _euler(qw, qx, qy, qz)
+            lat, lon = _reproject(ref_lat_rad, ref_lon_rad, py, px)  # north = ENU y
+            alt = ref_alt + pz
+            alt_rel = alt - home_alt[k]
+            gs = math.sqrt(vx * vx + vy * vy)
+            f = fout[k]
+            f[F_ROLL], f[F_PITCH], f[F_YAW] = roll, pitch, yaw
+            f[F_P], f[F_Q], f[F_R] = x[k, 10], -x[k, 11], -x[k, 12]  # FLU -> FRD rates
+            f[F_QW], f[F_QX], f[F_QY], f[F_QZ] = qw, qx, qy, qz
+            f[F_X], f[F_Y], f[F_Z] = py - origins[k, 1], px - origins[k, 0], origins[k, 2] - pz
+            f[F_VX], f[F_VY], f[F_VZ] = vy, vx, -vz
+            f[F_ALT_AMSL], f[F_ALT_REL], f[F_HEIGHT] = alt, alt_rel, pz
+            f[F_GROUNDSPEED], f[F_CLIMB] = gs, vz
+            f[F_HOME_X], f[F_HOME_Y], f[F_HOME_Z] = home_ned[k, 0], home_ned[k, 1], home_ned[k, 2]
+            heading = math.degrees(yaw) % 360.0
+            cog = math.degrees(math.atan2(vx, vy)) % 360.0
+            thr = thrust[k] if thrust[k] == thrust[k] else 0.0
+            i = iout[k]
+            i[I_LAT_E7] = np.int64(np.rint(lat * 1e7))
+            i[I_LON_E7] = np.int64(np.rint(lon * 1e7))
+            i[I_ALT_MM] = np.int64(np.rint(alt * 1e3))
+            i[I_REL_ALT_MM] = np.int64(np.rint(alt_rel * 1e3))
+            i[I_VX_CMS] = np.int64(min(max(np.rint(vy * 100.0), -32768.0), 32767.0))
+            i[I_VY_CMS] = np.int64(min(max(np.rint(vx * 100.0), -32768.0), 32767.0))
+            i[I_VZ_CMS] = np.int64(min(max(np.rint(-vz * 100.0), -32768.0), 32767.0))
+            i[I_HDG_CDEG] = np.int64(min(max(np.rint(heading * 100.0), 0.0), 35999.0))
+            i[I_HEADING_DEG] = np.int64(min(max(np.rint(heading), 0.0), 359.0))
+            i[I_COG_CDEG] = (
+                np.int64(min(max(np.rint(cog * 100.0), 0.0), 35999.0)) if gs > 0.05 else 65535
+            )
+            i[I_THROTTLE_PCT] = np.int64(min(max(np.rint(thr * 100.0), 0.0), 100.0))
+            i[I_GS_CMS] = np.int64(min(np.rint(gs * 100.0), 65534.0))
+
+    return snapshot_kernel
+
+
+_snapshot_kernel = _build_snapshot_kernel(_frames_digest())
+
+
+class SnapshotBuilder:
+    """Builds :class:`TelemetrySnapshot` s of all N vehicles at once (one compiled call).
+
+    ``projection``: geodetic reference of the shared ENU frame; ``origins_enu`` (N, 3): each
+    vehicle's local-frame origin. The geodetic forms of homes and origins are cached (numpy,
+    :mod:`companion.frames`); the per-instant conversions are the scalar forms of the same
+    :mod:`companion.frames` functions, compiled (``tests/test_mavlink_link.py`` holds the two
+    equal).
+    """
+
+    def __init__(self, projection: frames.MapProjection, origins_enu: np.ndarray) -> None:
+        self.projection = projection
+        self.origins = np.ascontiguousarray(origins_enu, dtype=float)
+        n = self.origins.shape[0]
+        og = projection.enu_to_geodetic(self.origins)
+        self._origin_int = np.column_stack(
+            [np.rint(og[:, 0] * 1e7), np.rint(og[:, 1] * 1e7), np.rint(og[:, 2] * 1e3)]
+        ).astype(np.int64)
+        self._homes: np.ndarray | None = None
+        self._home_alt = np.zeros(n)
+        self._home_ned = np.zeros((n, 3))
+        self._fout = np.zeros((n, 24))
+        self._iout = np.zeros((n, 18), dtype=np.int64)
+        self._iout[:, I_ORIGIN_LAT_E7 : I_ORIGIN_ALT_MM + 1] = self._origin_int
+        self._ref = (
+            math.radians(projection.ref_lat_deg),
+            math.radians(projection.ref_lon_deg),
+            float(projection.ref_alt_m),
+        )
+
+    def _set_homes(self, homes_enu: np.ndarray) -> None:
+        if self._homes is not None and np.array_equal(self._homes, homes_enu):
+            return
+        self._homes = np.array(homes_enu, dtype=float)
+        g = self.projection.enu_to_geodetic(self._homes)
+        self._home_alt = np.ascontiguousarray(g[:, 2])
+        self._home_ned = np.ascontiguousarray(frames.enu_to_ned(self._homes - self.origins))
+        self._iout[:, I_HOME_LAT_E7] = np.rint(g[:, 0] * 1e7)
+        self._iout[:, I_HOME_LON_E7] = np.rint(g[:, 1] * 1e7)
+        self._iout[:, I_HOME_ALT_MM] = np.rint(g[:, 2] * 1e3)
+
+    def build(
+        self,
+        t_s: float,
+        state_x: np.ndarray,
+        thrust_norm: np.ndarray,
+        homes_enu: np.ndarray,
+        commanders: Sequence[Commander],
+    ) -> list[TelemetrySnapshot]:
+        """Snapshots at ``t_s`` from the swarm state ``(N, 17)`` (ENU/FLU, SI, layout of
+        :mod:`sim_bridge.dynamics`), the thrust setpoints (N,) and each home (N, 3)."""
+        self._set_homes(homes_enu)
+        _snapshot_kernel(
+            state_x,
+            np.ascontiguousarray(thrust_norm),
+            self.origins,
+            self._home_ned,
+            self._home_alt,
+            self._ref[0],
+            self._ref[1],
+            self._ref[2],
+            self._fout,
+            self._iout,
+        )
+        t_ms = int(t_s * 1000.0)
+        t_us = int(t_s * 1e6)
+        return [
+            TelemetrySnapshot(f, i, c, t_ms, t_us)
+            for f, i, c in zip(self._fout.tolist(), self._iout.tolist(), commanders, strict=True)
+        ]
+
+
+# --- per-message encoders: (mav, snapshot) -> MAVLink message ------------------------------
+def _enc_heartbeat(mav: MAV.MAVLink, s: TelemetrySnapshot) -> Any:
+    return mav.heartbeat_encode(
+        MAV.MAV_TYPE_QUADROTOR, s.autopilot, s.base_mode, s.custom_mode, s.system_status, 3
+    )
+
+
+def _enc_sys_status(mav: MAV.MAVLink, s: TelemetrySnapshot) -> Any:
+    return mav.sys_status_encode(
+        SENSORS_PRESENT,
+        SENSORS_PRESENT,
+        SENSORS_PRESENT,
+        200,
+        16200,
+        -1,
+        s.battery_pct,
+        0,
+        0,
+        0,
+        0,
+        0,
+        0,
+    )
+
+
+def _enc_attitude(mav: MAV.MAVLink, s: TelemetrySnapshot) -> Any:
+    f = s.f
+    return mav.attitude_encode(
+        s.time_boot_ms, f[F_ROLL], f[F_PITCH], f[F_YAW], f[F_P], f[F_Q], f[F_R]
+    )
+
+
+def _enc_attitude_quaternion(mav: MAV.MAVLink, s: TelemetrySnapshot) -> Any:
+    f = s.f
+    return mav.attitude_quaternion_encode(
+        s.time_boot_ms, f[F_QW], f[F_QX], f[F_QY], f[F_QZ], f[F_P], f[F_Q], f[F_R]
+    )
+
+
+def _enc_local_position_ned(mav: MAV.MAVLink, s: TelemetrySnapshot) -> Any:
+    f = s.f
+    return mav.local_position_ned_encode(
+        s.time_boot_ms, f[F_X], f[F_Y], f[F_Z], f[F_VX], f[F_VY], f[F_VZ]
+    )
+
+
+def _enc_global_position_int(mav: MAV.MAVLink, s: TelemetrySnapshot) -> Any:
+    i = s.i
+    return mav.global_position_int_encode(
+        s.time_boot_ms,
+        i[I_LAT_E7],
+        i[I_LON_E7],
+        i[I_ALT_MM],
+        i[I_REL_ALT_MM],
+        i[I_VX_CMS],
+        i[I_VY_CMS],
+        i[I_VZ_CMS],
+        i[I_HDG_CDEG],
+    )
+
+
+def _enc_extended_sys_state(mav: MAV.MAVLink, s: TelemetrySnapshot) -> Any:
+    return mav.extended_sys_state_encode(0, s.landed_state)
+
+
+def _enc_home_position(mav: MAV.MAVLink, s: TelemetrySnapshot) -> Any:
+    i, f = s.i, s.f
+    return mav.home_position_encode(
+        i[I_HOME_LAT_E7],
+        i[I_HOME_LON_E7],
+        i[I_HOME_ALT_MM],
+        f[F_HOME_X],
+        f[F_HOME_Y],
+        f[F_HOME_Z],
+        (1.0, 0.0, 0.0, 0.0),
+        0.0,
+        0.0,
+        0.0,
+        s.time_usec,
+    )
+
+
+_CELLS_MV = (4050, 4050, 4050, 4050) + (65535,) * 6
+
+
+def _enc_battery_status(mav: MAV.MAVLink, s: TelemetrySnapshot) -> Any:
+    return mav.battery_status_encode(0, 1, 3, 32767, _CELLS_MV, -1, -1, -1, s.battery_pct, 0, 1)
+
+
+def _enc_gps_raw_int(mav: MAV.MAVLink, s: TelemetrySnapshot) -> Any:
+    i = s.i
+    return mav.gps_raw_int_encode(
+        s.time_usec,
+        3,
+        i[I_LAT_E7],
+        i[I_LON_E7],
+        i[I_ALT_MM],
+        70,
+        100,
+        i[I_GS_CMS],
+        i[I_COG_CDEG],
+        12,
+        i[I_ALT_MM],
+        500,
+        800,
+        300,
+        0,
+        0,
+    )
+
+
+def _enc_vfr_hud(mav: MAV.MAVLink, s: TelemetrySnapshot) -> Any:
+    f, i = s.f, s.i
+    return mav.vfr_hud_encode(
+        f[F_GROUNDSPEED],
+        f[F_GROUNDSPEED],
+        i[I_HEADING_DEG],
+        i[I_THROTTLE_PCT],
+        f[F_ALT_AMSL],
+        f[F_CLIMB],
+    )
+
+
+def _enc_altitude(mav: MAV.MAVLink, s: TelemetrySnapshot) -> Any:
+    f = s.f
+    return mav.altitude_encode(
+        s.time_usec, f[F_ALT_AMSL], f[F_ALT_AMSL], -f[F_Z], f[F_ALT_REL], f[F_HEIGHT], f[F_HEIGHT]
+    )
+
+
+def _enc_gps_global_origin(mav: MAV.MAVLink, s: TelemetrySnapshot) -> Any:
+    i = s.i
+    return mav.gps_global_origin_encode(
+        i[I_ORIGIN_LAT_E7], i[I_ORIGIN_LON_E7], i[I_ORIGIN_ALT_MM], s.time_usec
+    )
+
+
+ENCODERS: dict[int, Callable[[MAV.MAVLink, TelemetrySnapshot], Any]] = {
+    ID_HEARTBEAT: _enc_heartbeat,
+    ID_SYS_STATUS: _enc_sys_status,
+    ID_ATTITUDE: _enc_attitude,
+    ID_ATTITUDE_QUATERNION: _enc_attitude_quaternion,
+    ID_LOCAL_POSITION_NED: _enc_local_position_ned,
+    ID_GLOBAL_POSITION_INT: _enc_global_position_int,
+    ID_EXTENDED_SYS_STATE: _enc_extended_sys_state,
+    ID_HOME_POSITION: _enc_home_position,
+    ID_BATTERY_STATUS: _enc_battery_status,
+    ID_GPS_RAW_INT: _enc_gps_raw_int,
+    ID_VFR_HUD: _enc_vfr_hud,
+    ID_ALTITUDE: _enc_altitude,
+    ID_GPS_GLOBAL_ORIGIN: _enc_gps_global_origin,
+}
+
+
+def _raw_frame(mav: MAV.MAVLink, msg_id: int, crc_extra: int, payload: bytes) -> bytes:
+    """A MAVLink 2 frame built by hand (for messages this pymavlink lacks), with ``mav``'s
+    sequence number and ids; trailing zero bytes truncated as MAVLink 2 requires."""
+    body = payload.rstrip(b"\x00") or b"\x00"
+    header = struct.pack(
+        "<BBBBBBBHB",
+        0xFD,
+        len(body),
+        0,
+        0,
+        mav.seq,
+        mav.srcSystem,
+        mav.srcComponent,
+        msg_id & 0xFFFF,
+        msg_id >> 16,
+    )
+    crc = x25crc(header[1:] + body + bytes([crc_extra])).crc
+    return header + body + struct.pack("<H", crc)
+
+
+# ==========================================================================================
+# Setpoint conversion (pure): SET_POSITION_TARGET_LOCAL_NED / SET_ATTITUDE_TARGET -> ENU
+# ==========================================================================================
+def _rot(q: np.ndarray) -> np.ndarray:
+    w, x, y, z = (float(c) for c in q)
+    return np.array(
+        [
+            [w * w + x * x - y * y - z * z, 2 * (x * y - w * z), 2 * (x * z + w * y)],
+            [2 * (x * y + w * z), w * w - x * x + y * y - z * z, 2 * (y * z - w * x)],
+            [2 * (x * z - w * y), 2 * (y * z + w * x), w * w - x * x - y * y + z * z],
+        ]
+    )
+
+
+def _yaw_of(q: np.ndarray) -> float:
+    w, x, y, z = (float(c) for c in q)
+    return math.atan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
+
+
+def position_target_to_setpoint(
+    frame: int,
+    type_mask: int,
+    pos: Sequence[float],
+    vel: Sequence[float],
+    acc: Sequence[float],
+    yaw: float,
+    yaw_rate: float,
+    *,
+    flavour: str,
+    origin_enu: np.ndarray,
+    position_enu: np.ndarray,
+    quat_enu_flu: np.ndarray,
+) -> tuple[ControllerSetpoint | None, str]:
+    """SET_POSITION_TARGET_LOCAL_NED -> an ENU :class:`ControllerSetpoint`, or ``(None,
+    reason)``.
+
+    ``pos``/``vel``/``acc``: the message's NED fields; ``origin_enu``: the vehicle's local
+    origin; ``position_enu``, ``quat_enu_flu``: its current pose (for body and offset frames).
+
+    PX4 (``MavlinkReceiver::handle_message_set_position_target_local_ned``): frames LOCAL_NED
+    and BODY_NED only (``unsupported_frame`` otherwise). BODY_NED ignores position and rotates
+    velocity and acceleration by the full attitude; a velocity (acceleration) with any axis
+    ignored is ignored whole there. Per-axis use otherwise; the simulator's controller groups
+    x with y, so a mask that uses x but not y (or the reverse) is ``unsupported_type_mask``.
+    FORCE with acceleration: ``force_not_supported``. Nothing used: ``no_setpoint``.
+
+    ArduPilot (Copter ``handle_set_position_target_local_ned``): frames 1, 7, 8, 9; offset
+    frames add the current position, body frames rotate position offsets, velocity and
+    acceleration by the current yaw and make yaw relative; each of position/velocity/
+    acceleration is used whole or not at all; position + acceleration without velocity is
+    ``unsupported_type_mask``.
+    """
+    m = int(type_mask)
+    px4 = flavour == "px4"
+    if px4:
+        if frame not in (FRAME_LOCAL_NED, FRAME_BODY_NED):
+            return None, "unsupported_frame"
+    elif frame not in (
+        FRAME_LOCAL_NED,
+        FRAME_LOCAL_OFFSET_NED,
+        FRAME_BODY_NED,
+        FRAME_BODY_OFFSET_NED,
+    ):
+        return None, "unsupported_frame"
+
+    use_p = [not m & TM_X, not m & TM_Y, not m & TM_Z]
+    use_v = [not m & TM_VX, not m & TM_VY, not m & TM_VZ]
+    use_a = [not m & TM_AX, not m & TM_AY, not m & TM_AZ]
+    body = frame in (FRAME_BODY_NED, FRAME_BODY_OFFSET_NED)
+    p_ned = np.array(pos, dtype=float)
+    v_ned = np.array(vel, dtype=float)
+    a_ned = np.array(acc, dtype=float)
+    yaw_enu_now = _yaw_of(quat_enu_flu)
+
+    if px4:
+        if body:
+            use_p = [False] * 3
+            use_v = [all(use_v)] * 3
+            use_a = [all(use_a)] * 3
+            r_ned_frd = frames.M_ENU_NED @ _rot(quat_enu_flu) @ frames.F_FRD_FLU
+            v_ned = r_ned_frd @ np.where(use_v, v_ned, 0.0)
+            a_ned = r_ned_frd @ np.where(use_a, a_ned, 0.0)
+    else:
+        use_p = [all(use_p)] * 3
+        use_v = [all(use_v)] * 3
+        use_a = [all(use_a)] * 3
+        if use_p[0] and use_a[0] and not use_v[0]:
+            return None, "unsupported_type_mask"
+        if body:  # rotate by yaw only (ArduPilot rotate_body_frame_to_NE)
+            psi = float(frames.yaw_enu_to_ned(yaw_enu_now))
+            c, s = math.cos(psi), math.sin(psi)
+            rz = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+            p_ned, v_ned, a_ned = rz @ p_ned, rz @ v_ned, rz @ a_ned
+        if frame != FRAME_LOCAL_NED:  # offsets from the current position
+            p_ned = p_ned + frames.enu_to_ned(position_enu - origin_enu)
+
+    if not (any(use_p) or any(use_v) or any(use_a)):
+        return None, "no_setpoint"
+    if any(use_a) and m & TM_FORCE:
+        return None, "force_not_supported"
+    if use_p[0] != use_p[1] or use_v[0] != use_v[1] or use_a[0] != use_a[1]:
+        return None, "unsupported_type_mask"
+
+    mask = 0
+    v = np.full(SP_DIM, np.nan)
+    # NED (x north, y east, z down) -> ENU (east, north, up), component-wise
+    if use_p[0]:
+        mask |= M_POS_XY
+        v[SV_POS] = origin_enu[0] + p_ned[1]
+        v[SV_POS + 1] = origin_enu[1] + p_ned[0]
+    if use_p[2]:
+        mask |= M_POS_Z
+        v[SV_POS + 2] = origin_enu[2] - p_ned[2]
+    if use_v[0]:
+        mask |= M_VEL_XY
+        v[SV_VEL], v[SV_VEL + 1] = v_ned[1], v_ned[0]
+    if use_v[2]:
+        mask |= M_VEL_Z
+        v[SV_VEL + 2] = -v_ned[2]
+    if use_a[0]:
+        mask |= M_ACC_XY
+        v[SV_ACC], v[SV_ACC + 1] = a_ned[1], a_ned[0]
+    if use_a[2]:
+        mask |= M_ACC_Z
+        v[SV_ACC + 2] = -a_ned[2]
+    if not m & TM_YAW:
+        mask |= M_YAW
+        y = float(yaw)
+        if not px4 and body:
+            y += float(frames.yaw_enu_to_ned(yaw_enu_now))  # ArduPilot: relative in body frames
+        v[SV_YAW] = float(frames.yaw_ned_to_enu(y)) if math.isfinite(y) else y
+    if not m & TM_YAW_RATE:
+        mask |= M_YAW_RATE
+        v[SV_YAW_RATE] = -float(yaw_rate)
+    return ControllerSetpoint(KIND_TRAJECTORY, mask, v), ""
+
+
+def attitude_target_to_setpoint(
+    type_mask: int,
+    q_ned_frd: Sequence[float],
+    body_rates_frd: Sequence[float],
+    thrust: float,
+    *,
+    flavour: str,
+) -> tuple[ControllerSetpoint | None, str]:
+    """SET_ATTITUDE_TARGET -> an ENU/FLU :class:`ControllerSetpoint`, or ``(None, reason)``.
+
+    PX4 (``handle_message_set_attitude_target``): attitude when bit 128 is clear (the body yaw
+    rate, unless ignored, is the heading-rate feed-forward), else body rates when roll and pitch
+    rates are given (an ignored yaw rate is 0); thrust is collective 0..1 (``thrust_body z =
+    -thrust``); THROTTLE ignored leaves PX4's thrust at 0, which is what the simulator flies.
+    THRUST_BODY (bit 32) needs the ``thrust_body`` extension this dialect lacks:
+    ``thrust_body_not_supported``. Neither attitude nor rates: ``no_setpoint``.
+
+    ArduPilot (Copter ``handle_message_set_attitude_target``): thrust is read as climb rate
+    (0.5 = hold); throttle ignored, or body rates only: ``unsupported_type_mask`` (ArduCopter
+    drops to a position hold; the simulator keeps the last good setpoint).
+    """
+    m = int(type_mask)
+    px4 = flavour == "px4"
+    if m & ATM_THRUST_BODY:
+        return None, "thrust_body_not_supported"
+    thr = 0.0 if (m & ATM_THROTTLE) else float(thrust)
+    if not m & ATM_ATTITUDE:
+        if not px4 and m & ATM_THROTTLE:
+            return None, "unsupported_type_mask"
+        q_enu = frames.quat_ned_frd_to_enu_flu(np.asarray(q_ned_frd, dtype=float))
+        yaw_rate = None
+        if px4 and not m & ATM_YAW_RATE:
+            yaw_rate = -float(body_rates_frd[2])
+        sp = ControllerSetpoint.attitude(
+            q_enu, thr, yaw_rate_radps=yaw_rate, climb_rate_thrust=not px4
+        )
+        return sp, ""
+    if not (m & ATM_ROLL_RATE) and not (m & ATM_PITCH_RATE):
+        if not px4:
+            return None, "unsupported_type_mask"
+        rates = np.array(body_rates_frd, dtype=float)
+        if m & ATM_YAW_RATE:
+            rates[2] = 0.0
+        return ControllerSetpoint.body_rates(frames.rates_frd_to_flu(rates), thr), ""
+    return None, "no_setpoint"
+
+
+def setpoint_reject_reason(commander_reason: str) -> str:
+    """Counter key for a :meth:`Commander.on_setpoint` rejection text."""
+    r = commander_reason
+    if "not finite" in r:
+        return "setpoint_not_finite"
+    if "out of range" in r or "outside" in r:
+        return "setpoint_out_of_range"
+    if "quaternion" in r:
+        return "setpoint_bad_quaternion"
+    if "ignored" in r:
+        return "setpoint_ignored_mode"
+    if r.startswith("no "):
+        return "setpoint_incomplete"
+    return "setpoint_rejected"
+
+
+# ==========================================================================================
+# The vehicle-side handler
+# ==========================================================================================
+class VehicleSim(Protocol):
+    """What an endpoint needs from the simulator (implemented by :mod:`sim_bridge.server`)."""
+
+    def now_s(self) -> float:
+        """Simulated time, s."""
+        ...
+
+    def snapshot(self, index: int) -> TelemetrySnapshot:
+        """Telemetry of vehicle ``index`` at the current instant (cached per chunk)."""
+        ...
+
+    def pose_enu(self, index: int) -> tuple[np.ndarray, np.ndarray]:
+        """``(position_enu_m (3,), quat_enu_flu (4,))`` of vehicle ``index`` now."""
+        ...
+
+    def origin_enu(self, index: int) -> np.ndarray:
+        """Vehicle ``index``'s local-frame origin in the shared ENU frame, m."""
+        ...
+
+
+@dataclass
+class _Stream:
+    msg_id: int
+    default_interval_s: float  # 0: not streamed by default
+    interval_s: float  # 0: disabled
+    next_due: float = 0.0
+
+
+class VehicleEndpoint:
+    """All of one vehicle's MAVLink: the handler its links share (see the module docstring).
+
+    ``commander`` and ``params`` belong to the vehicle; ``sim`` gives the time, the telemetry
+    snapshot and the pose. System id ``index + 1``, component 1.
+    """
+
+    def __init__(
+        self,
+        index: int,
+        commander: Commander,
+        params: SimParams,
+        sim: VehicleSim,
+        stream_rates: dict[str, dict[int, float]] | None = None,
+    ) -> None:
+        self.index = index
+        self.sysid = index + 1
+        self.compid = COMPONENT_ID
+        self.commander = commander
+        self.params = params
+        self.sim = sim
+        self.flavour = params.flavour
+        self._px4 = self.flavour == "px4"
+        #: Default stream rates (Hz) per link mode: PX4's, with ``stream_rates`` overrides
+        #: (``{mode: {msg_id: hz}}``; 0 Hz: not streamed).
+        self.stream_rates: dict[str, dict[int, float]] = {}
+        for mode, rates in STREAM_RATES_HZ.items():
+            merged = {**rates, **(stream_rates or {}).get(mode, {})}
+            self.stream_rates[mode] = {k: v for k, v in merged.items() if v > 0}
+        self.links: list[Link] = []
+        self.listeners: list[TcpListener] = []
+        #: Incremented whenever a link or listener is added or removed (for select sets).
+        self.version = 0
+        #: Rejections counted by TCP links that have gone away.
+        self.closed_rejected: Counter = Counter()
+        self._handlers: dict[int, Callable[[Link, Any], None]] = {
+            MAV.MAVLINK_MSG_ID_HEARTBEAT: self._on_heartbeat,
+            MAV.MAVLINK_MSG_ID_COMMAND_LONG: self._on_command_long,
+            MAV.MAVLINK_MSG_ID_COMMAND_INT: self._on_command_int,
+            MAV.MAVLINK_MSG_ID_SET_MODE: self._on_set_mode,
+            MAV.MAVLINK_MSG_ID_SET_POSITION_TARGET_LOCAL_NED: self._on_position_target,
+            MAV.MAVLINK_MSG_ID_SET_ATTITUDE_TARGET: self._on_attitude_target,
+            MAV.MAVLINK_MSG_ID_PARAM_REQUEST_LIST: self._on_param_request_list,
+            MAV.MAVLINK_MSG_ID_PARAM_REQUEST_READ: self._on_param_request_read,
+            MAV.MAVLINK_MSG_ID_PARAM_SET: self._on_param_set,
+            MAV.MAVLINK_MSG_ID_TIMESYNC: self._on_timesync,
+            MAV.MAVLINK_MSG_ID_PING: self._on_ping,
+            MAV.MAVLINK_MSG_ID_MISSION_REQUEST_LIST: self._on_mission_request_list,
+            MAV.MAVLINK_MSG_ID_MISSION_CLEAR_ALL: self._on_mission_clear_all,
+            MAV.MAVLINK_MSG_ID_MISSION_COUNT: self._on_mission_count,
+        }
+        self._commands: dict[int, Callable[[Link, Any, _Cmd], int]] = {
+            CMD_COMPONENT_ARM_DISARM: self._cmd_arm_disarm,
+            CMD_NAV_TAKEOFF: self._cmd_takeoff,
+            CMD_NAV_LAND: self._cmd_land,
+            CMD_NAV_RETURN_TO_LAUNCH: self._cmd_rtl,
+            CMD_DO_SET_MODE: self._cmd_set_mode,
+            CMD_SET_MESSAGE_INTERVAL: self._cmd_set_message_interval,
+            CMD_GET_MESSAGE_INTERVAL: self._cmd_get_message_interval,
+            CMD_REQUEST_MESSAGE: self._cmd_request_message,
+            CMD_REQUEST_AUTOPILOT_CAPABILITIES: self._cmd_autopilot_capabilities,
+            CMD_REQUEST_PROTOCOL_VERSION: self._cmd_protocol_version,
+            CMD_GET_HOME_POSITION: self._cmd_get_home_position,
+        }
+
+    # --- links ---------------------------------------------------------------------------
+    def add_udp_link(
+        self, name: str, mode: str, bind: tuple[str, int], remote: tuple[str, int]
+    ) -> UdpLink:
+        link = UdpLink(self, name, mode, bind, remote)
+        self.links.append(link)
+        self.version += 1
+        return link
+
+    def add_tcp_listener(self, bind: tuple[str, int]) -> TcpListener:
+        lst = TcpListener(self, bind)
+        self.listeners.append(lst)
+        self.version += 1
+        return lst
+
+    def remove_link(self, link: Link) -> None:
+        if link in self.links:
+            self.links.remove(link)
+            self.version += 1
+        link.close()
+
+    def selectables(self) -> list[tuple[socket.socket, Callable[[], None]]]:
+        """Sockets to wait on, each with the callable that services it."""
+        out = [(lk.sock, lk.poll) for lk in self.links]
+        out += [(ls.sock, ls.poll) for ls in self.listeners]
+        return out
+
+    def poll(self) -> None:
+        """Receive and handle everything waiting on every link (non-blocking)."""
+        for ls in self.listeners:
+            ls.poll()
+        for lk in list(self.links):
+            lk.poll()
+
+    def service(self, t_s: float) -> None:
+        """Send the streams due at ``t_s`` and pending parameter lists, then flush."""
+        for lk in list(self.links):
+            lk.service(t_s)
+            lk.flush()
+
+    def close(self) -> None:
+        for lk in list(self.links):
+            lk.close()
+        for ls in self.listeners:
+            ls.close()
+        self.links.clear()
+        self.listeners.clear()
+        self.version += 1
+
+    def rejected_total(self) -> Counter:
+        total: Counter = Counter()
+        for lk in self.links:
+            total.update(lk.rejected)
+        total.update(self.closed_rejected)
+        return total
+
+    # --- dispatch ------------------------------------------------------------------------
+    def handle(self, link: Link, msg: Any) -> None:
+        """One decoded message from ``link`` (never raises)."""
+        link.stats["rx_messages"] += 1
+        h = self._handlers.get(msg.get_msgId())
+        if h is None:
+            link.stats["rx_unhandled"] += 1
+            return
+        try:
+            h(link, msg)
+        except Exception as exc:  # noqa: BLE001 - the boundary: bad input never stops the sim
+            link.reject("handler_error", f"{msg.get_type()}: {exc}")
+            log.exception("vehicle %d: error handling %s", self.sysid, msg.get_type())
+
+    def _for_me(self, target_system: int, target_component: int | None = None) -> bool:
+        if target_system not in (0, self.sysid):
+            return False
+        return target_component is None or target_component in (0, self.compid)
+
+    # --- simple messages -----------------------------------------------------------------
+    def _on_heartbeat(self, link: Link, msg: Any) -> None:
+        link.stats["rx_heartbeats"] += 1
+
+    def _on_timesync(self, link: Link, msg: Any) -> None:
+        if msg.tc1 == 0:  # a request: answer with our time, echo theirs
+            link.send(link.mav.timesync_encode(int(self.sim.now_s() * 1e9), msg.ts1))
+
+    def _on_ping(self, link: Link, msg: Any) -> None:
+        if msg.target_system == 0 and msg.target_component == 0:  # a request
+            link.send(
+                link.mav.ping_encode(
+                    msg.time_usec, msg.seq, msg.get_srcSystem(), msg.get_srcComponent()
+                )
+            )
+
+    def _on_mission_request_list(self, link: Link, msg: Any) -> None:
+        if not self._for_me(msg.target_system, msg.target_component):
+            link.reject("wrong_target")
+            return
+        link.send(
+            link.mav.mission_count_encode(
+                msg.get_srcSystem(), msg.get_srcComponent(), 0, msg.mission_type
+            )
+        )
+
+    def _on_mission_clear_all(self, link: Link, msg: Any) -> None:
+        if not self._for_me(msg.target_system, msg.target_component):
+            link.reject("wrong_target")
+            return
+        link.send(
+            link.mav.mission_ack_encode(
+                msg.get_srcSystem(),
+                msg.get_srcComponent(),
+                MAV.MAV_MISSION_ACCEPTED,
+                msg.mission_type,
+            )
+        )
+
+    def _on_mission_count(self, link: Link, msg: Any) -> None:
+        if not self._for_me(msg.target_system, msg.target_component):
+            link.reject("wrong_target")
+            return
+        link.reject("mission_upload_unsupported")
+        link.send(
+            link.mav.mission_ack_encode(
+                msg.get_srcSystem(),
+                msg.get_srcComponent(),
+                MAV.MAV_MISSION_UNSUPPORTED,
+                msg.mission_type,
+            )
+        )
+
+    # --- commands ------------------------------------------------------------------------
+    def _on_command_long(self, link: Link, msg: Any) -> None:
+        cmd = _Cmd(
+            msg.command,
+            msg.param1,
+            msg.param2,
+            msg.param3,
+            msg.param4,
+            msg.param5,
+            msg.param6,
+            msg.param7,
+            None,
+        )
+        self._command(link, msg, cmd)
+
+    def _on_command_int(self, link: Link, msg: Any) -> None:
+        cmd = _Cmd(
+            msg.command,
+            msg.param1,
+            msg.param2,
+            msg.param3,
+            msg.param4,
+            msg.x * 1e-7,
+            msg.y * 1e-7,
+            float(msg.z),
+            msg.frame,
+        )
+        self._command(link, msg, cmd)
+
+    def _command(self, link: Link, msg: Any, cmd: _Cmd) -> None:
+        if msg.target_system not in (0, self.sysid):
+            link.reject("wrong_target")  # another vehicle's command: no effect, no ack
+            return
+        if msg.target_component not in (0, self.compid):
+            self._ack(link, msg, cmd.command, MAV.MAV_RESULT_FAILED)  # PX4: target not ok
+            link.reject("wrong_component")
+            return
+        link.stats["rx_commands"] += 1
+        handler = self._commands.get(cmd.command)
+        if handler is None:
+            link.reject("unsupported_command")
+            self._ack(link, msg, cmd.command, MAV.MAV_RESULT_UNSUPPORTED)
+            return
+        before = self.commander.rejected_commands
+        result = int(handler(link, msg, cmd))
+        if result != MAV.MAV_RESULT_ACCEPTED and self.commander.rejected_commands > before:
+            link.statustext(
+                f"cmd {cmd.command}: {self.commander.last_reject_reason}",
+                SEVERITY_WARNING,
+                key=f"cmd{cmd.command}",
+            )
+        self._ack(link, msg, cmd.command, result)
+
+    def _ack(self, link: Link, msg: Any, command: int, result: int) -> None:
+        link.send(
+            link.mav.command_ack_encode(
+                command, result, 0, 0, msg.get_srcSystem(), msg.get_srcComponent()
+            )
+        )
+
+    def _cmd_arm_disarm(self, link: Link, msg: Any, c: _Cmd) -> int:
+        t = self.sim.now_s()
+        force = _finite(c.p2) and int(round(c.p2)) == ARM_FORCE_MAGIC
+        if c.p1 == 1.0:
+            return self.commander.arm(t, force=force)
+        if c.p1 == 0.0:
+            return self.commander.disarm(t, force=force)
+        return MAV.MAV_RESULT_DENIED if self._px4 else MAV.MAV_RESULT_FAILED
+
+    def _cmd_takeoff(self, link: Link, msg: Any, c: _Cmd) -> int:
+        t = self.sim.now_s()
+        if not self._px4:  # ArduCopter: param7 = altitude above home, m (0 = unset)
+            return self.commander.takeoff(t, c.p7 if _finite(c.p7) else None)
+        # PX4: param7 is AMSL; unset (NaN) or below home + MIS_TAKEOFF_ALT: MIS_TAKEOFF_ALT
+        alt = None
+        if _finite(c.p7):
+            home_amsl = self.sim.snapshot(self.index).i[I_HOME_ALT_MM] * 1e-3
+            rel = c.p7 - home_amsl
+            if rel >= float(self.params["MIS_TAKEOFF_ALT"]):
+                alt = rel
+            else:
+                link.statustext("Using minimum takeoff altitude", SEVERITY_INFO, key="tkoalt")
+        return self.commander.takeoff(t, alt)
+
+    def _cmd_land(self, link: Link, msg: Any, c: _Cmd) -> int:
+        return self.commander.land(self.sim.now_s())
+
+    def _cmd_rtl(self, link: Link, msg: Any, c: _Cmd) -> int:
+        return self.commander.return_to_launch(self.sim.now_s())
+
+    def _cmd_set_mode(self, link: Link, msg: Any, c: _Cmd) -> int:
+        base = int(c.p1) if _finite(c.p1) else 0
+        t = self.sim.now_s()
+        if not base & MAV.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
+            # PX4 maps bare base-mode flags onto RC or mission modes the simulator cannot run
+            return AckResult.TEMPORARILY_REJECTED if self._px4 else AckResult.FAILED
+        if self._px4:
+            main = int(c.p2) if _finite(c.p2) else 0
+            sub = int(c.p3) if _finite(c.p3) else 0
+            return self.commander.set_mode_px4(t, main, sub)
+        return self.commander.set_mode_ardupilot(t, int(c.p2) if _finite(c.p2) else -1)
+
+    def _on_set_mode(self, link: Link, msg: Any) -> None:
+        """SET_MODE (11): PX4 turns it into DO_SET_MODE (acked as command 176); ArduPilot acks
+        it as command 11."""
+        if msg.target_system not in (0, self.sysid):
+            link.reject("wrong_target")
+            return
+        t = self.sim.now_s()
+        if not msg.base_mode & MAV.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
+            result = int(AckResult.TEMPORARILY_REJECTED if self._px4 else AckResult.FAILED)
+        elif self._px4:
+            main = (msg.custom_mode >> 16) & 0xFF
+            sub = (msg.custom_mode >> 24) & 0xFF
+            result = int(self.commander.set_mode_px4(t, main, sub))
+        else:
+            result = int(self.commander.set_mode_ardupilot(t, msg.custom_mode))
+        command = CMD_DO_SET_MODE if self._px4 else MAV.MAVLINK_MSG_ID_SET_MODE
+        self._ack(link, msg, command, result)
+
+    def _cmd_set_message_interval(self, link: Link, msg: Any, c: _Cmd) -> int:
+        msg_id = int(round(c.p1)) if _finite(c.p1) else -1
+        interval_us = c.p2 if _finite(c.p2) else 0.0
+        if msg_id == ID_HEARTBEAT or msg_id not in ENCODERS:
+            link.reject("unsupported_stream")
+            return MAV.MAV_RESULT_FAILED
+        link.set_interval(msg_id, interval_us, self.sim.now_s())
+        return MAV.MAV_RESULT_ACCEPTED
+
+    def _cmd_get_message_interval(self, link: Link, msg: Any, c: _Cmd) -> int:
+        msg_id = int(round(c.p1)) if _finite(c.p1) else -1
+        link.send(link.mav.message_interval_encode(msg_id & 0xFFFF, link.interval_us(msg_id)))
+        return MAV.MAV_RESULT_ACCEPTED
+
+    def _cmd_request_message(self, link: Link, msg: Any, c: _Cmd) -> int:
+        msg_id = int(round(c.p1)) if _finite(c.p1) else -1
+        return MAV.MAV_RESULT_ACCEPTED if self.send_message(link, msg_id) else MAV.MAV_RESULT_DENIED
+
+    def _cmd_autopilot_capabilities(self, link: Link, msg: Any, c: _Cmd) -> int:
+        self.send_message(link, ID_AUTOPILOT_VERSION)
+        return MAV.MAV_RESULT_ACCEPTED
+
+    def _cmd_protocol_version(self, link: Link, msg: Any, c: _Cmd) -> int:
+        self.send_message(link, ID_PROTOCOL_VERSION)
+        return MAV.MAV_RESULT_ACCEPTED
+
+    def _cmd_get_home_position(self, link: Link, msg: Any, c: _Cmd) -> int:
+        self.send_message(link, ID_HOME_POSITION)
+        return MAV.MAV_RESULT_ACCEPTED
+
+    def send_message(self, link: Link, msg_id: int) -> bool:
+        """Send message ``msg_id`` once on ``link`` (REQUEST_MESSAGE); False if unknown."""
+        if msg_id in ENCODERS:
+            link.send(ENCODERS[msg_id](link.mav, self.sim.snapshot(self.index)))
+            return True
+        if msg_id == ID_AUTOPILOT_VERSION:
+            link.send(self._autopilot_version(link.mav))
+            return True
+        if msg_id == ID_PROTOCOL_VERSION:
+            payload = struct.pack("<HHH8s8s", 200, 100, 200, bytes(8), bytes(8))
+            link.send_raw(_raw_frame(link.mav, ID_PROTOCOL_VERSION, 217, payload))
+            return True
+        return False
+
+    def _autopilot_version(self, mav: MAV.MAVLink) -> Any:
+        caps = CAPABILITIES_COMMON | (
+            CAP_PARAM_ENCODE_BYTEWISE if self._px4 else CAP_PARAM_ENCODE_C_CAST
+        )
+        uid = 0x464C4F5753574D00 | self.sysid  # "FLOWSWM" + sysid
+        return mav.autopilot_version_encode(
+            caps,
+            FLIGHT_SW_VERSION[self.flavour],
+            0,
+            0,
+            0,
+            bytes(8),
+            bytes(8),
+            bytes(8),
+            0,
+            0,
+            uid,
+            bytes(18),
+        )
+
+    # --- parameters ----------------------------------------------------------------------
+    def param_value(self, mav: MAV.MAVLink, name: str) -> Any:
+        spec = self.params.spec(name)
+        value = self.params[name]
+        return mav.param_value_encode(
+            name.encode("ascii"),
+            encode_param_value(value, spec.type, bytewise=self._px4),
+            int(spec.type),
+            len(self.params),
+            self.params.index(name),
+        )
+
+    def _on_param_request_list(self, link: Link, msg: Any) -> None:
+        if not self._for_me(msg.target_system, msg.target_component):
+            link.reject("wrong_target")
+            return
+        link.param_queue = list(range(len(self.params)))
+
+    def _on_param_request_read(self, link: Link, msg: Any) -> None:
+        if not self._for_me(msg.target_system, msg.target_component):
+            link.reject("wrong_target")
+            return
+        try:
+            if msg.param_index >= 0:
+                name = self.params.name_at(msg.param_index)
+            else:
+                name = msg.param_id
+                self.params.spec(name)
+        except ParamError:
+            link.reject("unknown_param")  # PX4 does not answer
+            return
+        link.send(self.param_value(link.mav, name))
+
+    def _on_param_set(self, link: Link, msg: Any) -> None:
+        if not self._for_me(msg.target_system, msg.target_component):
+            link.reject("wrong_target")
+            return
+        name = msg.param_id
+        if name not in self.params:
+            link.reject("unknown_param")
+            link.statustext(f"[pm] unknown param: {name}", SEVERITY_INFO, key="pmunknown")
+            return
+        spec = self.params.spec(name)
+        if self._px4:
+            if msg.param_type != int(spec.type):  # PX4: no echo on a type mismatch
+                link.reject("param_type_mismatch")
+                link.statustext(
+                    f"[pm] param types mismatch param: {name}", SEVERITY_CRITICAL, key="pmtype"
+                )
+                return
+            value = decode_param_value(msg.param_value, spec.type, bytewise=True)
+        else:  # ArduPilot casts whatever arrives to its own type
+            value = msg.param_value
+            if spec.type != ParamType.REAL32 and math.isfinite(value):
+                value = int(round(value))
+        try:
+            self.params.set(name, value)
+        except ParamError as exc:
+            link.reject("param_rejected", str(exc))
+        link.send(self.param_value(link.mav, name))  # the stored value (unchanged if refused)
+
+    # --- setpoints -----------------------------------------------------------------------
+    def _on_position_target(self, link: Link, msg: Any) -> None:
+        if not self._for_me(msg.target_system, msg.target_component):
+            link.reject("wrong_target")
+            return
+        pos, quat = self.sim.pose_enu(self.index)
+        sp, reason = position_target_to_setpoint(
+            msg.coordinate_frame,
+            msg.type_mask,
+            (msg.x, msg.y, msg.z),
+            (msg.vx, msg.vy, msg.vz),
+            (msg.afx, msg.afy, msg.afz),
+            msg.yaw,
+            msg.yaw_rate,
+            flavour=self.flavour,
+            origin_enu=self.sim.origin_enu(self.index),
+            position_enu=pos,
+            quat_enu_flu=quat,
+        )
+        self._apply_setpoint(link, sp, reason, "SET_POSITION_TARGET_LOCAL_NED")
+
+    def _on_attitude_target(self, link: Link, msg: Any) -> None:
+        if not self._for_me(msg.target_system, msg.target_component):
+            link.reject("wrong_target")
+            return
+        sp, reason = attitude_target_to_setpoint(
+            msg.type_mask,
+            msg.q,
+            (msg.body_roll_rate, msg.body_pitch_rate, msg.body_yaw_rate),
+            msg.thrust,
+            flavour=self.flavour,
+        )
+        self._apply_setpoint(link, sp, reason, "SET_ATTITUDE_TARGET")
+
+    def _apply_setpoint(
+        self, link: Link, sp: ControllerSetpoint | None, reason: str, what: str
+    ) -> None:
+        if sp is None:
+            link.reject(reason, what)
+            link.statustext(f"{what} {reason}", SEVERITY_CRITICAL, key=reason)
+            return
+        res = self.commander.on_setpoint(self.sim.now_s(), sp)
+        if res.accepted:
+            link.stats["setpoints"] += 1
+            return
+        key = setpoint_reject_reason(res.reason)
+        link.reject(key, res.reason)
+        if key != "setpoint_ignored_mode":
+            link.statustext(f"{what} {res.reason}", SEVERITY_CRITICAL, key=key)
+
+
+@dataclass(frozen=True)
+class _Cmd:
+    command: int
+    p1: float
+    p2: float
+    p3: float
+    p4: float
+    p5: float
+    p6: float
+    p7: float
+    frame: int | None  # COMMAND_INT only
+
+
+def _finite(v: float) -> bool:
+    return v is not None and math.isfinite(v)
+
+
+# ==========================================================================================
+# Links
+# ==========================================================================================
+class Link:
+    """One MAVLink channel of a vehicle: encoder (own sequence), stream schedule, parser,
+    counters. Subclasses provide the transport (:meth:`poll`, :meth:`_transmit`).
+
+    ``stats``: traffic counters (``rx_messages``, ``tx_messages``, ``setpoints``, ...);
+    ``rejected``: every rejection by reason (framing and message level).
+    """
+
+    datagram = True
+
+    def __init__(self, endpoint: VehicleEndpoint, name: str, mode: str) -> None:
+        if mode not in STREAM_RATES_HZ:
+            raise ValueError(f"unknown link mode {mode!r}")
+        self.endpoint = endpoint
+        self.name = name
+        self.mode = mode
+        self.mav = MAV.MAVLink(self, srcSystem=endpoint.sysid, srcComponent=endpoint.compid)
+        self.stats: Counter = Counter()
+        self.rejected: Counter = Counter()
+        self.scanner = FrameScanner(self.rejected, MAV.MAVLink(None, 0, 0))
+        self.streams: dict[int, _Stream] = {}
+        for msg_id, hz in endpoint.stream_rates[mode].items():
+            self.streams[msg_id] = _Stream(msg_id, 1.0 / hz, 1.0 / hz, 0.0)
+        self._next_any = 0.0  # earliest next_due of all streams
+        self.param_queue: list[int] = []
+        self._pending: list[bytes] = []
+        self._last_text: dict[str, float] = {}
+        self.sock: socket.socket
+
+    # --- output --------------------------------------------------------------------------
+    def write(self, buf: bytes) -> None:
+        """pymavlink's ``MAVLink.send`` writes here: queue for the next :meth:`flush`."""
+        self._pending.append(bytes(buf))
+
+    def send(self, msg: Any) -> None:
+        try:
+            self.mav.send(msg)
+        except Exception as exc:  # noqa: BLE001 - a value that does not pack: count, go on
+            self.stats["encode_errors"] += 1
+            log.debug("%s: cannot encode %s: %s", self.name, msg.get_type(), exc)
+            return
+        self.stats["tx_messages"] += 1
+
+    def send_raw(self, frame: bytes) -> None:
+        self._pending.append(frame)
+        self.mav.seq = (self.mav.seq + 1) % 256
+        self.stats["tx_messages"] += 1
+
+    def statustext(self, text: str, severity: int = SEVERITY_WARNING, key: str = "") -> None:
+        """A STATUSTEXT (at most one per ``key`` per :data:`STATUSTEXT_PERIOD_S`)."""
+        now = self.endpoint.sim.now_s()
+        k = key or text
+        last = self._last_text.get(k)
+        if last is not None and now - last < STATUSTEXT_PERIOD_S:
+            return
+        self._last_text[k] = now
+        self.send(self.mav.statustext_encode(severity, text.encode("ascii", "replace")[:50]))
+
+    def reject(self, reason: str, detail: str = "") -> None:
+        """Count a rejection (and log the first of each reason)."""
+        if self.rejected[reason] == 0:
+            log.warning(
+                "vehicle %d %s: rejected (%s) %s", self.endpoint.sysid, self.name, reason, detail
+            )
+        self.rejected[reason] += 1
+
+    def flush(self) -> None:
+        """Send what is queued, several frames per datagram."""
+        if not self._pending:
+            return
+        pending, self._pending = self._pending, []
+        if not self.datagram:
+            self._transmit(b"".join(pending))
+            return
+        chunk: list[bytes] = []
+        size = 0
+        for frame in pending:
+            if size + len(frame) > UDP_PAYLOAD_MAX and chunk:
+                self._transmit(b"".join(chunk))
+                chunk, size = [], 0
+            chunk.append(frame)
+            size += len(frame)
+        if chunk:
+            self._transmit(b"".join(chunk))
+
+    def _transmit(self, data: bytes) -> None:
+        raise NotImplementedError
+
+    # --- streams -------------------------------------------------------------------------
+    def service(self, t_s: float) -> None:
+        """Queue every stream due at ``t_s`` and a burst of a pending parameter list."""
+        if t_s >= self._next_any - 1e-9:
+            snap = None
+            nxt = math.inf
+            for s in self.streams.values():
+                if s.interval_s <= 0.0:
+                    continue
+                if t_s >= s.next_due - 1e-9:
+                    if snap is None:
+                        snap = self.endpoint.sim.snapshot(self.endpoint.index)
+                    self.send(ENCODERS[s.msg_id](self.mav, snap))
+                    s.next_due += s.interval_s
+                    if s.next_due <= t_s:  # fell behind (or just enabled): restart the grid
+                        s.next_due = t_s + s.interval_s
+                nxt = min(nxt, s.next_due)
+            self._next_any = nxt
+        if self.param_queue:
+            burst, self.param_queue = (
+                self.param_queue[:PARAM_LIST_BURST],
+                self.param_queue[PARAM_LIST_BURST:],
+            )
+            for idx in burst:
+                self.send(self.endpoint.param_value(self.mav, self.endpoint.params.name_at(idx)))
+
+    def set_interval(self, msg_id: int, interval_us: float, t_s: float) -> None:
+        """SET_MESSAGE_INTERVAL: > 0 interval (us), < 0 disable, 0 default."""
+        hz = self.endpoint.stream_rates[self.mode].get(msg_id)
+        default = 1.0 / hz if hz else 0.0
+        s = self.streams.get(msg_id)
+        if s is None:
+            s = self.streams[msg_id] = _Stream(msg_id, default, 0.0, t_s)
+        if interval_us > 0:
+            s.interval_s = interval_us * 1e-6
+        elif interval_us < 0:
+            s.interval_s = 0.0
+        else:
+            s.interval_s = s.default_interval_s
+        s.next_due = t_s
+        self._next_any = t_s
+
+    def interval_us(self, msg_id: int) -> int:
+        """Current interval of ``msg_id`` for MESSAGE_INTERVAL: -1 disabled, 0 unknown."""
+        s = self.streams.get(msg_id)
+        if s is None:
+            return 0 if msg_id not in ENCODERS else -1
+        return int(round(s.interval_s * 1e6)) if s.interval_s > 0 else -1
+
+    # --- input ---------------------------------------------------------------------------
+    def _handle_bytes(self, data: bytes) -> None:
+        self.stats["rx_bytes"] += len(data)
+        for msg in self.scanner.feed(data, datagram=self.datagram):
+            self.endpoint.handle(self, msg)
+
+    def poll(self) -> None:
+        raise NotImplementedError
+
+    def close(self) -> None:
+        try:
+            self.sock.close()
+        except OSError:
+            pass
+
+
+class UdpLink(Link):
+    """A UDP link bound to ``bind``, sending to ``remote`` until someone sends to it; then it
+    replies to whichever address last sent to it."""
+
+    datagram = True
+
+    def __init__(
+        self,
+        endpoint: VehicleEndpoint,
+        name: str,
+        mode: str,
+        bind: tuple[str, int],
+        remote: tuple[str, int],
+    ) -> None:
+        super().__init__(endpoint, name, mode)
+        sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        try:
+            sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 20)
+            sock.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, 1 << 20)
+        except OSError:
+            pass
+        sock.bind(bind)
+        sock.setblocking(False)
+        self.sock = sock
+        self.default_remote = remote
+        self.remote = remote
+
+    @property
+    def local_address(self) -> tuple[str, int]:
+        return self.sock.getsockname()
+
+    def poll(self) -> None:
+        for _ in range(256):  # bounded: never starve the physics
+            try:
+                data, addr = self.sock.recvfrom(65535)
+            except (BlockingIOError, InterruptedError):
+                return
+            except OSError as exc:  # e.g. ECONNREFUSED from an earlier send: ignore
+                if exc.errno not in (errno.ECONNREFUSED, errno.ECONNRESET):
+                    self.stats["rx_errors"] += 1
+                continue
+            self.remote = addr
+            self._handle_bytes(data)
+
+    def _transmit(self, data: bytes) -> None:
+        try:
+            self.sock.sendto(data, self.remote)
+            self.stats["tx_bytes"] += len(data)
+        except (BlockingIOError, InterruptedError):
+            self.stats["tx_dropped"] += 1
+        except OSError:
+            self.stats["tx_errors"] += 1
+
+
+class TcpLink(Link):
+    """One accepted TCP client (``tcpin``): a byte stream, onboard stream rates."""
+
+    datagram = False
+
+    def __init__(
+        self, endpoint: VehicleEndpoint, sock: socket.socket, peer: tuple[str, int]
+    ) -> None:
+        super().__init__(endpoint, f"tcp {peer[0]}:{peer[1]}", "onboard")
+        sock.setblocking(False)
+        sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+        self.sock = sock
+        self.peer = peer
+        self._backlog = bytearray()
+        self.closed = False
+
+    def poll(self) -> None:
+        for _ in range(64):
+            try:
+                data = self.sock.recv(65536)
+            except (BlockingIOError, InterruptedError):
+                return
+            except OSError:
+                self._drop()
+                return
+            if not data:
+                self._drop()
+                return
+            self._handle_bytes(data)
+
+    def _transmit(self, data: bytes) -> None:
+        if self.closed:
+            return
+        self._backlog += data
+        try:
+            n = self.sock.send(self._backlog)
+        except (BlockingIOError, InterruptedError):
+            n = 0
+        except OSError:
+            self._drop()
+            return
+        self.stats["tx_bytes"] += n
+        del self._backlog[:n]
+        if len(self._backlog) > TCP_BACKLOG_MAX:
+            self.stats["tx_dropped"] += len(self._backlog)
+            self._backlog.clear()
+
+    def _drop(self) -> None:
+        if not self.closed:
+            self.closed = True
+            log.info("vehicle %d: TCP client %s gone", self.endpoint.sysid, self.peer)
+            self.endpoint.closed_rejected.update(self.rejected)
+            self.endpoint.remove_link(self)
+
+
+class TcpListener:
+    """A listening TCP socket (``tcpin``-style): every client becomes a :class:`TcpLink`."""
+
+    def __init__(self, endpoint: VehicleEndpoint, bind: tuple[str, int]) -> None:
+        self.endpoint = endpoint
+        sock = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+        sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        sock.bind(bind)
+        sock.listen(8)
+        sock.setblocking(False)
+        self.sock = sock
+
+    @property
+    def local_address(self) -> tuple[str, int]:
+        return self.sock.getsockname()
+
+    def poll(self) -> None:
+        for _ in range(8):
+            try:
+                conn, peer = self.sock.accept()
+            except (BlockingIOError, InterruptedError):
+                return
+            except OSError:
+                return
+            link = TcpLink(self.endpoint, conn, peer)
+            self.endpoint.links.append(link)
+            self.endpoint.version += 1
+            log.info("vehicle %d: TCP client %s connected", self.endpoint.sysid, peer)
+
+    def close(self) -> None:
+        try:
+            self.sock.close()
+        except OSError:
+            pass

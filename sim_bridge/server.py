@@ -1,0 +1,1017 @@
+"""The real-time simulator process: N simulated quadcopters that look like PX4 SITL (or
+ArduCopter SITL) to any MAVLink client.
+
+``python -m sim_bridge --config configs/<scenario>.yaml`` (console script ``flowswarm-sim``,
+entry point :func:`main`). See ``--help`` for every option.
+
+Per vehicle ``i`` (system id ``i + 1``, component 1), as PX4 SITL instance ``i``:
+
+- API/offboard link: sends to UDP ``127.0.0.1:(--base-port)+i`` (MAVSDK ``udpin://0.0.0.0:
+  14540``), bound locally to ``(--api-local-port-base)+i`` (PX4: 14580+i);
+- GCS link: sends to UDP ``127.0.0.1:(--gcs-port)`` (QGroundControl), bound to
+  ``(--gcs-local-port-base)+i`` (PX4: 18570+i); ``--gcs-port 0`` disables it;
+- optional TCP server ``(--tcp-base-port)+i`` (clients connect, ``tcp:HOST:PORT``).
+
+Start: every vehicle is landed and disarmed at its scenario start position projected to the
+ground (``initial_positions`` with ``z = 0``; without a scenario: a row along east, 3 m
+apart), level, facing ``--heading-deg`` (NED, default 0 = north), in PX4's boot mode Hold
+(ArduCopter: STABILIZE). Each vehicle's MAVLink local frame (LOCAL_POSITION_NED, setpoints) has
+its origin at its own start point on the ground (PX4: the EKF origin is where it booted;
+``--shared-origin`` uses the scenario's ENU origin for all). GPS (GLOBAL_POSITION_INT,
+GPS_RAW_INT, HOME_POSITION) comes from the shared ENU frame through a PX4 map projection whose
+reference is ``--home LAT,LON,ALT`` (the ENU origin; default PX4's SITL home in Zurich).
+
+Main loop, one *chunk* (``--chunk-ms``, default 8 ms of simulated time = 8 physics steps at
+1 kHz, a 125 Hz loop): poll every link (non-blocking), :meth:`Commander.update` for every
+vehicle (so at 125 Hz), the physics and flight stack (:func:`~sim_bridge.flight_stack.step_many`),
+the telemetry due on every link, sensing at the scenario's rate, the ground-truth record at
+``--record-hz`` (default 50). In real time (``--speed 1``) the loop waits for the next chunk's
+wall deadline in ``select`` on all sockets and handles (and answers) input the moment it
+arrives; ``--speed X`` runs X times faster than wall time (``0``: as fast as possible).
+Streams keep their average rate at any chunk (a 100 Hz stream on an 8 ms chunk goes out at
+8/16 ms spacing, stamped with the chunk's simulated time). Why 8 ms and not 4: on the
+development VM every wake-up from ``select`` costs tens of microseconds of cold caches, so the
+loop rate, not the physics, dominates the CPU share; 8 vehicles with 8 clients streaming
+setpoints measured 24 % of one core at 4 ms and 18 % at 8 ms (``--chunk-ms 4`` is available).
+Status: one line per vehicle at start and a compact line every ``--status-period`` s on stderr
+(sim time, real-time factor, CPU share, per-vehicle mode and rejected-input count).
+
+Run file ``--out DIR`` -> ``DIR/sim_run.npz`` written at shutdown (SIGINT/SIGTERM or
+``--duration``); K records, N vehicles, M obstacles, E collision events:
+
+==========================  ============  ==================================================
+field                       shape         meaning
+==========================  ============  ==================================================
+t_s                         (K,)          simulated time, s
+wall_time_s                 (K,)          wall clock (``time.time()``) of the record
+position_enu_m              (K, N, 3)     shared ENU frame, m
+velocity_enu_mps            (K, N, 3)
+quaternion_wxyz             (K, N, 4)     body FLU -> ENU
+omega_flu_radps             (K, N, 3)     body rates
+armed                       (K, N) bool
+custom_mode                 (K, N) u32    HEARTBEAT custom_mode (PX4 main/sub or Copter mode)
+mode_index, mode_names      (K, N), (L,)  mode as an index into ``mode_names``
+landed_state                (K, N) u8     MAV_LANDED_STATE
+obstacle_position_enu_m     (K, M, 3)     true obstacle centres
+obstacle_velocity_enu_mps   (K, M, 3)
+obstacle_semi_axes_m        (M, 3)
+collision_t_s               (E,)          start of each collision
+collision_kind              (E,) str      "obstacle" or "vehicle"
+collision_a, collision_b    (E,) int      vehicle index; obstacle index or other vehicle
+collision_distance_m        (E,)          obstacle: surface distance; vehicle: centre distance
+sysid, api_port             (N,)          system id, API-link remote port
+local_origin_enu_m          (N, 3)        each vehicle's MAVLink local origin
+home_lat_lon_alt            (3,)          geodetic reference of the ENU origin
+autopilot, scenario         str
+vehicle_radius_m            ()            collision radius (vehicle vs obstacle surface)
+vehicle_separation_m        ()            two arm lengths (vehicle vs vehicle)
+link_stats_json             str           per vehicle, per link: traffic and rejections
+==========================  ============  ==================================================
+
+Detections: with Zenoh on (default; ``--no-zenoh`` disables), each vehicle's simulated sensor
+(:func:`sim_bridge.world.sense`, the scenario's rate and noise) is published with
+:meth:`companion.bus.SwarmBus.publish_detections`: ``vehicle_id`` = the 0-based vehicle index
+(the companions' ids), ``t_s`` = the wall-clock time of the measurement
+(:meth:`SimServer.wall_time`). Any object with ``publish(vehicle_index, vehicle_id,
+detections)`` and ``close()`` can take its place (:class:`DetectionPublisher`).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import logging
+import math
+import select
+import signal
+import sys
+import threading
+import time
+from collections import Counter
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Protocol
+
+import numpy as np
+
+from companion import frames
+from companion.config import VehicleParams, load_vehicle
+from companion.scenario import Scenario, load_scenario
+from sim_bridge.commander import Commander
+from sim_bridge.dynamics import IX_MOTOR, IX_OMEGA, IX_POS, IX_QUAT, IX_VEL, VehicleStateView
+from sim_bridge.flight_stack import Swarm, gains_from_params, step_many
+from sim_bridge.mavlink_link import (
+    STREAM_IDS,
+    SnapshotBuilder,
+    TelemetrySnapshot,
+    VehicleEndpoint,
+)
+from sim_bridge.params import ParamError, SimParams
+from sim_bridge.world import Detections, ObstacleWorld, sense
+
+log = logging.getLogger("sim_bridge")
+
+#: PX4 SITL's default home (Zurich), lat deg, lon deg, alt AMSL m.
+DEFAULT_HOME = (47.397742, 8.545594, 488.0)
+DEFAULT_SPACING_M = 3.0
+
+
+class DetectionPublisher(Protocol):
+    """Where the simulated sensor's detections go (Zenoh by default)."""
+
+    def publish(self, vehicle_index: int, vehicle_id: int, detections: Detections) -> None: ...
+
+    def close(self) -> None: ...
+
+
+class ZenohDetectionPublisher:
+    """Publishes detections on the swarm bus (:mod:`companion.bus`, :mod:`companion.wire`)."""
+
+    def __init__(
+        self,
+        swarm: str,
+        mode: str = "peer",
+        listen: Sequence[str] = (),
+        connect: Sequence[str] = (),
+        multicast: bool = False,
+    ) -> None:
+        from companion.bus import BusConfig, SwarmBus
+        from companion.wire import DetectionBatch
+
+        self._batch = DetectionBatch
+        self.bus = SwarmBus(
+            BusConfig(
+                swarm=swarm,
+                mode=mode,
+                listen=tuple(listen),
+                connect=tuple(connect),
+                multicast_scouting=multicast,
+            )
+        )
+        self.errors = 0
+
+    def publish(self, vehicle_index: int, vehicle_id: int, detections: Detections) -> None:
+        try:
+            self.bus.publish_detections(self._batch.from_detections(vehicle_id, detections))
+        except Exception as exc:  # noqa: BLE001 - a bus problem must not stop the simulator
+            self.errors += 1
+            if self.errors == 1:
+                log.warning("zenoh: cannot publish detections: %s", exc)
+
+    def close(self) -> None:
+        self.bus.close()
+
+
+@dataclass
+class ServerConfig:
+    """Everything :class:`SimServer` needs. Ports: see the module docstring (0 = any free
+    port for the local ``*_local_port_base`` ones; ``gcs_port`` 0 = no GCS link)."""
+
+    scenario: Scenario | None = None
+    n_vehicles: int | None = None
+    autopilot: str = "px4"
+    remote_host: str = "127.0.0.1"
+    bind_host: str = "0.0.0.0"
+    base_port: int = 14540
+    api_local_port_base: int = 14580
+    gcs_port: int = 14550
+    gcs_local_port_base: int = 18570
+    tcp_base_port: int | None = None
+    speed: float = 1.0
+    home: tuple[float, float, float] = DEFAULT_HOME
+    heading_deg: float = 0.0
+    shared_origin: bool = False
+    chunk_ms: int = 8
+    physics_dt_s: float = 0.001
+    record_hz: float = 50.0
+    status_period_s: float = 5.0
+    obstacle_t0_s: float = 0.0
+    # Mission epoch (wall clock, time.time() s) shared with the companions: with it, the
+    # obstacles' clock starts at epoch + the scenario's mission.trajectory_at_s (speed 1).
+    epoch_s: float | None = None
+    seed: int = 0
+    params: dict[str, float] = field(default_factory=dict)
+    #: API/TCP (onboard) link stream rates, message name -> Hz (0: off), over PX4's defaults.
+    stream_rates: dict[str, float] = field(default_factory=dict)
+    out_dir: Path | None = None
+
+
+class SimServer:
+    """The simulator: swarm, commanders, obstacle world, MAVLink endpoints, recorder.
+
+    Drive it with :meth:`run` (real-time loop) or call :meth:`step` yourself (one chunk, as
+    fast as the caller likes: tests do). :meth:`close` closes the sockets and the publisher and
+    writes the run file (when ``out_dir`` is set).
+    """
+
+    def __init__(
+        self,
+        config: ServerConfig,
+        publisher: DetectionPublisher | None = None,
+        vehicle: VehicleParams | None = None,
+    ) -> None:
+        self.config = cfg = config
+        unknown = set(cfg.stream_rates) - set(STREAM_IDS)
+        if unknown:
+            raise ValueError(f"unknown stream(s) {sorted(unknown)}; known: {sorted(STREAM_IDS)}")
+        if cfg.autopilot not in ("px4", "ardupilot"):
+            raise ValueError(f"autopilot must be 'px4' or 'ardupilot', got {cfg.autopilot!r}")
+        sc = cfg.scenario
+        self.vehicle_params = vehicle or (sc.vehicle if sc is not None else load_vehicle())
+        self.n = n = int(cfg.n_vehicles or (sc.n_vehicles if sc is not None else 1))
+        if n < 1:
+            raise ValueError("need at least one vehicle")
+        self.start_enu = start_positions(sc, n)
+        yaw0 = float(frames.yaw_ned_to_enu(math.radians(cfg.heading_deg)))
+
+        id_param = "MAV_SYS_ID" if cfg.autopilot == "px4" else "SYSID_THISMAV"
+        self.params: list[SimParams] = []
+        for i in range(n):
+            p = SimParams(cfg.autopilot, {id_param: i + 1})
+            for k, v in cfg.params.items():
+                p.set(k, v)
+            self.params.append(p)
+        self.commanders = [Commander(p) for p in self.params]
+        self.swarm = Swarm(
+            self.vehicle_params,
+            n=n,
+            gains=[gains_from_params(p) for p in self.params],
+            positions_enu_m=self.start_enu,
+            yaw_rad=yaw0,
+            dt_s=cfg.physics_dt_s,
+        )
+        self._param_versions = [p.version for p in self.params]
+        self.chunk_steps = max(1, int(round(cfg.chunk_ms * 1e-3 / cfg.physics_dt_s)))
+        self.chunk_s = self.chunk_steps * cfg.physics_dt_s
+
+        self.projection = frames.MapProjection(*cfg.home)
+        self.origins = np.zeros((n, 3)) if cfg.shared_origin else self.start_enu.copy()
+        self.homes = self.start_enu.copy()
+        self._snap_builder = SnapshotBuilder(self.projection, self.origins)
+        self.world = ObstacleWorld(sc.obstacles if sc is not None else ())
+        self.publisher = publisher
+        self.rng = np.random.default_rng(cfg.seed)
+        sensing = sc.sensing if sc is not None else None
+        self.sense_period_s = 1.0 / sensing.rate_hz if sensing is not None else 0.05
+        self.sense_noise_m = sensing.noise_std_m if sensing is not None else 0.0
+        self._next_sense = 0.0
+        self.detections_published = 0
+
+        self._snapshots: list[TelemetrySnapshot] | None = None
+        self._fds: dict[int, object] | None = None
+        self._fds_version = -1
+        self._fd_list: list[int] = []
+        self.endpoints: list[VehicleEndpoint] = []
+        try:
+            for i in range(n):
+                self.endpoints.append(self._make_endpoint(i))
+        except OSError:
+            self.close(write=False)
+            raise
+
+        self.recorder = Recorder(n, len(self.world), 1.0 / cfg.record_hz)
+        self.radius_m = float(self.vehicle_params.radius_m)
+        self.separation_m = 2.0 * float(self.vehicle_params.arm_length_m)
+        self.collisions: list[tuple[float, str, int, int, float]] = []
+        self._active_contacts: set[tuple[str, int, int]] = set()
+        self._mode_names: list[str] = []
+        self._closed = False
+        self.overruns = 0
+        # load (or compile) the numba kernels now, not in the first real-time chunk
+        step_many(self.swarm, self.swarm.setpoints, self.swarm.dt_s, 0)
+        self.snapshot(0)
+        self._snapshots = None
+
+    # --- construction --------------------------------------------------------------------
+    def _make_endpoint(self, i: int) -> VehicleEndpoint:
+        cfg = self.config
+        rates = {"onboard": {STREAM_IDS[k]: float(v) for k, v in cfg.stream_rates.items()}}
+        ep = VehicleEndpoint(i, self.commanders[i], self.params[i], self, rates)
+
+        def local(base: int) -> int:
+            return 0 if base == 0 else base + i
+
+        ep.add_udp_link(
+            "api",
+            "onboard",
+            (cfg.bind_host, local(cfg.api_local_port_base)),
+            (cfg.remote_host, cfg.base_port + i),
+        )
+        if cfg.gcs_port:
+            ep.add_udp_link(
+                "gcs",
+                "normal",
+                (cfg.bind_host, local(cfg.gcs_local_port_base)),
+                (cfg.remote_host, cfg.gcs_port),
+            )
+        if cfg.tcp_base_port is not None:
+            ep.add_tcp_listener((cfg.bind_host, local(cfg.tcp_base_port)))
+        return ep
+
+    # --- VehicleSim protocol (used by the endpoints) --------------------------------------
+    def now_s(self) -> float:
+        return self.swarm.state.t_s
+
+    def snapshot(self, index: int) -> TelemetrySnapshot:
+        if self._snapshots is None:
+            for i, c in enumerate(self.commanders):
+                h = c.home_position_enu_m
+                if h is not None:
+                    self.homes[i] = h
+            st = self.swarm.state
+            self._snapshots = self._snap_builder.build(
+                st.t_s, st.x, self.swarm.thrust_setpoint, self.homes, self.commanders
+            )
+        return self._snapshots[index]
+
+    def pose_enu(self, index: int) -> tuple[np.ndarray, np.ndarray]:
+        x = self.swarm.state.x[index]
+        return x[IX_POS : IX_POS + 3].copy(), x[IX_QUAT : IX_QUAT + 4].copy()
+
+    def origin_enu(self, index: int) -> np.ndarray:
+        return self.origins[index]
+
+    # --- one chunk -----------------------------------------------------------------------
+    def _selectables(self) -> dict[int, object]:
+        """fd -> callable servicing it, for every link and listener (cached until a link is
+        added or removed)."""
+        version = sum(ep.version for ep in self.endpoints)
+        if self._fds is None or version != self._fds_version:
+            fds: dict[int, object] = {}
+            for ep in self.endpoints:
+                for sock, cb in ep.selectables():
+                    fd = sock.fileno()
+                    if fd >= 0:
+                        fds[fd] = cb
+            self._fds, self._fds_version, self._fd_list = fds, version, list(fds)
+        return self._fds
+
+    def poll(self) -> None:
+        """Receive and handle everything waiting on every link; send the replies."""
+        fds = self._selectables()
+        try:
+            ready, _, _ = select.select(self._fd_list, [], [], 0.0)
+        except (OSError, ValueError):
+            ready = list(fds)
+        for fd in ready:
+            fds[fd]()  # type: ignore[operator]
+        if ready:
+            for ep in self.endpoints:
+                for lk in ep.links:
+                    lk.flush()
+
+    def step(self) -> None:
+        """Advance one chunk: links in, commanders, physics, telemetry out, sensing, record."""
+        self.poll()
+        t = self.swarm.state.t_s
+        for i, p in enumerate(self.params):
+            if p.version != self._param_versions[i]:
+                self._param_versions[i] = p.version
+                self.swarm.set_gains(i, gains_from_params(p))
+        st = self.swarm.state
+        x = st.x.copy()
+        landed = st.landed.tolist()
+        for i, c in enumerate(self.commanders):
+            row = x[i]  # a view of this chunk's copy: the commander may keep it
+            view = VehicleStateView(
+                row[IX_POS : IX_POS + 3],
+                row[IX_VEL : IX_VEL + 3],
+                row[IX_QUAT : IX_QUAT + 4],
+                row[IX_OMEGA : IX_OMEGA + 3],
+                row[IX_MOTOR : IX_MOTOR + 4],
+                landed[i],
+            )
+            self.swarm.setpoints.set(i, c.update(t, view))
+        step_many(self.swarm, self.swarm.setpoints, self.swarm.dt_s, self.chunk_steps)
+        self._snapshots = None
+        t = st.t_s
+        for ep in self.endpoints:
+            ep.service(t)
+        if len(self.world) and t + 1e-9 >= self._next_sense:
+            self._next_sense += self.sense_period_s
+            self._sense(t)
+        if self.recorder.due(t):
+            self._record(t)
+
+    def wall_time(self, t: float) -> float:
+        """Wall-clock time (``time.time()``, s) of sim time ``t`` (real-time runs)."""
+        wall0 = getattr(self, "_clock_wall0", None)
+        if wall0 is None:
+            return time.time()
+        speed = float(self.config.speed) if self.config.speed > 0 else 1.0
+        return wall0 + (t - self._clock_sim0) / speed
+
+    def _obstacle_time(self, t: float) -> float:
+        return max(t - self.config.obstacle_t0_s, 0.0)
+
+    def _sense(self, t: float) -> None:
+        vp = self.vehicle_params
+        dets = sense(
+            self.world,
+            self.swarm.state.pos.copy(),
+            self._obstacle_time(t),
+            self.rng,
+            vp.sensing.radius_m,
+            vp.sensing.half_height_m,
+            self.sense_noise_m,
+        )
+        if self.publisher is None:
+            return
+        for i, d in enumerate(dets):
+            # Detections carry the companions' ids (0-based vehicle index) and the wall-clock
+            # time of the measurement, the clock the companions' mission time runs on.
+            d = dataclasses.replace(d, t_s=self.wall_time(t))
+            self.publisher.publish(i, i, d)
+            self.detections_published += 1
+
+    def _record(self, t: float) -> None:
+        st = self.swarm.state
+        obs = self.world.states(self._obstacle_time(t)) if len(self.world) else None
+        modes = []
+        for c in self.commanders:
+            name = c.mode_name
+            if name not in self._mode_names:
+                self._mode_names.append(name)
+            modes.append(self._mode_names.index(name))
+        self.recorder.add(t, self.wall_time(t), st, self.commanders, modes, obs)
+        self._check_collisions(t, obs)
+
+    def _check_collisions(self, t: float, obs) -> None:
+        pos = self.swarm.state.pos
+        now: set[tuple[str, int, int]] = set()
+        dist: dict[tuple[str, int, int], float] = {}
+        if obs is not None:
+            d = self.world.surface_distance(pos, self._obstacle_time(t))
+            for i, k in zip(*np.nonzero(d < self.radius_m), strict=True):
+                key = ("obstacle", int(i), int(k))
+                now.add(key)
+                dist[key] = float(d[i, k])
+        if self.n > 1:
+            dd = np.linalg.norm(pos[:, None, :] - pos[None, :, :], axis=-1)
+            for i, j in zip(*np.nonzero(np.triu(dd < self.separation_m, 1)), strict=True):
+                key = ("vehicle", int(i), int(j))
+                now.add(key)
+                dist[key] = float(dd[i, j])
+        for key in sorted(now - self._active_contacts):
+            kind, a, b = key
+            self.collisions.append((t, kind, a, b, dist[key]))
+            what = f"obstacle {b}" if kind == "obstacle" else f"vehicle {b + 1}"
+            log.warning(
+                "t=%.2f s COLLISION: vehicle %d with %s (%.2f m)", t, a + 1, what, dist[key]
+            )
+        self._active_contacts = now
+
+    # --- real-time loop ------------------------------------------------------------------
+    def run(self, stop: threading.Event | None = None, duration_s: float | None = None) -> None:
+        """Run chunks until ``stop`` is set or ``duration_s`` of simulated time has passed,
+        paced to ``speed`` x wall time (``speed <= 0``: unpaced)."""
+        speed = float(self.config.speed)
+        stop = stop or threading.Event()
+        t_end = None if duration_s is None else self.now_s() + duration_s
+        wall0 = time.monotonic()
+        sim0 = self.now_s()
+        self._clock_wall0, self._clock_sim0 = time.time(), sim0
+        if self.config.epoch_s is not None and self.config.scenario is not None:
+            from companion.mission import MissionTimeline
+
+            sc = self.config.scenario
+            traj_at = MissionTimeline.from_dict(sc.raw.get("mission"), sc.duration_s)
+            start = self.config.epoch_s + traj_at.trajectory_at_s
+            self.config.obstacle_t0_s = sim0 + (start - self._clock_wall0) * max(speed, 1e-9)
+        cpu0 = time.process_time()
+        status_wall = wall0
+        status_sim = sim0
+        status_cpu = cpu0
+        period = self.config.status_period_s
+        while not stop.is_set():
+            self.step()
+            t = self.now_s()
+            if t_end is not None and t >= t_end - 1e-9:
+                break
+            if speed > 0:
+                target = wall0 + (t - sim0) / speed
+                self._wait_until(target, stop)
+                lag = time.monotonic() - target
+                if lag > 0.25:  # far behind (CPU): re-anchor instead of racing to catch up
+                    wall0 += lag
+                    self._clock_wall0 += lag  # keep wall_time() on the wall clock
+                    self.overruns += 1
+            if period > 0:
+                now = time.monotonic()
+                if now - status_wall >= period:
+                    cpu = time.process_time()
+                    rtf = (t - status_sim) / max(now - status_wall, 1e-9)
+                    share = (cpu - status_cpu) / max(now - status_wall, 1e-9)
+                    print(self.status_line(rtf, share), file=sys.stderr, flush=True)
+                    status_wall, status_sim, status_cpu = now, t, cpu
+        self.wall_s = time.monotonic() - wall0
+        self.cpu_s = time.process_time() - cpu0
+
+    def _wait_until(self, target: float, stop: threading.Event) -> None:
+        fds = self._selectables()
+        keys = self._fd_list
+        version = self._fds_version
+        while not stop.is_set():
+            timeout = target - time.monotonic()
+            if timeout <= 0:
+                return
+            try:
+                ready, _, _ = select.select(keys, [], [], timeout)
+            except (OSError, ValueError):  # a TCP client went away under us
+                return
+            if not ready:
+                return
+            for fd in ready:
+                fds[fd]()  # type: ignore[operator]
+            for ep in self.endpoints:
+                for lk in ep.links:
+                    lk.flush()
+            if sum(ep.version for ep in self.endpoints) != version:
+                return  # a TCP client joined or left: rebuild the set
+
+    # --- status --------------------------------------------------------------------------
+    def rejected_counts(self) -> list[Counter]:
+        """Per vehicle: rejected inputs by reason (all links, plus commander rejections of
+        otherwise well-formed setpoints are included via the links)."""
+        return [ep.rejected_total() for ep in self.endpoints]
+
+    def status_line(self, rtf: float | None = None, cpu_share: float | None = None) -> str:
+        parts = [f"[sim] t={self.now_s():8.2f}s"]
+        if rtf is not None:
+            parts.append(f"rtf {rtf:4.2f}")
+        if cpu_share is not None:
+            parts.append(f"cpu {100 * cpu_share:4.1f}%")
+        head = " ".join(parts)
+        vs = []
+        for ep, c in zip(self.endpoints, self.commanders, strict=True):
+            rej = ep.rejected_total()
+            n_rej = sum(v for k, v in rej.items() if k != "garbage_bytes")
+            vs.append(
+                f"{ep.sysid}:{c.mode_name}{'+' if c.armed else '-'}"
+                + (f" rej {n_rej}" if n_rej else "")
+            )
+        extra = f" | collisions {len(self.collisions)}" if self.collisions else ""
+        return head + " | " + " | ".join(vs) + extra
+
+    def startup_lines(self) -> list[str]:
+        out = []
+        for ep, c in zip(self.endpoints, self.commanders, strict=True):
+            links = []
+            for lk in ep.links:
+                la = lk.sock.getsockname()
+                links.append(
+                    f"{lk.name} -> {lk.default_remote[0]}:{lk.default_remote[1]} (local {la[1]})"
+                )
+            for ls in ep.listeners:
+                links.append(f"tcp listen {ls.local_address[1]}")
+            p = self.start_enu[ep.index]
+            out.append(
+                f"[sim] vehicle {ep.index + 1}: sysid {ep.sysid} comp {ep.compid} "
+                f"{c.flavour} | {' | '.join(links)} | mode {c.mode_name} | "
+                f"start ENU ({p[0]:.1f}, {p[1]:.1f}, 0)"
+            )
+        return out
+
+    # --- shutdown ------------------------------------------------------------------------
+    def close(self, write: bool = True) -> Path | None:
+        """Close sockets and publisher; write the run file (once). Returns its path."""
+        if getattr(self, "_closed", False):
+            return None
+        self._closed = True
+        self._final_link_stats = self.link_stats()
+        for ep in self.endpoints:
+            ep.close()
+        if self.publisher is not None:
+            try:
+                self.publisher.close()
+            except Exception as exc:  # noqa: BLE001
+                log.warning("closing the detection publisher: %s", exc)
+        if write and self.config.out_dir is not None:
+            return self.write_run_file(Path(self.config.out_dir))
+        return None
+
+    def link_stats(self) -> list[dict[str, dict[str, dict[str, int]]]]:
+        out = []
+        for ep in self.endpoints:
+            d = {
+                lk.name: {"stats": dict(lk.stats), "rejected": dict(lk.rejected)} for lk in ep.links
+            }
+            if ep.closed_rejected:
+                d["closed_tcp"] = {"stats": {}, "rejected": dict(ep.closed_rejected)}
+            out.append(d)
+        return out
+
+    def write_run_file(self, out_dir: Path) -> Path:
+        out_dir.mkdir(parents=True, exist_ok=True)
+        path = out_dir / "sim_run.npz"
+        rec = self.recorder.arrays()
+        col = self.collisions
+        np.savez_compressed(
+            path,
+            **rec,
+            mode_names=np.array(self._mode_names, dtype=str),
+            obstacle_semi_axes_m=(
+                np.array([o.semi_axes_m for o in self.world.specs]).reshape(-1, 3)
+            ),
+            collision_t_s=np.array([c[0] for c in col], dtype=float),
+            collision_kind=np.array([c[1] for c in col], dtype=str),
+            collision_a=np.array([c[2] for c in col], dtype=int),
+            collision_b=np.array([c[3] for c in col], dtype=int),
+            collision_distance_m=np.array([c[4] for c in col], dtype=float),
+            sysid=np.arange(1, self.n + 1),
+            api_port=np.array([self.config.base_port + i for i in range(self.n)]),
+            local_origin_enu_m=self.origins,
+            home_lat_lon_alt=np.array(self.config.home, dtype=float),
+            autopilot=np.array(self.config.autopilot),
+            scenario=np.array(self.config.scenario.name if self.config.scenario else ""),
+            vehicle_radius_m=np.array(self.radius_m),
+            vehicle_separation_m=np.array(self.separation_m),
+            link_stats_json=np.array(
+                json.dumps(getattr(self, "_final_link_stats", None) or self.link_stats())
+            ),
+        )
+        return path
+
+
+def start_positions(
+    scenario: Scenario | None, n: int, spacing_m: float = DEFAULT_SPACING_M
+) -> np.ndarray:
+    """(n, 3) landed start positions (ENU, ``z = 0``): the scenario's initial positions
+    projected to the ground, then (more vehicles than the scenario has) a row along east
+    ``spacing_m`` apart, ``spacing_m`` south of the others."""
+    out = np.zeros((n, 3))
+    k = 0
+    y_row = 0.0
+    if scenario is not None:
+        init = np.asarray(scenario.initial_positions_m, dtype=float)
+        k = min(n, init.shape[0])
+        out[:k, :2] = init[:k, :2]
+        y_row = float(init[:, 1].min()) - spacing_m
+    for j in range(k, n):
+        out[j, 0] = (j - k) * spacing_m
+        out[j, 1] = y_row
+    return out
+
+
+class Recorder:
+    """Ground truth at a fixed period of simulated time (lists of arrays, stacked at the end)."""
+
+    def __init__(self, n: int, m: int, period_s: float) -> None:
+        self.n, self.m = n, m
+        self.period_s = period_s
+        self._next = 0.0
+        self._rows: dict[str, list[np.ndarray]] = {
+            k: []
+            for k in (
+                "t_s",
+                "wall_time_s",
+                "position_enu_m",
+                "velocity_enu_mps",
+                "quaternion_wxyz",
+                "omega_flu_radps",
+                "armed",
+                "custom_mode",
+                "mode_index",
+                "landed_state",
+                "obstacle_position_enu_m",
+                "obstacle_velocity_enu_mps",
+            )
+        }
+
+    def due(self, t_s: float) -> bool:
+        return t_s + 1e-9 >= self._next
+
+    def add(
+        self,
+        t_s: float,
+        wall_s: float,
+        st,
+        commanders: Sequence[Commander],
+        modes: Sequence[int],
+        obs,
+    ) -> None:
+        self._next += self.period_s
+        if self._next <= t_s:
+            self._next = t_s + self.period_s
+        r = self._rows
+        r["t_s"].append(np.array(t_s))
+        r["wall_time_s"].append(np.array(wall_s))
+        r["position_enu_m"].append(st.pos.copy())
+        r["velocity_enu_mps"].append(st.vel.copy())
+        r["quaternion_wxyz"].append(st.quat.copy())
+        r["omega_flu_radps"].append(st.omega.copy())
+        r["armed"].append(np.array([c.armed for c in commanders], dtype=bool))
+        r["custom_mode"].append(np.array([c.custom_mode for c in commanders], dtype=np.uint32))
+        r["mode_index"].append(np.array(modes, dtype=np.int16))
+        r["landed_state"].append(
+            np.array([int(c.landed_state) for c in commanders], dtype=np.uint8)
+        )
+        if obs is not None:
+            r["obstacle_position_enu_m"].append(obs.position_m.copy())
+            r["obstacle_velocity_enu_mps"].append(obs.velocity_mps.copy())
+        else:
+            r["obstacle_position_enu_m"].append(np.zeros((self.m, 3)))
+            r["obstacle_velocity_enu_mps"].append(np.zeros((self.m, 3)))
+
+    def arrays(self) -> dict[str, np.ndarray]:
+        shapes = {
+            "t_s": (),
+            "wall_time_s": (),
+            "position_enu_m": (self.n, 3),
+            "velocity_enu_mps": (self.n, 3),
+            "quaternion_wxyz": (self.n, 4),
+            "omega_flu_radps": (self.n, 3),
+            "armed": (self.n,),
+            "custom_mode": (self.n,),
+            "mode_index": (self.n,),
+            "landed_state": (self.n,),
+            "obstacle_position_enu_m": (self.m, 3),
+            "obstacle_velocity_enu_mps": (self.m, 3),
+        }
+        out = {}
+        for k, rows in self._rows.items():
+            out[k] = np.stack(rows) if rows else np.zeros((0, *shapes[k]))
+        return out
+
+
+# ==========================================================================================
+# command line
+# ==========================================================================================
+def _home(text: str) -> tuple[float, float, float]:
+    try:
+        lat, lon, alt = (float(v) for v in text.split(","))
+        frames.MapProjection(lat, lon, alt)  # validates the ranges
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(
+            f"--home wants LAT,LON,ALT (deg, deg, m AMSL), got {text!r}"
+        ) from exc
+    return lat, lon, alt
+
+
+def _param(text: str) -> tuple[str, float]:
+    name, sep, value = text.partition("=")
+    try:
+        if not sep:
+            raise ValueError
+        return name.strip(), float(value)
+    except ValueError:
+        raise argparse.ArgumentTypeError("wants NAME=VALUE") from None
+
+
+def build_arg_parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(
+        prog="flowswarm-sim",
+        description="Real-time quadcopter simulator that looks like PX4 SITL (or ArduCopter) "
+        "to MAVLink clients: one MAVLink 2 endpoint per vehicle.",
+    )
+    ap.add_argument(
+        "--config",
+        help="scenario file (configs/<scenario>.yaml or a bare name); "
+        "without it: --vehicles vehicles in a row, no obstacles",
+    )
+    ap.add_argument(
+        "--vehicles",
+        type=int,
+        default=None,
+        help="number of vehicles (default: the scenario's, else 1)",
+    )
+    ap.add_argument("--autopilot", choices=("px4", "ardupilot"), default="px4")
+    ap.add_argument(
+        "--base-port",
+        type=int,
+        default=14540,
+        help="API link of vehicle i sends to UDP remote-host:(base+i)",
+    )
+    ap.add_argument(
+        "--api-local-port-base",
+        type=int,
+        default=14580,
+        help="API link of vehicle i binds (base+i); 0: any free port",
+    )
+    ap.add_argument(
+        "--gcs-port",
+        type=int,
+        default=14550,
+        help="GCS link sends to UDP remote-host:port (0: no GCS link)",
+    )
+    ap.add_argument(
+        "--gcs-local-port-base",
+        type=int,
+        default=18570,
+        help="GCS link of vehicle i binds (base+i); 0: any free port",
+    )
+    ap.add_argument(
+        "--tcp-base-port",
+        type=int,
+        default=None,
+        help="also listen for TCP clients on (base+i) (tcpin)",
+    )
+    ap.add_argument("--remote-host", default="127.0.0.1", help="where the UDP links send")
+    ap.add_argument("--bind", default="0.0.0.0", help="local address the links bind")
+    ap.add_argument(
+        "--speed",
+        type=float,
+        default=1.0,
+        help="sim time per wall time (1 real time, >1 faster, 0 unpaced)",
+    )
+    ap.add_argument(
+        "--home",
+        type=_home,
+        default=DEFAULT_HOME,
+        help="LAT,LON,ALT of the ENU origin (default PX4 SITL's Zurich home)",
+    )
+    ap.add_argument(
+        "--heading-deg",
+        type=float,
+        default=0.0,
+        help="initial heading of every vehicle, NED deg (0 = north)",
+    )
+    ap.add_argument(
+        "--shared-origin",
+        action="store_true",
+        help="MAVLink local frames share the ENU origin (default: each vehicle's "
+        "own start point, as PX4)",
+    )
+    ap.add_argument(
+        "--param",
+        type=_param,
+        action="append",
+        default=[],
+        metavar="NAME=VALUE",
+        help="set a parameter on every vehicle (repeatable)",
+    )
+    ap.add_argument(
+        "--stream",
+        type=_param,
+        action="append",
+        default=[],
+        metavar="MESSAGE=HZ",
+        help="API-link stream rate over PX4's onboard "
+        "default, e.g. ATTITUDE=50 (0: off; repeatable)",
+    )
+    ap.add_argument(
+        "--duration", type=float, default=None, help="stop after this much simulated time, s"
+    )
+    ap.add_argument("--out", type=Path, default=None, help="directory for sim_run.npz")
+    ap.add_argument("--record-hz", type=float, default=50.0)
+    ap.add_argument(
+        "--chunk-ms",
+        type=int,
+        default=8,
+        help="loop chunk, ms of sim time (physics steps per loop at 1 kHz)",
+    )
+    ap.add_argument(
+        "--status-period",
+        type=float,
+        default=5.0,
+        help="status line every this many wall seconds (0: never)",
+    )
+    ap.add_argument(
+        "--obstacle-t0",
+        type=float,
+        default=0.0,
+        help="sim time at which the scenario's obstacle clock starts, s",
+    )
+    ap.add_argument(
+        "--epoch",
+        type=float,
+        default=None,
+        help="mission epoch (wall clock, s) shared with the companions: the "
+        "obstacles' clock starts at epoch + the scenario's mission.trajectory_at_s",
+    )
+    ap.add_argument("--seed", type=int, default=0, help="sensing-noise seed")
+    ap.add_argument(
+        "--no-zenoh", action="store_true", help="do not publish detections on the Zenoh swarm bus"
+    )
+    ap.add_argument("--zenoh-swarm", default="flowswarm", help="swarm name (key prefix)")
+    ap.add_argument("--zenoh-mode", choices=("peer", "client", "router"), default="peer")
+    ap.add_argument(
+        "--zenoh-listen",
+        action="append",
+        default=None,
+        metavar="ENDPOINT",
+        help="zenoh listen endpoint (repeatable; default tcp/127.0.0.1:7447 "
+        "unless --zenoh-connect is given)",
+    )
+    ap.add_argument("--zenoh-connect", action="append", default=[], metavar="ENDPOINT")
+    ap.add_argument("--zenoh-multicast", action="store_true", help="zenoh multicast scouting")
+    ap.add_argument("-v", "--verbose", action="store_true")
+    return ap
+
+
+def config_from_args(args: argparse.Namespace) -> ServerConfig:
+    scenario = load_scenario(args.config) if args.config else None
+    return ServerConfig(
+        scenario=scenario,
+        n_vehicles=args.vehicles,
+        autopilot=args.autopilot,
+        remote_host=args.remote_host,
+        bind_host=args.bind,
+        base_port=args.base_port,
+        api_local_port_base=args.api_local_port_base,
+        gcs_port=args.gcs_port,
+        gcs_local_port_base=args.gcs_local_port_base,
+        tcp_base_port=args.tcp_base_port,
+        speed=args.speed,
+        home=args.home,
+        heading_deg=args.heading_deg,
+        shared_origin=args.shared_origin,
+        chunk_ms=args.chunk_ms,
+        record_hz=args.record_hz,
+        status_period_s=args.status_period,
+        obstacle_t0_s=args.obstacle_t0,
+        epoch_s=args.epoch,
+        seed=args.seed,
+        params=dict(args.param),
+        stream_rates=dict(args.stream),
+        out_dir=args.out,
+    )
+
+
+def _make_publisher(args: argparse.Namespace) -> DetectionPublisher | None:
+    if args.no_zenoh:
+        return None
+    listen = args.zenoh_listen
+    if listen is None:
+        listen = (
+            [] if (args.zenoh_connect or args.zenoh_mode == "client") else ["tcp/127.0.0.1:7447"]
+        )
+    try:
+        return ZenohDetectionPublisher(
+            args.zenoh_swarm, args.zenoh_mode, listen, args.zenoh_connect, args.zenoh_multicast
+        )
+    except ImportError as exc:
+        log.warning("zenoh bus not available (%s): detections not published", exc)
+    except Exception as exc:  # noqa: BLE001 - e.g. zenoh.ZError: port in use
+        log.warning("zenoh bus could not open (%s): detections not published", exc)
+    return None
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point of ``python -m sim_bridge`` / ``flowswarm-sim``."""
+    args = build_arg_parser().parse_args(argv)
+    logging.basicConfig(
+        level=logging.INFO if args.verbose else logging.WARNING,
+        format="[sim] %(levelname)s %(name)s: %(message)s",
+        stream=sys.stderr,
+    )
+    try:
+        cfg = config_from_args(args)
+    except (OSError, ValueError, ParamError) as exc:
+        print(f"flowswarm-sim: {exc}", file=sys.stderr)
+        return 2
+    stop = threading.Event()
+
+    def on_signal(signum, _frame) -> None:
+        stop.set()
+
+    signal.signal(signal.SIGINT, on_signal)
+    signal.signal(signal.SIGTERM, on_signal)
+    publisher = _make_publisher(args)
+    try:
+        server = SimServer(cfg, publisher=publisher)
+    except (OSError, ValueError, ParamError) as exc:
+        if publisher is not None:
+            publisher.close()
+        what = "cannot open the MAVLink ports" if isinstance(exc, OSError) else "bad option"
+        print(f"flowswarm-sim: {what}: {exc}", file=sys.stderr)
+        return 2
+    for line in server.startup_lines():
+        print(line, file=sys.stderr)
+    print(
+        f"[sim] running: {server.n} vehicle(s), {cfg.autopilot}, speed {cfg.speed:g}, "
+        f"chunk {server.chunk_s * 1e3:.0f} ms, zenoh {'on' if publisher else 'off'}",
+        file=sys.stderr,
+        flush=True,
+    )
+    try:
+        server.run(stop, duration_s=args.duration)
+    finally:
+        path = server.close()
+        wall = getattr(server, "wall_s", 0.0)
+        cpu = getattr(server, "cpu_s", 0.0)
+        print(
+            f"[sim] stopped at t={server.now_s():.2f} s; cpu {cpu:.2f} s over {wall:.2f} s "
+            f"wall ({100 * cpu / max(wall, 1e-9):.1f}%)" + (f"; run file {path}" if path else ""),
+            file=sys.stderr,
+            flush=True,
+        )
+    return 0
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())
+
+
+__all__ = [
+    "DetectionPublisher",
+    "Recorder",
+    "ServerConfig",
+    "SimServer",
+    "ZenohDetectionPublisher",
+    "build_arg_parser",
+    "main",
+    "start_positions",
+]

@@ -1,0 +1,254 @@
+"""MAVSDK 4.x (native binding), unchanged, flies the simulator run as a subprocess in real time.
+
+One flight (~35 s): connect, wait for health (global position and home), set the takeoff
+altitude (PARAM_SET REAL32, exact echo), arm, take off, offboard position to a point 5 m north
+(within 0.3 m), offboard velocity east, land, see it disarm. Every telemetry sample MAVSDK
+delivered is then checked against the simulator's ground truth from its run file, matched by
+the wall clock (``time.time()``, which the simulator's run file carries with every row):
+
+- ``position_velocity_ned``: within 0.10 m and 0.15 m/s of the truth at some instant of the
+  150 ms before the sample (LOCAL_POSITION_NED is 30 Hz, the record 50 Hz);
+- ``attitude_euler``: within 2 deg, same window;
+- ``armed``, ``flight_mode``, ``in_air``: equal to the truth at some instant of the 1.5 s before
+  the sample (HEARTBEAT is 1 Hz; MAVSDK asks for EXTENDED_SYS_STATE at 1 Hz).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import math
+import signal
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+pytest.importorskip("mavsdk")
+from mavsdk.asyncio import ComponentType, Configuration, Mavsdk  # noqa: E402
+from mavsdk.asyncio.plugins.action import ActionAsync  # noqa: E402
+from mavsdk.asyncio.plugins.offboard import (  # noqa: E402
+    OffboardAsync,
+    PositionNedYaw,
+    VelocityNedYaw,
+)
+from mavsdk.asyncio.plugins.telemetry import FlightMode, TelemetryAsync  # noqa: E402
+
+from companion import frames  # noqa: E402
+from sim_bridge.commander import px4_custom_mode  # noqa: E402
+
+REPO = Path(__file__).resolve().parent.parent
+POS_TOL_M, VEL_TOL_MPS, ATT_TOL_DEG = 0.10, 0.15, 2.0
+FAST_WINDOW_S, STATE_WINDOW_S = 0.15, 1.5
+#: Rejections a correct client can cause (asking for something the simulator does not have).
+BENIGN_REJECTIONS = {"unsupported_command", "unsupported_stream", "unknown_param"}
+FLIGHT_MODES = {
+    px4_custom_mode(4, 3): FlightMode.HOLD,
+    px4_custom_mode(4, 2): FlightMode.TAKEOFF,
+    px4_custom_mode(4, 6): FlightMode.LAND,
+    px4_custom_mode(6): FlightMode.OFFBOARD,
+    px4_custom_mode(4, 5): FlightMode.RETURN_TO_LAUNCH,
+}
+
+
+def free_udp_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+class Samples:
+    """MAVSDK telemetry with the wall-clock time (time.time()) it arrived."""
+
+    def __init__(self) -> None:
+        self.data: dict[str, list[tuple[float, object]]] = {}
+
+    def last(self, key: str):
+        return self.data[key][-1][1] if self.data.get(key) else None
+
+    async def collect(self, key: str, gen) -> None:
+        lst = self.data.setdefault(key, [])
+        async for value in gen:
+            lst.append((time.time(), value))
+
+
+async def wait_for(pred, timeout_s: float, what: str) -> None:
+    t_end = time.monotonic() + timeout_s
+    while not pred():
+        if time.monotonic() > t_end:
+            raise AssertionError(f"timed out waiting for {what}")
+        await asyncio.sleep(0.05)
+
+
+async def fly(port: int, rec: Samples) -> dict[str, float]:
+    marks: dict[str, float] = {}
+    cfg = Configuration.create_with_component_type(ComponentType.GROUND_STATION)
+    async with Mavsdk(cfg) as mavsdk:
+        await mavsdk.add_any_connection(f"udpin://0.0.0.0:{port}")
+        drone = await mavsdk.first_autopilot(timeout_s=30.0)
+        assert drone is not None, "MAVSDK found no autopilot"
+        action, offboard, tel = ActionAsync(drone), OffboardAsync(drone), TelemetryAsync(drone)
+        tasks = [
+            asyncio.create_task(rec.collect(k, g))
+            for k, g in (
+                ("pv", tel.subscribe_position_velocity_ned()),
+                ("euler", tel.subscribe_attitude_euler()),
+                ("in_air", tel.subscribe_in_air()),
+                ("armed", tel.subscribe_armed()),
+                ("mode", tel.subscribe_flight_mode()),
+                ("health", tel.subscribe_health()),
+            )
+        ]
+        try:
+            await wait_for(
+                lambda: (
+                    (h := rec.last("health")) is not None
+                    and h.is_global_position_ok
+                    and h.is_home_position_ok
+                    and h.is_armable
+                ),
+                20.0,
+                "health",
+            )
+            await action.set_takeoff_altitude(5.0)  # PARAM_SET MIS_TAKEOFF_ALT, REAL32
+            assert await action.get_takeoff_altitude() == pytest.approx(5.0)
+            await action.arm()
+            await action.takeoff()
+            await wait_for(
+                lambda: (p := rec.last("pv")) is not None and p.position.down_m < -4.2,
+                15.0,
+                "takeoff",
+            )
+            await wait_for(lambda: rec.last("mode") == FlightMode.HOLD, 5.0, "Hold")
+            await asyncio.sleep(1.0)
+            p0 = rec.last("pv").position
+            await offboard.set_position_ned(PositionNedYaw(p0.north_m, p0.east_m, p0.down_m, 0.0))
+            await offboard.start()
+            target = np.array([p0.north_m + 5.0, p0.east_m, p0.down_m])
+            await offboard.set_position_ned(PositionNedYaw(*target.tolist(), 0.0))
+
+            def near() -> bool:
+                p = rec.last("pv").position
+                return np.linalg.norm([p.north_m, p.east_m, p.down_m] - target) < 0.3
+
+            await wait_for(near, 15.0, "the point 5 m north")
+            marks["reached"] = time.time()
+            await asyncio.sleep(1.5)
+            marks["velocity"] = time.time()
+            await offboard.set_velocity_ned(VelocityNedYaw(0.0, 1.0, 0.0, 0.0))
+            await asyncio.sleep(3.0)
+            marks["velocity_end"] = time.time()
+            await offboard.set_velocity_ned(VelocityNedYaw(0.0, 0.0, 0.0, 0.0))
+            await asyncio.sleep(1.0)
+            await action.land()
+            await wait_for(lambda: rec.last("mode") == FlightMode.LAND, 5.0, "Land")
+            await wait_for(lambda: rec.last("armed") is False, 30.0, "auto-disarm")
+            marks["disarmed"] = time.time()
+            await wait_for(lambda: rec.last("in_air") is False, 5.0, "on ground")
+        finally:
+            for t in tasks:
+                t.cancel()
+            await asyncio.gather(*tasks, return_exceptions=True)
+    return marks
+
+
+def window_ok(t_truth: np.ndarray, ok: np.ndarray, t: float, before: float) -> bool:
+    sel = (t_truth >= t - before) & (t_truth <= t + 0.02)
+    return bool(np.any(ok[sel]))
+
+
+def test_mavsdk_flight_matches_ground_truth(tmp_path):
+    port = free_udp_port()
+    log_path = tmp_path / "sim.log"
+    cmd = [
+        sys.executable,
+        "-m",
+        "sim_bridge",
+        "--vehicles",
+        "1",
+        "--base-port",
+        str(port),
+        "--api-local-port-base",
+        "0",
+        "--gcs-port",
+        "0",
+        "--bind",
+        "127.0.0.1",
+        "--speed",
+        "1",
+        "--no-zenoh",
+        "--status-period",
+        "5",
+        "--out",
+        str(tmp_path),
+    ]
+    rec = Samples()
+    with open(log_path, "w") as log:
+        proc = subprocess.Popen(cmd, cwd=REPO, stdout=log, stderr=subprocess.STDOUT)
+        try:
+            marks = asyncio.run(asyncio.wait_for(fly(port, rec), timeout=100.0))
+        finally:
+            proc.send_signal(signal.SIGINT)  # clean shutdown: the run file is written
+            try:
+                proc.wait(timeout=15)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                proc.wait()
+    sim_log = log_path.read_text()
+    assert proc.returncode == 0, sim_log
+    run = np.load(tmp_path / "sim_run.npz")
+    tw = run["wall_time_s"]
+    origin = run["local_origin_enu_m"][0]
+    pos_ned = frames.enu_to_ned(run["position_enu_m"][:, 0] - origin)
+    vel_ned = frames.enu_to_ned(run["velocity_enu_mps"][:, 0])
+    eul = np.degrees(
+        frames.euler_from_quat_ned_frd(frames.quat_enu_flu_to_ned_frd(run["quaternion_wxyz"][:, 0]))
+    )
+    armed = run["armed"][:, 0]
+    modes = [FLIGHT_MODES.get(int(m)) for m in run["custom_mode"][:, 0]]
+    in_air = run["landed_state"][:, 0] != 1
+
+    # the flight happened in the simulator as MAVSDK saw it
+    i_reached = np.searchsorted(tw, marks["reached"])
+    assert pos_ned[i_reached, 0] - pos_ned[0, 0] == pytest.approx(5.0, abs=0.35)
+    assert pos_ned[i_reached, 2] == pytest.approx(-5.0, abs=0.35)
+    sel = (tw > marks["velocity"] + 1.5) & (tw < marks["velocity_end"])
+    assert np.allclose(vel_ned[sel, 1], 1.0, atol=0.15)  # east 1 m/s
+    assert not armed[-1] and not in_air[-1]
+
+    pv = rec.data["pv"]
+    assert len(pv) > 300
+    for t, s in pv:
+        p = np.array([s.position.north_m, s.position.east_m, s.position.down_m])
+        v = np.array([s.velocity.north_m_s, s.velocity.east_m_s, s.velocity.down_m_s])
+        ok = (np.linalg.norm(pos_ned - p, axis=1) < POS_TOL_M) & (
+            np.linalg.norm(vel_ned - v, axis=1) < VEL_TOL_MPS
+        )
+        assert window_ok(tw, ok, t, FAST_WINDOW_S), (t - tw[0], p, v)
+    eu = rec.data["euler"]
+    assert len(eu) > 300
+    for t, s in eu:
+        d = np.array([s.roll_deg, s.pitch_deg, s.yaw_deg]) - eul
+        d = (d + 180.0) % 360.0 - 180.0
+        ok = np.max(np.abs(d), axis=1) < ATT_TOL_DEG
+        assert window_ok(tw, ok, t, FAST_WINDOW_S), (t - tw[0], s.roll_deg, s.pitch_deg, s.yaw_deg)
+    for key, truth in (("armed", armed), ("in_air", in_air)):
+        assert rec.data.get(key)
+        for t, value in rec.data[key]:
+            assert window_ok(tw, truth == value, t, STATE_WINDOW_S), (key, t - tw[0], value)
+    seen_modes = set()
+    for t, value in rec.data["mode"]:
+        seen_modes.add(value)
+        ok = np.array([m == value for m in modes])
+        assert window_ok(tw, ok, t, STATE_WINDOW_S), ("mode", t - tw[0], value)
+    assert {FlightMode.HOLD, FlightMode.TAKEOFF, FlightMode.OFFBOARD, FlightMode.LAND} <= seen_modes
+    # MAVSDK's traffic was all well-formed: nothing it sent was dropped as bad input
+    api = json.loads(str(run["link_stats_json"]))[0]["api"]
+    bad = {k: v for k, v in api["rejected"].items() if k not in BENIGN_REJECTIONS}
+    assert not bad, (bad, api)
+    assert api["stats"]["setpoints"] > 100 and math.isfinite(float(run["t_s"][-1]))
+    print("api link:", api)
