@@ -8,7 +8,7 @@ PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed-stamp
 OUT    ?= runs/demo
 
-.PHONY: venv demo test lint bench clean
+.PHONY: venv demo batch test test-fast lint bench clean
 
 venv: $(STAMP)
 
@@ -19,14 +19,24 @@ $(STAMP): pyproject.toml
 	$(PY) -m pip install --quiet -e '.[test]'
 	touch $(STAMP)
 
+# The main job: the simulator plus one companion process per vehicle on the paper's 8-vehicle
+# delta through Table 3's two obstacles (MAVLink + Zenoh on loopback), results table + figures.
 demo: venv
-	MPLBACKEND=Agg $(PY) -m companion.demo --out $(OUT)
+	MPLBACKEND=Agg $(PY) -m companion.launcher up paper_delta_obstacles --out $(OUT)
+
+# In-process batch runs of the paper's cases (point mass and quadcopter), no sockets.
+batch: venv
+	MPLBACKEND=Agg $(PY) -m companion.demo --out runs/batch
 
 lint: venv
 	$(VENV)/bin/ruff check .
 
 test: venv lint
 	MPLBACKEND=Agg $(PY) -m pytest -q
+
+# Everything but the real-time flights of the whole system (tests marked "live").
+test-fast: venv lint
+	MPLBACKEND=Agg $(PY) -m pytest -q -m "not live"
 
 bench: venv
 	$(PY) -m companion.bench

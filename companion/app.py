@@ -44,6 +44,7 @@ from companion.frames import MapProjection
 from companion.guidance.flow import ObstacleSet
 from companion.guidance.law import formation_command
 from companion.guidance.reference import trajectory_from_dict
+from companion.guidance.rotations import quat_to_dcm
 from companion.guidance.setpoints import setpoints_from_force
 from companion.guidance.tracking import ObstacleTracker, TrackerConfig
 from companion.mission import Membership, MissionTimeline, Phase, formation_reference
@@ -52,6 +53,17 @@ from companion.scenario import Scenario, load_scenario
 log = logging.getLogger("flowswarm.companion")
 
 MAV_LANDED_ON_GROUND = 1
+#: What the companion asks its autopilot to stream on its link (message id -> Hz, 0 = off):
+#: state at the tick rate, the rest of PX4's onboard set off (it only costs parsing time).
+STREAMS_HZ = {
+    32: 50.0,  # LOCAL_POSITION_NED
+    31: 50.0,  # ATTITUDE_QUATERNION
+    30: 0.0,  # ATTITUDE (100 Hz by default)
+    33: 0.0,  # GLOBAL_POSITION_INT
+    74: 0.0,  # VFR_HUD
+    141: 0.0,  # ALTITUDE
+    24: 0.0,  # GPS_RAW_INT
+}
 #: A departed peer is assumed to hold its last position (PX4's offboard-loss failsafe) and is
 #: kept as a stationary sphere obstacle of this many vehicle radii for ``ghost_timeout_s``.
 GHOST_RADIUS_FACTOR = 2.0
@@ -175,8 +187,8 @@ class Companion:
         try:
             self.link.wait_heartbeat(timeout_s=60.0)
             self.event("autopilot", flavour=self.link.flavour, system=self.vid + 1)
-            self.link.set_message_interval(32, 50.0)  # LOCAL_POSITION_NED
-            self.link.set_message_interval(31, 50.0)  # ATTITUDE_QUATERNION
+            for msg_id, hz in STREAMS_HZ.items():
+                self.link.set_message_interval(msg_id, hz)
             next_tick = time.monotonic()
             last_hb = 0.0
             while not self._stop.is_set() and not self.done:
@@ -310,47 +322,48 @@ class Companion:
             batches = list(self._detections)
             self._detections.clear()
         sens = self.vp.sensing
-        t_max, pos_l, ids_l, axes_l, rot_l = -math.inf, [], [], [], []
+        keep = []
         for b in batches:
             seer = positions.get(b.vehicle_id)
             if seer is None:
                 self.counters.reject("detections_unknown_vehicle")
                 continue
-            det = b.to_detections()
-            d = det.position_m - seer
-            reach = det.semi_axes_m.max(axis=1) + self.cfg.detection_margin_m
-            ok = (np.hypot(d[:, 0], d[:, 1]) <= sens.radius_m + reach) & (
-                np.abs(d[:, 2]) <= sens.half_height_m + reach
-            )
-            if not np.all(ok):
-                self.counters.rejected["detection_outside_sensing"] = (
-                    self.counters.rejected.get("detection_outside_sensing", 0) + int(np.sum(~ok))
-                )
-            t_max = max(t_max, b.t_s)
-            pos_l.append(det.position_m[ok])
-            ids_l.append(det.ids[ok])
-            axes_l.append(det.semi_axes_m[ok])
-            rot_l.append(det.rotation[ok])
-        if not pos_l or not sum(len(i) for i in ids_l):
+            if len(b):
+                keep.append((b, seer))
+        if not keep:
+            return
+        pos = np.concatenate([b.position_enu_m for b, _ in keep])
+        seers = np.concatenate([np.broadcast_to(p, (len(b), 3)) for b, p in keep])
+        ids = np.concatenate([b.ids for b, _ in keep])
+        axes = np.concatenate([b.semi_axes_m for b, _ in keep]).astype(float)
+        quat = np.concatenate([b.quat_wxyz for b, _ in keep]).astype(float)
+        d = pos - seers
+        reach = axes.max(axis=1) + self.cfg.detection_margin_m
+        ok = (np.hypot(d[:, 0], d[:, 1]) <= sens.radius_m + reach) & (
+            np.abs(d[:, 2]) <= sens.half_height_m + reach
+        )
+        if not np.all(ok):
+            self.counters.rejected["detection_outside_sensing"] = self.counters.rejected.get(
+                "detection_outside_sensing", 0
+            ) + int(np.sum(~ok))
+            pos, ids, axes, quat = pos[ok], ids[ok], axes[ok], quat[ok]
+        if ids.size == 0:
             return
         # One tracker update per tick: the swarm's sensors see the same obstacle several times
         # per tick; measurements of one id are averaged (k of them: noise / sqrt(k), so the
         # filter's sigma stays conservative), unknown ids (-1) pass one by one.
-        pos, ids = np.concatenate(pos_l), np.concatenate(ids_l)
-        axes, rot = np.concatenate(axes_l), np.concatenate(rot_l)
         known = ids >= 0
-        uniq, inv = np.unique(ids[known], return_inverse=True)
-        counts = np.bincount(inv, minlength=uniq.size)
+        uniq, first, inv = np.unique(ids[known], return_index=True, return_inverse=True)
         mean = np.zeros((uniq.size, 3))
         np.add.at(mean, inv, pos[known])
-        mean /= counts[:, None]
-        first = np.array([np.flatnonzero(inv == j)[0] for j in range(uniq.size)], dtype=int)
+        mean /= np.bincount(inv, minlength=uniq.size)[:, None]
+        t_det = max(b.t_s for b, _ in keep)
         self.tracker.update(
-            t_max - self.cfg.epoch_s,
+            t_det - self.cfg.epoch_s,
             np.concatenate([mean, pos[~known]]),
             ids=np.concatenate([uniq, ids[~known]]),
             semi_axes=np.concatenate([axes[known][first], axes[~known]]),
-            rotations=np.concatenate([rot[known][first], rot[~known]]),
+            rotations=quat_to_dcm(np.concatenate([quat[known][first], quat[~known]])),
         )
 
     def _obstacles(self, tau: float) -> ObstacleSet:
@@ -558,7 +571,7 @@ def main(argv: list[str] | None = None) -> int:
     if os.environ.get("FLOWSWARM_PROFILE"):  # developer aid: a cProfile dump per companion
         import cProfile
 
-        prof = cProfile.Profile()
+        prof = cProfile.Profile(time.process_time)  # CPU time, not wall time
         try:
             return prof.runcall(comp.run)
         finally:

@@ -210,12 +210,16 @@ class AutopilotLink:
                 self._count("parse_error")
                 msg = None
             if msg is None:
-                if n == 0 and self.clock() < deadline:
-                    time.sleep(0.002)
+                remaining = deadline - self.clock()
+                if n == 0 and remaining > 0:
+                    self.master.select(remaining)  # sleep until data or the deadline
+                    if self.clock() >= deadline:
+                        n = -1  # one last drain, then stop
                     continue
                 break
             n += 1
             self._handle(msg)
+        n = max(n, 0)
         self._service_commands()
         was_ok = getattr(self, "_was_ok", False)
         ok = self.link_ok
@@ -320,7 +324,9 @@ class AutopilotLink:
         return command in self._pending
 
     def set_message_interval(self, message_id: int, rate_hz: float) -> None:
-        self.command(MAV.MAV_CMD_SET_MESSAGE_INTERVAL, message_id, 1e6 / rate_hz)
+        """Stream ``message_id`` at ``rate_hz`` (0: stop it, as interval -1 asks)."""
+        interval = -1.0 if rate_hz <= 0 else 1e6 / rate_hz
+        self.command(MAV.MAV_CMD_SET_MESSAGE_INTERVAL, message_id, interval)
 
     def arm(self, on_done: Callable[[int], None] | None = None) -> None:
         self.command(MAV.MAV_CMD_COMPONENT_ARM_DISARM, 1, on_done=on_done)

@@ -129,28 +129,101 @@ def guidance_rows() -> list[tuple[str, str, str, str]]:
         "8 veh, 2 obst",
         _time(lambda: formation_command(ref, r8, v_d, np.ones(8), formation, obs2, gains)),
     )
+    # The companion's guidance tick: one vehicle with 8 peers (9 in the formation) and 10
+    # tracked obstacles, Algorithm 1 for the formation plus the setpoint of the own row.
+    from companion.guidance.setpoints import SetpointMapping, setpoints_from_force
+
+    slots9 = np.vstack([slots8, [[-4.5, 0.0, 0.0]]])
+    formation9 = Formation.from_slots(slots9 - slots9.mean(axis=0))
+    r_d9, v_d9, _ = vehicle_references(ref, formation9.slots_local_m)
+    r9 = r_d9 + rng.normal(scale=0.1, size=r_d9.shape)
+    obs10 = ObstacleSet.spheres(
+        r9.mean(axis=0) + rng.uniform(-9, 9, (10, 3)) * [1, 1, 0.3], rng.normal(size=(10, 3)), 1.0
+    )
+    mapping = SetpointMapping()
+    m9 = np.full(9, 1.023)
+
+    def tick() -> None:
+        out = formation_command(ref, r9, v_d9, m9, formation9, obs10, gains)
+        setpoints_from_force(out.f_cmd[:1], r9[:1], v_d9[:1], 0.0, m9[:1], mapping, 25.0)
+
+    samples = np.array([timeit.timeit(tick, number=1) for _ in range(2000)])
+    rows.append(
+        (
+            "companion guidance tick p50",
+            "1 + 8 peers, 10 obst",
+            _fmt(float(np.percentile(samples, 50))),
+            "< 0.3 ms",
+        )
+    )
+    rows.append(
+        (
+            "companion guidance tick p99",
+            "1 + 8 peers, 10 obst",
+            _fmt(float(np.percentile(samples, 99))),
+            "< 1 ms",
+        )
+    )
     return rows
+
+
+def sim_cpu_row(seconds: float = 10.0) -> tuple[str, str, str, str]:
+    """The simulator serving 8 vehicles' MAVLink links in real time for ``seconds``, as a
+    subprocess with no clients connected (telemetry streaming, physics at 1 kHz)."""
+    import re
+    import subprocess
+    import sys
+
+    from companion.launcher import free_udp_block
+
+    base = free_udp_block(8)
+    proc = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "sim_bridge",
+            "--vehicles",
+            "8",
+            "--base-port",
+            str(base),
+            "--api-local-port-base",
+            "0",
+            "--gcs-local-port-base",
+            "0",
+            "--gcs-port",
+            "0",
+            "--no-zenoh",
+            "--duration",
+            str(seconds),
+            "--status-period",
+            "0",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=seconds + 60,
+    )
+    m = re.search(r"\(([\d.]+)%\)", proc.stderr + proc.stdout)
+    share = f"{float(m.group(1)):.1f} % core" if m else "n/a"
+    return ("sim serving 8 MAVLink links, real time", "8 vehicles", share, "< 25 %")
 
 
 def print_rows(rows: list[tuple[str, str, str, str]]) -> None:
     w = max(len(r[0]) for r in rows) + 2
-    head = f"{'benchmark':<{w}}{'size':<16}{'time/call':>12}   target"
+    head = f"{'benchmark':<{w}}{'size':<22}{'time/call':>12}   target"
     print(head)
     print("-" * (len(head) + 8))
     for name, size, t, target in rows:
-        print(f"{name:<{w}}{size:<16}{t:>12}   {target}")
+        print(f"{name:<{w}}{size:<22}{t:>12}   {target}")
 
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.parse_args(argv)
     rows = guidance_rows()
-    try:
-        from sim_bridge.bench_physics import bench_rows
+    from sim_bridge.bench_physics import bench_rows
 
-        rows += bench_rows()
-    except ImportError:
-        pass
+    rows += bench_rows()
+    rows.append(sim_cpu_row())
     print_rows(rows)
     return 0
 

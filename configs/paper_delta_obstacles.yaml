@@ -9,7 +9,7 @@ name: paper_delta_obstacles
 description: Table 3 - 8-vehicle delta, two moving obstacles, noisy sensing + Kalman filter.
 vehicle: vehicles/quad_table2.yaml
 model: point_mass
-duration_s: 40.0
+duration_s: 50.0      # chosen: both encounters, then ~25 s to re-form
 dt_s: 0.01
 formation:
   shape: delta8

@@ -420,6 +420,8 @@ class SimServer:
         if self.publisher is None:
             return
         for i, d in enumerate(dets):
+            if d.ids.size == 0:  # nothing in this sensor's cylinder: nothing to send
+                continue
             # Detections carry the companions' ids (0-based vehicle index) and the wall-clock
             # time of the measurement, the clock the companions' mission time runs on.
             d = dataclasses.replace(d, t_s=self.wall_time(t))

@@ -1,0 +1,151 @@
+"""The live system end to end: the simulator and one companion process per vehicle, over real
+MAVLink (UDP on 127.0.0.1, ports chosen free) and real Zenoh sessions (peer mode, explicit
+endpoints, no multicast), started and stopped by the launcher (`flowswarm up`).
+
+Each flight runs in real time (about 60-80 s). The scenarios are the configs' own, with the
+mission timeline shortened (written to a temporary copy) so the suite stays short.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import yaml
+
+from companion.config import CONFIG_DIR
+from companion.launcher import REFORM_THRESHOLD_M, Launch
+
+pytestmark = pytest.mark.live
+
+
+def _scenario(tmp: Path, name: str, **changes) -> Path:
+    d = yaml.safe_load((CONFIG_DIR / f"{name}.yaml").read_text())
+    for key, value in changes.items():
+        d[key] = value
+    d["vehicle"] = str(CONFIG_DIR / d.get("vehicle", "vehicles/quad_table2.yaml"))
+    path = tmp / f"{name}.yaml"
+    path.write_text(yaml.safe_dump(d))
+    return path
+
+
+def _fly(path: Path, out: Path, autopilot: str = "px4", during=None) -> tuple[dict, Launch]:
+    with Launch(path, out, autopilot=autopilot) as launch:
+        launch.start()
+        if during is not None:
+            during(launch)
+        ok = launch.wait_done(progress=False)
+    pids = [p.pid for p in launch.procs.all()]
+    assert all(p.poll() is not None for p in launch.procs.all())  # every process ended
+    for pid in pids:
+        with pytest.raises(ProcessLookupError):
+            os.kill(pid, 0)
+    res = launch.results()
+    res["mission_completed"] = ok
+    return res, launch
+
+
+def _events(out: Path, k: int) -> list[dict]:
+    return [json.loads(x) for x in (out / f"vehicle_{k}.events.jsonl").read_text().splitlines()]
+
+
+FAST = {"takeoff_at_s": 1.0, "offboard_at_s": 5.0, "trajectory_at_s": 18.0}
+
+
+@pytest.mark.parametrize("autopilot", ["px4", "ardupilot"])
+def test_single_vehicle_figure_eight(tmp_path, autopilot):
+    path = _scenario(tmp_path, "single_figure_eight", duration_s=42.0, mission=FAST)
+    res, _ = _fly(path, tmp_path / "run", autopilot)
+    assert res["mission_completed"], res
+    assert res["collisions"] == 0, res["collision_events"]
+    # both obstacles met (the moving one at t ~ 37.5 s of the trajectory), both cleared;
+    # measured 1.0 / 0.85 m (PX4), close to the batch run's 1.01 / 0.84 m
+    assert len(res["min_clearance_m"]) == 2 and min(res["min_clearance_m"]) > 0.3, res
+    assert res["setpoint_rate_hz"] > 40.0
+    run = tmp_path / "run"
+    # the MAVLink log reads back with pymavlink, as mavlogdump.py and MAVExplorer read it
+    from pymavlink import mavutil
+
+    log = mavutil.mavlink_connection(str(run / "vehicle_0.tlog"))
+    types = set()
+    while (msg := log.recv_match()) is not None:
+        types.add(msg.get_type())
+    assert {"HEARTBEAT", "LOCAL_POSITION_NED", "COMMAND_ACK"} <= types
+    assert "SET_POSITION_TARGET_LOCAL_NED" in types  # what we sent is in the log too
+    kinds = [e["event"] for e in _events(run, 0)]
+    assert kinds[0] == "start" and "landed" in kinds and kinds[-1] == "stop"
+    ticks = np.load(run / "vehicle_0.ticks.npz")
+    assert ticks["position"].shape[1] == 3 and np.isfinite(ticks["compute_ms"]).all()
+    assert (run / "trajectories.png").stat().st_size > 10_000
+
+
+def test_table_3_delta_live(tmp_path):
+    path = _scenario(tmp_path, "paper_delta_obstacles", mission=FAST)
+    res, _ = _fly(path, tmp_path / "run")
+    assert res["mission_completed"], res
+    assert res["collisions"] == 0, res["collision_events"]
+    assert all(c > 0.0 for c in res["min_clearance_m"]), res  # measured 0.56-1.5 m
+    assert res["min_separation_m"] > 0.5  # measured 1.7-2.0 m
+    assert res["formation_rms_during_m"] > 0.1  # the formation gave way ...
+    assert res["formation_rms_m"] < REFORM_THRESHOLD_M, res  # ... and re-formed
+    assert res["reform_time_s"] is not None
+
+
+def test_kill_one_companion_then_restart_it(tmp_path):
+    """SIGKILL companion 7 mid-flight: its vehicle goes to the offboard-loss failsafe, the
+    others see it leave within a second and fly on without it; restarted, it rejoins."""
+    path = _scenario(
+        tmp_path,
+        "paper_delta_obstacles",
+        obstacles=[],
+        duration_s=36.0,
+        mission=FAST,
+        trajectory={"kind": "line", "start_m": [0.0, 0.0, 12.0], "velocity_mps": [0.0, 1.0, 0.0]},
+    )
+    victim = 7
+    marks: dict[str, float] = {}
+
+    def during(launch: Launch) -> None:
+        while launch.tau() < FAST["trajectory_at_s"] + 4.0:
+            time.sleep(0.1)
+        launch.kill_companion(victim)
+        marks["kill_wall"] = time.time()
+        while launch.tau() < FAST["trajectory_at_s"] + 16.0:
+            time.sleep(0.1)
+        launch.start_companion(victim)
+        marks["restart_wall"] = time.time()
+
+    out = tmp_path / "run"
+    res, _launch = _fly(path, out, during=during)
+    assert res["collisions"] == 0, res["collision_events"]
+    # every other companion noticed the leave within 1 s (liveliness over Zenoh)
+    for k in range(7):
+        leaves = [e for e in _events(out, k) if e["event"] == "peer_leave" and e["peer"] == victim]
+        assert leaves, f"companion {k} never saw {victim} leave"
+        assert leaves[0]["wall_s"] - marks["kill_wall"] < 1.0
+        forms = [e["members"] for e in _events(out, k) if e["event"] == "formation"]
+        assert [0, 1, 2, 3, 4, 5, 6] in forms  # re-formed without it
+        joins = [
+            e
+            for e in _events(out, k)
+            if e["event"] == "peer_join"
+            and e["peer"] == victim
+            and e["wall_s"] > marks["kill_wall"]
+        ]
+        assert joins, f"companion {k} never saw {victim} come back"
+        assert forms[-1] == list(range(8))  # and took it back
+    # the vehicle went to the offboard-loss failsafe in the simulator
+    run = np.load(out / "sim_run.npz")
+    names = [str(x) for x in run["mode_names"]]
+    after = (run["wall_time_s"] > marks["kill_wall"] + 1.5) & (
+        run["wall_time_s"] < marks["restart_wall"]
+    )
+    modes = {names[i] for i in run["mode_index"][after, victim]}
+    assert modes and "OFFBOARD" not in modes, modes
+    # restarted: it flew offboard again before the landing
+    back = run["wall_time_s"] > marks["restart_wall"] + 3.0
+    assert "OFFBOARD" in {names[i] for i in run["mode_index"][back, victim]}
