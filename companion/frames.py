@@ -42,6 +42,8 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from companion.guidance.rotations import wrap_angle
+
 Array = NDArray[np.float64]
 
 __all__ = [
@@ -94,10 +96,8 @@ def _f(a: ArrayLike) -> Array:
     return np.asarray(a, dtype=float)
 
 
-def wrap_pi(angle: ArrayLike) -> Array:
-    """Wrap angles (rad) to ``[-pi, pi)``."""
-    a = _f(angle)
-    return (a + np.pi) % (2.0 * np.pi) - np.pi
+#: Wrap angles (rad) to ``[-pi, pi)`` (one implementation, in the rotations module).
+wrap_pi = wrap_angle
 
 
 # ==========================================================================================

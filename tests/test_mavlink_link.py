@@ -1011,10 +1011,12 @@ def test_detections_published_on_the_bus(rigs):
         by_vehicle = {}
         for b in got:
             by_vehicle.setdefault(b.vehicle_id, []).append(b)
-        assert set(by_vehicle) == {0, 1}  # the companions' ids: 0-based vehicle index
-        seen = [b for b in by_vehicle[0] if len(b)]
-        assert seen and np.allclose(seen[-1].position_enu_m[0], [5.0, 0.0, 1.0])
-        assert all(len(b) == 0 for b in by_vehicle[1])  # 30 m away: outside its 10 m sensor
+        # the companions' ids (0-based vehicle index); vehicle 1 is 30 m away, outside its 10 m
+        # sensor: an empty batch says nothing, so none is sent
+        assert set(by_vehicle) == {0}
+        seen = by_vehicle[0]
+        assert all(len(b) for b in seen)
+        assert np.allclose(seen[-1].position_enu_m[0], [5.0, 0.0, 1.0])
         assert abs(seen[-1].t_s - r.server.wall_time(r.t)) < 1.0  # stamped on the wall clock
     finally:
         if sub is not None:
