@@ -88,7 +88,7 @@ def test_table_3_delta_live(tmp_path):
     res, _ = _fly(path, tmp_path / "run")
     assert res["mission_completed"], res
     assert res["collisions"] == 0, res["collision_events"]
-    assert all(c > 0.0 for c in res["min_clearance_m"]), res  # measured 0.56-1.5 m
+    assert all(c > 0.2 for c in res["min_clearance_m"]), res  # measured 0.56-1.5 m
     assert res["min_separation_m"] > 0.5  # measured 1.7-2.0 m
     assert res["formation_rms_during_m"] > 0.1  # the formation gave way ...
     assert res["formation_rms_m"] < REFORM_THRESHOLD_M, res  # ... and re-formed
