@@ -43,7 +43,7 @@ Run file ``--out DIR`` -> ``DIR/sim_run.npz`` written at shutdown (SIGINT/SIGTER
 field                       shape         meaning
 ==========================  ============  ==================================================
 t_s                         (K,)          simulated time, s
-wall_time_s                 (K,)          wall clock (``time.time()``) of the record
+wall_time_s                 (K,)          wall clock (``time.time()``) when the row was taken
 position_enu_m              (K, N, 3)     shared ENU frame, m
 velocity_enu_mps            (K, N, 3)
 quaternion_wxyz             (K, N, 4)     body FLU -> ENU
@@ -437,7 +437,9 @@ class SimServer:
             if name not in self._mode_names:
                 self._mode_names.append(name)
             modes.append(self._mode_names.index(name))
-        self.recorder.add(t, self.wall_time(t), st, self.commanders, modes, obs)
+        # measured, not computed from sim time: a loop running up to 0.25 s late is not
+        # re-anchored, and the run file's consumers compare it with their own wall clocks
+        self.recorder.add(t, time.time(), st, self.commanders, modes, obs)
         self._check_collisions(t, obs)
 
     def _check_collisions(self, t: float, obs) -> None:
