@@ -126,6 +126,9 @@ class Companion:
         self._requested: dict[str, float] = {}
         self.done = False
         self._t_start = time.monotonic()
+        self._applied = np.zeros(3)  # own f_h + f_s of the last tick, N (published for peers)
+        self._activity = 0.0
+        self._members_logged: tuple[int, ...] | None = None
         cfg.out_dir.mkdir(parents=True, exist_ok=True)
         stem = cfg.out_dir / f"vehicle_{self.vid}"
         self._events = open(f"{stem}.events.jsonl", "w", encoding="utf-8")  # noqa: SIM115
@@ -204,7 +207,7 @@ class Companion:
                     self.counters.late_ticks += 1
                     next_tick = now  # do not try to catch up a backlog
                 t0 = time.perf_counter()
-                self.tick(lateness)
+                self.tick()
                 self._records["tick_ms"].append((time.perf_counter() - t0) * 1e3)
                 self._records["late_ms"].append(max(lateness, 0.0) * 1e3)
                 next_tick += self.tick_s
@@ -251,7 +254,7 @@ class Companion:
         self._requested[key] = now
         return True
 
-    def tick(self, lateness_s: float = 0.0) -> None:
+    def tick(self) -> None:
         self.link.poll(0.0)
         self.counters.ticks += 1
         tau = self.tau()
@@ -405,7 +408,7 @@ class Companion:
         peers = self._peers()
         members = tuple(sorted({self.vid, *peers}))
         formation = self.membership.formation_for(members)
-        if members != getattr(self, "_members_logged", None):
+        if members != self._members_logged:
             self._members_logged = members
             self.event("formation", members=list(members))
         idx = {vid: k for k, vid in enumerate(members)}
@@ -477,7 +480,7 @@ class Companion:
             health |= wire.Health.POSITION_OK
         if len(self.tracker):
             health |= wire.Health.TRACKING
-        if getattr(self, "_activity", 0.0) > 0.0:
+        if self._activity > 0.0:
             health |= wire.Health.AVOIDING
         if link.in_offboard:
             health |= wire.Health.IN_FORMATION
@@ -503,8 +506,8 @@ class Companion:
                     attitude_wxyz=tuple(q),
                     mode=mode,
                     health=health,
-                    force_enu_n=tuple(getattr(self, "_applied", np.zeros(3))),
-                    avoidance=min(max(getattr(self, "_activity", 0.0), 0.0), 1.0),
+                    force_enu_n=tuple(self._applied),
+                    avoidance=min(max(self._activity, 0.0), 1.0),
                 )
             )
         except wire.WireError as exc:

@@ -23,7 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
-from companion.guidance.vrb import edge_lengths, rigid_edges_for_slots
+from companion.guidance.law import Formation
 from companion.mission import MissionTimeline
 from companion.scenario import Scenario, load_scenario
 
@@ -100,8 +100,6 @@ class Launch:
         autopilot: str = "px4",
         base_port: int | None = None,
         startup_margin_s: float = 6.0,
-        verbose: bool = False,
-        extra_sim_args: tuple[str, ...] = (),
     ):
         self.scenario_path = str(scenario)
         self.sc: Scenario = load_scenario(scenario)
@@ -113,8 +111,6 @@ class Launch:
         self.sim_zenoh = f"tcp/127.0.0.1:{free_tcp_port()}"
         self.timeline = MissionTimeline.from_dict(self.sc.raw.get("mission"), self.sc.duration_s)
         self.startup_margin_s = startup_margin_s
-        self.verbose = verbose
-        self.extra_sim_args = extra_sim_args
         self.procs = Procs(companions={})
         self.epoch: float | None = None
         self._logs: list = []
@@ -152,7 +148,6 @@ class Launch:
             self.sim_zenoh,
             "--status-period",
             "5",
-            *self.extra_sim_args,
         ]
         self.procs.sim = self._spawn(sim_args, "sim.log")
         for k in range(self.n):
@@ -265,9 +260,8 @@ def evaluate_run(sc: Scenario, out: Path, epoch: float, timeline: MissionTimelin
     iu = np.triu_indices(n, 1)
     in_flight = (tau >= timeline.offboard_at_s) & (tau <= timeline.land_at_s)
     separation = d[:, iu[0], iu[1]].min(axis=1) if n > 1 else np.full(tau.size, np.inf)
-    slots = sc.slots_local_m
-    edges = np.asarray(rigid_edges_for_slots(slots), dtype=np.intp) if n > 1 else np.zeros((0, 2))
-    lengths = edge_lengths(slots, edges) if n > 1 else np.zeros(0)
+    formation = Formation.from_slots(sc.slots_local_m)  # vehicle k in slot k, as flown
+    edges, lengths = formation.edges, formation.lengths
     if len(edges):
         dist = np.linalg.norm(pos[:, edges[:, 0]] - pos[:, edges[:, 1]], axis=-1)
         rms = np.sqrt(np.mean((dist - lengths) ** 2, axis=1))
@@ -329,7 +323,7 @@ def evaluate_run(sc: Scenario, out: Path, epoch: float, timeline: MissionTimelin
         "collisions": collisions,
         "collision_events": [
             {
-                "t_s": round(float(t) - 0.0, 3),
+                "sim_t_s": round(float(t), 3),
                 "kind": str(kind),
                 "a": int(a),
                 "b": int(b),
@@ -417,7 +411,7 @@ def print_results(r: dict, out=sys.stdout) -> None:
 
 def up(args: argparse.Namespace) -> int:
     out = Path(args.out)
-    launch = Launch(args.scenario, out, autopilot=args.autopilot, verbose=args.verbose)
+    launch = Launch(args.scenario, out, autopilot=args.autopilot)
     print(
         f"flowswarm up: {launch.sc.name}, {launch.n} vehicles ({args.autopilot}), MAVLink UDP "
         f"{launch.base_port}..{launch.base_port + launch.n - 1}, Zenoh {launch.sim_zenoh}, "
@@ -457,7 +451,6 @@ def main(argv: list[str] | None = None) -> int:
     p_up.add_argument("scenario", help="configs/<scenario>.yaml or a bare scenario name")
     p_up.add_argument("--out", default="runs/up", help="output folder (default runs/up)")
     p_up.add_argument("--autopilot", choices=("px4", "ardupilot"), default="px4")
-    p_up.add_argument("-v", "--verbose", action="store_true")
     args = ap.parse_args(argv)
     if args.cmd == "up":
         return up(args)
