@@ -21,8 +21,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from companion.guidance.avoidance import AVOIDANCE_LAWS, avoidance_field
 from companion.guidance.command import gravity_force, slot_force
-from companion.guidance.flow import FlowGains, FlowResult, ObstacleSet, induced_velocity
+from companion.guidance.flow import FlowGains, FlowResult, ObstacleSet
 from companion.guidance.reference import FormationState, vehicle_references
 from companion.guidance.slots import assign_slots
 from companion.guidance.vrb import (
@@ -58,6 +59,9 @@ class LawGains:
     # Avoidance blending (see formation_command): "paper" sums f_h and f_s as Algorithm 1 does;
     # "blend" hands an avoiding vehicle from its slot to the flow.
     blending: str = "blend"
+    # Avoidance law (companion.guidance.avoidance.AVOIDANCE_LAWS): "flow" is the paper's (exact
+    # ellipsoids); the others are the rivals of the evaluation, behind the same interface.
+    avoidance: str = "flow"
     activity_scale: float = 0.05  # deflection / |U| at which a vehicle counts as fully avoiding
     activity_decay_s: float = 2.0  # time constant of the hand-back to the slot
     edge_hold_fraction: float = 0.75  # a released edge is re-taken below this fraction of length
@@ -68,6 +72,10 @@ class LawGains:
         if self.freestream not in ("reference", "vehicle"):
             raise ValueError(
                 f"freestream must be 'reference' or 'vehicle', got {self.freestream!r}"
+            )
+        if self.avoidance not in AVOIDANCE_LAWS:
+            raise ValueError(
+                f"avoidance must be one of {', '.join(AVOIDANCE_LAWS)}, got {self.avoidance!r}"
             )
         if self.blending not in ("paper", "blend"):
             raise ValueError(f"blending must be 'paper' or 'blend', got {self.blending!r}")
@@ -251,7 +259,9 @@ def formation_command(
     prev = LawState.initial(formation) if state is None else state
     r_d, v_d, a_d = vehicle_references(reference, formation.slots_local_m)
     freestream = v_d if gains.freestream == "reference" else velocities
-    flow = induced_velocity(positions, velocities, freestream, obstacles, gains.flow_gains)
+    flow = avoidance_field(
+        gains.avoidance, positions, velocities, freestream, obstacles, gains.flow_gains
+    )
     f_h = flow.force
     if gains.blending == "paper":
         act = release = np.zeros(formation.n)
