@@ -58,13 +58,19 @@ def free_udp_block(n: int, start: int = 20000, stop: int = 60000) -> int:
 
 
 def warm_up_kernel() -> float:
-    """Compile (or load from cache) the simulator's numba kernel in this process, so the
-    simulator process starts in well under a second. Returns the seconds it took."""
+    """Compile (or load from cache) the simulator's and the guidance's numba kernels in this
+    process, so that the simulator and the companions start in well under a second each instead
+    of all compiling at once. Returns the seconds it took."""
     t0 = time.perf_counter()
     from companion.config import load_vehicle
+    from companion.guidance.flow import ObstacleSet, induced_velocity
+    from companion.guidance.vrb import constraint_forces_with_errors
     from sim_bridge.flight_stack import Swarm
 
     Swarm(load_vehicle(), 1, positions_enu_m=np.zeros((1, 3))).step(2)
+    r = np.eye(3)
+    induced_velocity(r, r, r, ObstacleSet.spheres(r[:1] + 5.0, r[:1], 1.0))
+    constraint_forces_with_errors(r, r, np.ones(3), [(0, 1), (1, 2), (0, 2)], np.ones(3), r, 1, 1)
     return time.perf_counter() - t0
 
 

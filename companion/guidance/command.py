@@ -153,8 +153,10 @@ def _per_vehicle(x: ArrayLike, n: int, name: str) -> Array:
 
 
 def _masses(masses: ArrayLike, n: int) -> Array:
-    m = np.broadcast_to(np.asarray(masses, dtype=float), (n,))
-    if np.any(~(m > 0.0)):
+    m = np.asarray(masses, dtype=float)
+    if m.shape != (n,):
+        m = np.broadcast_to(m, (n,))
+    if not (m > 0.0).all():
         raise ValueError("masses must be > 0")
     return m
 
@@ -237,8 +239,10 @@ def limit_force(
     f = _vectors(f_cmd, "f_cmd")
     n = f.shape[0]
     m = _masses(masses, n)
-    fz = np.clip(f[:, 2], m * (g - limits.max_accel_down_mps2), m * (g + limits.max_accel_up_mps2))
-    fz = np.clip(fz, limits.min_thrust_n, limits.max_thrust_n)
+    # np.minimum/np.maximum: the same as np.clip, without its per-call overhead (hot path)
+    fz_lo, fz_hi = m * (g - limits.max_accel_down_mps2), m * (g + limits.max_accel_up_mps2)
+    fz = np.minimum(np.maximum(f[:, 2], fz_lo), fz_hi)
+    fz = np.minimum(np.maximum(fz, limits.min_thrust_n), limits.max_thrust_n)
     fxy = f[:, :2]
     h = np.hypot(fxy[:, 0], fxy[:, 1])
     with np.errstate(invalid="ignore"):

@@ -77,6 +77,7 @@ from companion.guidance.ellipsoid import (
     rankine_body,
     rankine_flow,
 )
+from companion.guidance.kernels import sphere_chain
 
 __all__ = [
     "FlowGains",
@@ -449,6 +450,8 @@ def induced_velocity(
     freestreams: ArrayLike | None,
     obstacles: ObstacleSet,
     gains: FlowGains | None = None,
+    *,
+    compiled: bool = True,
 ) -> FlowResult:
     """Induced velocity ``v_h`` and tracking force ``f_h`` for N vehicles and M obstacles.
 
@@ -483,6 +486,10 @@ def induced_velocity(
     "lamb"``) or the paper's Rankine body (``"rankine"``; slower, and wrong for misaligned axes).
     Valid finite input never produces NaN (``r = 0`` and ``|U| = 0`` included); a NaN obstacle row
     fails every gate and so affects no vehicle.
+
+    ``compiled``: when every obstacle is a sphere, the chain runs in the compiled kernel
+    :func:`kernels.sphere_chain` (the same arithmetic in scalar loops, far less overhead for a
+    companion's handful of obstacles); False forces the numpy implementation.
     """
     g = FlowGains() if gains is None else gains
     p = np.asarray(positions, dtype=float).reshape(-1, 3)
@@ -500,6 +507,23 @@ def induced_velocity(
             deflection=np.zeros(n_veh),
             order=np.broadcast_to(np.arange(m_obs), (n_veh, m_obs)).copy(),
         )
+
+    if compiled and bool(obstacles.is_sphere.all()):
+        v, active, inside, deflection, order = sphere_chain(
+            np.ascontiguousarray(p),
+            np.ascontiguousarray(vi),
+            np.ascontiguousarray(vinf),
+            np.ascontiguousarray(obstacles.position, dtype=float),
+            np.ascontiguousarray(obstacles.velocity, dtype=float),
+            np.ascontiguousarray(obstacles.bounding_radius, dtype=float),
+            g.buffer_m,
+            g.sensing_radius_m,
+            g.sensing_half_height_m,
+            g.min_freestream_mps**2,
+            g.min_escape_speed_mps,
+            g.escape_ramp,
+        )
+        return FlowResult(v, g.k_h * (v - vi), active, inside, deflection, order)
 
     eps = g.buffer_m
     d = p[:, None, :] - obstacles.position[None, :, :]  # (N, M, 3)

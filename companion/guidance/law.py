@@ -28,8 +28,7 @@ from companion.guidance.reference import FormationState, vehicle_references
 from companion.guidance.slots import assign_slots
 from companion.guidance.vrb import (
     as_edge_array,
-    constraint_errors,
-    constraint_forces,
+    constraint_forces_with_errors,
     edge_lengths,
     rigid_edges_for_slots,
 )
@@ -279,7 +278,7 @@ def formation_command(
             if gains.blending == "paper"
             else _edge_weights(positions, formation, release, gains.edge_hold_fraction)
         )
-        f_c = constraint_forces(
+        f_c, c, c_dot = constraint_forces_with_errors(
             positions,
             velocities,
             masses,
@@ -293,7 +292,6 @@ def formation_command(
             damping=gains.vrb_damping,
             edge_weights=None if gains.blending == "paper" else edge_w,
         )
-        c, c_dot = constraint_errors(positions, velocities, formation.edges, formation.lengths)
     else:
         f_c = np.zeros_like(f_s)
         c = c_dot = edge_w = np.zeros(0)

@@ -74,6 +74,8 @@ import scipy.sparse
 import scipy.sparse.linalg
 from numpy.typing import ArrayLike, NDArray
 
+from companion.guidance.kernels import dense_constraint_forces
+
 FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.intp]
 
@@ -327,6 +329,7 @@ def constraint_forces(
     damping: float = 1e-6,
     method: str = "auto",
     edge_weights: ArrayLike | None = None,
+    compiled: bool = True,
 ) -> FloatArray:
     """Baumgarte-stabilised VRB constraint forces ``f_c`` (N), shape (N, 3) - eq. (fc_final).
 
@@ -351,6 +354,8 @@ def constraint_forces(
             in ``w``: the guidance law hands an avoiding vehicle's edges over smoothly.
         method: ``"auto"`` (dense for N <= DENSE_MAX_VEHICLES, sparse/banded above),
             ``"dense"`` or ``"sparse"``. Both give the same result to round-off.
+        compiled: the dense damped solve runs in the compiled kernel
+            (:func:`kernels.dense_constraint_forces`, the same arithmetic); False forces numpy.
 
     Returns:
         (N, 3) constraint forces, N. They sum to zero and exert zero net torque about any point
@@ -375,6 +380,9 @@ def constraint_forces(
         return np.zeros((n, 3))
     if np.any(e[:, 0] == e[:, 1]) or e.min() < 0 or e.max() >= n:
         raise ValueError("edges must join two distinct vehicles with indices in [0, N)")
+    if method == "dense" and damping > 0.0 and compiled:
+        fc = _dense_compiled(r, v, f, w, e, d, alpha, beta, gamma, integral, damping, edge_weights)
+        return fc[0]
     rows = np.arange(m)
 
     if method == "dense":
@@ -423,6 +431,94 @@ def constraint_forces(
     idx = (3 * e.T[:, :, None] + np.arange(3)).ravel()
     fc = np.bincount(idx, weights=np.concatenate([lu, -lu]).ravel(), minlength=3 * n)
     return fc.reshape(n, 3)
+
+
+def constraint_forces_with_errors(
+    positions: ArrayLike,
+    velocities: ArrayLike,
+    masses: ArrayLike,
+    edges: _EdgesLike,
+    lengths: ArrayLike,
+    applied_forces: ArrayLike,
+    alpha: float,
+    beta: float,
+    gamma: float = 0.0,
+    integral: ArrayLike | None = None,
+    damping: float = 1e-6,
+    edge_weights: ArrayLike | None = None,
+) -> tuple[FloatArray, FloatArray, FloatArray]:
+    """``(f_c, c, c_dot)``: :func:`constraint_forces` and :func:`constraint_errors` of one
+    state, in one compiled pass when the dense damped solve applies (N <= DENSE_MAX_VEHICLES)."""
+    r = np.asarray(positions, dtype=float)
+    e = as_edge_array(edges)
+    n, m = r.shape[0], e.shape[0]
+    dense_ok = n <= DENSE_MAX_VEHICLES and damping > 0.0 and m > 0
+    if dense_ok and not (np.any(e[:, 0] == e[:, 1]) or e.min() < 0 or e.max() >= n):
+        return _dense_compiled(
+            r,
+            np.asarray(velocities, dtype=float),
+            np.asarray(applied_forces, dtype=float),
+            1.0 / np.asarray(masses, dtype=float),
+            e,
+            np.asarray(lengths, dtype=float),
+            alpha,
+            beta,
+            gamma,
+            integral,
+            damping,
+            edge_weights,
+        )
+    fc = constraint_forces(
+        r,
+        velocities,
+        masses,
+        e,
+        lengths,
+        applied_forces,
+        alpha,
+        beta,
+        gamma,
+        integral,
+        damping=damping,
+        edge_weights=edge_weights,
+    )
+    c, c_dot = constraint_errors(r, velocities, e, lengths)
+    return fc, c, c_dot
+
+
+def _dense_compiled(
+    r: FloatArray,
+    v: FloatArray,
+    f: FloatArray,
+    w: FloatArray,
+    e: IntArray,
+    d: FloatArray,
+    alpha: float,
+    beta: float,
+    gamma: float,
+    integral: ArrayLike | None,
+    damping: float,
+    edge_weights: ArrayLike | None,
+) -> tuple[FloatArray, FloatArray, FloatArray]:
+    """The dense damped solve by the compiled kernel: ``(f_c, c, c_dot)``."""
+    m = e.shape[0]
+    empty = np.zeros(0)
+    soft = empty if edge_weights is None else _softness(edge_weights, m)
+    integ = empty if integral is None else np.ascontiguousarray(integral, dtype=float).reshape(m)
+    return dense_constraint_forces(
+        np.ascontiguousarray(r),
+        np.ascontiguousarray(v),
+        np.ascontiguousarray(f),
+        np.ascontiguousarray(w),
+        np.ascontiguousarray(e, dtype=np.intp),
+        np.ascontiguousarray(d),
+        float(alpha),
+        float(beta),
+        float(gamma),
+        integ,
+        float(damping),
+        soft,
+    )
 
 
 def _softness(edge_weights: ArrayLike, m: int) -> FloatArray:

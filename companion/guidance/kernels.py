@@ -1,0 +1,251 @@
+"""Compiled (numba) versions of the two hot parts of a guidance tick, for small problems.
+
+A companion's tick is one vehicle with a handful of peers and obstacles: the vectorised numpy
+implementations in :mod:`flow` and :mod:`vrb` are then dominated by per-call overhead (tens of
+small array operations of a few dozen elements each). These kernels do the same arithmetic in
+scalar loops:
+
+* :func:`sphere_chain` - :func:`flow.induced_velocity` when every obstacle is a sphere: the same
+  gates, the same farthest-first / nearest-last order with the same tie-breaks, the same escape
+  policy inside a buffered body;
+* :func:`dense_constraint_forces` - the dense branch of :func:`vrb.constraint_forces` (damped,
+  optionally edge-weighted) together with :func:`vrb.constraint_errors`.
+
+The numpy functions remain the reference; ``tests/test_kernels.py`` checks that both give the same
+numbers (to round-off) on random problems, inside-the-body and degenerate cases included. The
+callers choose the kernel only where it applies (all spheres; dense solve with damping > 0).
+``cache=True``: compiled once per machine into ``__pycache__``.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit
+
+_TINY = 1e-300
+_CENTRE = 1e-24
+MIN_EDGE_LENGTH_M = 1e-9  # the same as vrb.MIN_EDGE_LENGTH_M (checked by a test)
+
+
+@njit(cache=True)
+def sphere_chain(
+    p: np.ndarray,  # (N, 3) vehicle positions
+    vi: np.ndarray,  # (N, 3) vehicle velocities
+    vinf: np.ndarray,  # (N, 3) freestreams
+    op: np.ndarray,  # (M, 3) obstacle centres
+    ov: np.ndarray,  # (M, 3) obstacle velocities
+    bound: np.ndarray,  # (M,) physical radii
+    eps: float,
+    sensing_r: float,
+    sensing_h: float,
+    umin2: float,
+    vesc: float,
+    ramp: float,
+):
+    """Sphere-only :func:`flow.induced_velocity`: returns ``v (N,3), active (N,M), inside (N,M),
+    deflection (N,), order (N,M)`` (the force is ``k_h (v - v_i)``, left to the caller)."""
+    n = p.shape[0]
+    m = op.shape[0]
+    v_out = vinf.copy()
+    active = np.zeros((n, m), dtype=np.bool_)
+    inside = np.zeros((n, m), dtype=np.bool_)
+    order = np.empty((n, m), dtype=np.intp)
+    defl = np.zeros(n)
+    key = np.empty(m)
+    sensed = np.zeros(m, dtype=np.bool_)
+    d = np.empty((m, 3))
+    r2 = np.empty(m)
+    for i in range(n):
+        for j in range(m):
+            dx = p[i, 0] - op[j, 0]
+            dy = p[i, 1] - op[j, 1]
+            dz = p[i, 2] - op[j, 2]
+            d[j, 0] = dx
+            d[j, 1] = dy
+            d[j, 2] = dz
+            rr = dx * dx + dy * dy + dz * dz
+            r2[j] = rr
+            b = bound[j]
+            s = (math.hypot(dx, dy) - b <= sensing_r) and (abs(dz) - b <= sensing_h)
+            sensed[j] = s
+            big_r = b + eps
+            ins = rr < big_r * big_r
+            inside[i, j] = ins
+            if s or ins:
+                key[j] = big_r - math.sqrt(rr)
+            else:
+                key[j] = -np.inf
+        # Order as np.lexsort((z, y, x, key)): key, then x, y, z, then index (stable).
+        for j in range(m):
+            order[i, j] = j
+        for a in range(1, m):
+            cur = order[i, a]
+            k = a - 1
+            while k >= 0:
+                prv = order[i, k]
+                if key[prv] < key[cur]:
+                    break
+                if key[prv] == key[cur]:
+                    if op[prv, 0] < op[cur, 0]:
+                        break
+                    if op[prv, 0] == op[cur, 0]:
+                        if op[prv, 1] < op[cur, 1]:
+                            break
+                        if op[prv, 1] == op[cur, 1]:
+                            if op[prv, 2] <= op[cur, 2]:
+                                break
+                order[i, k + 1] = prv
+                k -= 1
+            order[i, k + 1] = cur
+        vx = vinf[i, 0]
+        vy = vinf[i, 1]
+        vz = vinf[i, 2]
+        for a in range(m):
+            j = order[i, a]
+            if key[j] == -np.inf:
+                continue  # neither sensed nor inside: never applied
+            ux = vx - ov[j, 0]
+            uy = vy - ov[j, 1]
+            uz = vz - ov[j, 2]
+            uu = ux * ux + uy * uy + uz * uz
+            dx = d[j, 0]
+            dy = d[j, 1]
+            dz = d[j, 2]
+            act = (ux * dx + uy * dy + uz * dz) < 0.0
+            if umin2 > 0.0:
+                act = act and uu >= umin2
+            act = act and sensed[j]
+            ins = inside[i, j]
+            act = act or ins
+            if not act:
+                continue
+            active[i, j] = True
+            rr = r2[j]
+            big_r = bound[j] + eps
+            big_r2 = big_r * big_r
+            q = big_r2 / max(rr, big_r2)
+            kk = 0.5 * q * math.sqrt(q)
+            rn = math.sqrt(max(rr, _TINY))
+            nx = dx / rn
+            ny = dy / rn
+            nz = dz / rn
+            if ins and rr < _CENTRE * big_r2:
+                nx = 0.0
+                ny = 0.0
+                nz = 1.0
+            un = ux * nx + uy * ny + uz * nz
+            # F U = (1 + k) U - 3 k (n . U) n
+            fx = (1.0 + kk) * ux - 3.0 * kk * un * nx
+            fy = (1.0 + kk) * uy - 3.0 * kk * un * ny
+            fz = (1.0 + kk) * uz - 3.0 * kk * un * nz
+            if ins:
+                w = min(max((1.0 - math.sqrt(rr / big_r2)) / ramp, 0.0), 1.0)
+                sp = max(math.sqrt(uu), vesc) * w
+                fx = fx * (1.0 - w) + sp * nx
+                fy = fy * (1.0 - w) + sp * ny
+                fz = fz * (1.0 - w) + sp * nz
+            vx = fx + ov[j, 0]
+            vy = fy + ov[j, 1]
+            vz = fz + ov[j, 2]
+        v_out[i, 0] = vx
+        v_out[i, 1] = vy
+        v_out[i, 2] = vz
+        ex = vx - vinf[i, 0]
+        ey = vy - vinf[i, 1]
+        ez = vz - vinf[i, 2]
+        defl[i] = math.sqrt(ex * ex + ey * ey + ez * ez)
+    return v_out, active, inside, defl, order
+
+
+@njit(cache=True)
+def dense_constraint_forces(
+    r: np.ndarray,  # (N, 3) positions
+    v: np.ndarray,  # (N, 3) velocities
+    f: np.ndarray,  # (N, 3) applied forces
+    w: np.ndarray,  # (N,) inverse masses
+    e: np.ndarray,  # (m, 2) edges
+    lengths: np.ndarray,  # (m,)
+    alpha: float,
+    beta: float,
+    gamma: float,
+    integral: np.ndarray,  # (m,) or empty
+    damping: float,  # > 0
+    soft: np.ndarray,  # (m,) extra relative diagonal, or empty
+):
+    """Dense damped VRB solve: ``f_c (N, 3)``, and ``c, c_dot (m,)`` of the same geometry."""
+    n = r.shape[0]
+    m = e.shape[0]
+    u = np.zeros((m, 3))
+    dist = np.empty(m)
+    cdot = np.empty(m)
+    b = np.empty(m)
+    for k in range(m):
+        i = e[k, 0]
+        j = e[k, 1]
+        rx = r[i, 0] - r[j, 0]
+        ry = r[i, 1] - r[j, 1]
+        rz = r[i, 2] - r[j, 2]
+        wx = v[i, 0] - v[j, 0]
+        wy = v[i, 1] - v[j, 1]
+        wz = v[i, 2] - v[j, 2]
+        ax = f[i, 0] * w[i] - f[j, 0] * w[j]
+        ay = f[i, 1] * w[i] - f[j, 1] * w[j]
+        az = f[i, 2] * w[i] - f[j, 2] * w[j]
+        dd = math.sqrt(rx * rx + ry * ry + rz * rz)
+        inv = 1.0 / dd if dd > MIN_EDGE_LENGTH_M else 0.0
+        ux = rx * inv
+        uy = ry * inv
+        uz = rz * inv
+        u[k, 0] = ux
+        u[k, 1] = uy
+        u[k, 2] = uz
+        uv = ux * wx + uy * wy + uz * wz
+        dist[k] = dd
+        cdot[k] = uv
+        b[k] = (
+            -(ux * ax + uy * ay + uz * az)
+            - ((wx * wx + wy * wy + wz * wz) - uv * uv) * inv
+            - 2.0 * alpha * uv
+            - beta * beta * (dd - lengths[k])
+        )
+        if gamma != 0.0 and integral.shape[0] == m:
+            b[k] -= gamma * integral[k]
+    a = np.empty((m, m))
+    trace = 0.0
+    for k in range(m):
+        k0 = e[k, 0]
+        k1 = e[k, 1]
+        for l in range(m):  # noqa: E741
+            l0 = e[l, 0]
+            l1 = e[l, 1]
+            s = 0.0
+            if k0 == l0:
+                s += w[k0]
+            if k0 == l1:
+                s -= w[k0]
+            if k1 == l0:
+                s -= w[k1]
+            if k1 == l1:
+                s += w[k1]
+            a[k, l] = s * (u[k, 0] * u[l, 0] + u[k, 1] * u[l, 1] + u[k, 2] * u[l, 2])
+        trace += a[k, k]
+    mean = trace / m if trace > 0.0 else 1.0
+    if soft.shape[0] == m:
+        for k in range(m):
+            a[k, k] += soft[k] * mean
+    mu = damping * mean
+    for k in range(m):
+        a[k, k] += mu
+    lam = np.linalg.solve(a, b)
+    fc = np.zeros((n, 3))
+    for k in range(m):
+        i = e[k, 0]
+        j = e[k, 1]
+        for c in range(3):
+            x = lam[k] * u[k, c]
+            fc[i, c] += x
+            fc[j, c] -= x
+    c_err = dist - lengths
+    return fc, c_err, cdot
