@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import argparse
 import collections
+import dataclasses
 import json
 import logging
 import math
@@ -45,7 +46,7 @@ from companion.guidance.flow import ObstacleSet
 from companion.guidance.law import formation_command
 from companion.guidance.reference import trajectory_from_dict
 from companion.guidance.rotations import quat_to_dcm
-from companion.guidance.setpoints import setpoints_from_force
+from companion.guidance.setpoints import SETPOINT_MODES, setpoints_from_force
 from companion.guidance.tracking import ObstacleTracker, TrackerConfig
 from companion.mission import Membership, MissionTimeline, Phase, formation_reference
 from companion.scenario import Scenario, load_scenario
@@ -57,7 +58,7 @@ MAV_LANDED_ON_GROUND = 1
 #: state at the tick rate, the rest of PX4's onboard set off (it only costs parsing time).
 STREAMS_HZ = {
     32: 50.0,  # LOCAL_POSITION_NED
-    31: 50.0,  # ATTITUDE_QUATERNION
+    31: 10.0,  # ATTITUDE_QUATERNION (only published to peers; no control loop uses it)
     30: 0.0,  # ATTITUDE (100 Hz by default)
     33: 0.0,  # GLOBAL_POSITION_INT
     74: 0.0,  # VFR_HUD
@@ -147,7 +148,9 @@ class Companion:
             self.bus.subscribe_liveliness(on_join=self._on_join, on_leave=self._on_leave)
             self.bus.subscribe_detections(self._on_detections, include_local=True)
             self.bus.declare_alive(self.vid)
-        self.event("start", fc=cfg.fc, epoch=cfg.epoch_s, scenario=sc.name)
+        self.event(
+            "start", fc=cfg.fc, epoch=cfg.epoch_s, scenario=sc.name, setpoint_mode=sc.setpoints.mode
+        )
 
     # --- events and bus callbacks (zenoh threads) ------------------------------------------
     def event(self, kind: str, **fields) -> None:
@@ -531,7 +534,18 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--zenoh-mode", default="peer", choices=("peer", "client"))
     ap.add_argument("--zenoh-listen", action="append", default=[], help="endpoint to listen on")
     ap.add_argument("--zenoh-connect", action="append", default=[], help="endpoint to connect to")
+    ap.add_argument("--zenoh-tls-root-ca", help="PEM file: CA that signs the swarm's certificates")
+    ap.add_argument("--zenoh-tls-cert", help="PEM file: this companion's certificate (tls/ links)")
+    ap.add_argument("--zenoh-tls-key", help="PEM file: the private key of --zenoh-tls-cert")
+    ap.add_argument(
+        "--zenoh-tls-mutual", action="store_true", help="mutual TLS: present and require certs"
+    )
     ap.add_argument("--no-zenoh", action="store_true", help="fly alone, without the swarm bus")
+    ap.add_argument(
+        "--setpoint-mode",
+        choices=SETPOINT_MODES,
+        help="override the scenario's setpoints.mode (default: the scenario's)",
+    )
     ap.add_argument(
         "--home",
         default="47.397742,8.545594,488.0",
@@ -550,14 +564,25 @@ def main(argv: list[str] | None = None) -> int:
         stream=sys.stderr,
     )
     sc = load_scenario(args.config)
+    if args.setpoint_mode is not None:
+        sc = dataclasses.replace(
+            sc, setpoints=dataclasses.replace(sc.setpoints, mode=args.setpoint_mode)
+        )
     bus = None
     if not args.no_zenoh:
-        bus = BusConfig(
-            swarm=args.swarm,
-            mode=args.zenoh_mode,
-            listen=tuple(args.zenoh_listen),
-            connect=tuple(args.zenoh_connect),
-        )
+        try:
+            bus = BusConfig(
+                swarm=args.swarm,
+                mode=args.zenoh_mode,
+                listen=tuple(args.zenoh_listen),
+                connect=tuple(args.zenoh_connect),
+                tls_root_ca=args.zenoh_tls_root_ca,
+                tls_cert=args.zenoh_tls_cert,
+                tls_key=args.zenoh_tls_key,
+                tls_mutual=args.zenoh_tls_mutual,
+            )
+        except ValueError as exc:
+            raise SystemExit(f"flowswarm-companion: {exc}") from exc
     cfg = CompanionConfig(
         scenario=sc,
         vehicle_id=args.id,

@@ -71,7 +71,8 @@ class OwnState:
 
     @property
     def valid(self) -> bool:
-        return bool(np.all(np.isfinite(self.position_m)) and np.all(np.isfinite(self.velocity_mps)))
+        # a sum is finite only if every term is (NaN and inf propagate); cheaper than isfinite
+        return math.isfinite(float(self.position_m.sum()) + float(self.velocity_mps.sum()))
 
     @property
     def in_air(self) -> bool:
@@ -250,13 +251,12 @@ class AutopilotLink:
             st.base_mode = int(msg.base_mode)
             st.armed = bool(msg.base_mode & MAV.MAV_MODE_FLAG_SAFETY_ARMED)
         elif mtype == "LOCAL_POSITION_NED":
-            pos = frames.ned_to_enu([msg.x, msg.y, msg.z])
-            vel = frames.ned_to_enu([msg.vx, msg.vy, msg.vz])
-            if not (np.all(np.isfinite(pos)) and np.all(np.isfinite(vel))):
+            if not math.isfinite(msg.x + msg.y + msg.z + msg.vx + msg.vy + msg.vz):
                 self._count("non_finite_telemetry")
                 return
             if self.origin_offset_enu_m is None:  # shared frame not known yet
                 return
+            pos, vel = frames.ned_to_enu([[msg.x, msg.y, msg.z], [msg.vx, msg.vy, msg.vz]])
             st.position_m = pos + self.origin_offset_enu_m
             st.velocity_mps, st.position_time_s = vel, now
         elif mtype == "GPS_GLOBAL_ORIGIN" and self.swarm_origin is not None:
@@ -267,11 +267,10 @@ class AutopilotLink:
                 return
             self.origin_offset_enu_m = np.asarray(offset, dtype=float)
         elif mtype == "ATTITUDE_QUATERNION":
-            q = frames.quat_ned_frd_to_enu_flu([msg.q1, msg.q2, msg.q3, msg.q4])
-            if not np.all(np.isfinite(q)):
+            if not math.isfinite(msg.q1 + msg.q2 + msg.q3 + msg.q4):
                 self._count("non_finite_telemetry")
                 return
-            st.quaternion_wxyz = q
+            st.quaternion_wxyz = frames.quat_ned_frd_to_enu_flu([msg.q1, msg.q2, msg.q3, msg.q4])
         elif mtype == "EXTENDED_SYS_STATE":
             st.landed_state = int(msg.landed_state)
         elif mtype == "COMMAND_ACK":
@@ -404,20 +403,16 @@ class AutopilotLink:
             self.sent_setpoints += 1
             return True
         mask = TYPE_MASK[sp.mode]
-        pos = frames.enu_to_ned(np.nan_to_num(sp.position_m[i] - self._offset(), nan=0.0))
-        vel = frames.enu_to_ned(np.nan_to_num(sp.velocity_mps[i], nan=0.0))
-        acc = frames.enu_to_ned(np.nan_to_num(sp.acceleration_mps2[i], nan=0.0))
+        rows = np.array(
+            [sp.position_m[i] - self._offset(), sp.velocity_mps[i], sp.acceleration_mps2[i]]
+        )
+        used = [not mask & _IGNORE_POS, not mask & _IGNORE_VEL, not mask & _IGNORE_ACC]
         yaw = float(frames.yaw_enu_to_ned(sp.yaw_rad[i]))
-        used = []
-        if not mask & _IGNORE_POS:
-            used.append(sp.position_m[i])
-        if not mask & _IGNORE_VEL:
-            used.append(sp.velocity_mps[i])
-        if not mask & _IGNORE_ACC:
-            used.append(sp.acceleration_mps2[i])
-        if not (all(np.all(np.isfinite(u)) for u in used) and math.isfinite(yaw)):
+        if not (math.isfinite(float(rows[used].sum())) and math.isfinite(yaw)):
             self._count("non_finite_setpoint")
             return False
+        # the fields the mask ignores are NaN in the batch; MAVLink gets 0 there
+        pos, vel, acc = frames.enu_to_ned(np.where(np.isnan(rows), 0.0, rows))
         self.master.mav.set_position_target_local_ned_send(
             t_ms,
             self.target_system,

@@ -24,6 +24,7 @@ from pathlib import Path
 import numpy as np
 
 from companion.guidance.law import Formation
+from companion.guidance.setpoints import SETPOINT_MODES
 from companion.mission import MissionTimeline
 from companion.scenario import Scenario, load_scenario
 
@@ -106,7 +107,10 @@ class Launch:
         autopilot: str = "px4",
         base_port: int | None = None,
         startup_margin_s: float = 6.0,
+        setpoint_modes: str | dict[int, str] | None = None,
     ):
+        """``setpoint_modes``: one mode for every companion, or a mode per vehicle id (the
+        others fly the scenario's ``setpoints.mode``); None: the scenario's."""
         self.scenario_path = str(scenario)
         self.sc: Scenario = load_scenario(scenario)
         self.out = Path(out_dir)
@@ -117,6 +121,9 @@ class Launch:
         self.sim_zenoh = f"tcp/127.0.0.1:{free_tcp_port()}"
         self.timeline = MissionTimeline.from_dict(self.sc.raw.get("mission"), self.sc.duration_s)
         self.startup_margin_s = startup_margin_s
+        if isinstance(setpoint_modes, str):
+            setpoint_modes = dict.fromkeys(range(self.n), setpoint_modes)
+        self.setpoint_modes: dict[int, str] = dict(setpoint_modes or {})
         self.procs = Procs(companions={})
         self.epoch: float | None = None
         self._logs: list = []
@@ -178,7 +185,7 @@ class Launch:
             "--out",
             str(self.out),
             "-v",
-        ]
+        ] + (["--setpoint-mode", self.setpoint_modes[k]] if k in self.setpoint_modes else [])
 
     def start_companion(self, k: int) -> subprocess.Popen:
         p = self._spawn(self.companion_args(k), f"companion_{k}.log")
@@ -417,7 +424,9 @@ def print_results(r: dict, out=sys.stdout) -> None:
 
 def up(args: argparse.Namespace) -> int:
     out = Path(args.out)
-    launch = Launch(args.scenario, out, autopilot=args.autopilot)
+    launch = Launch(
+        args.scenario, out, autopilot=args.autopilot, setpoint_modes=args.setpoint_mode
+    )
     print(
         f"flowswarm up: {launch.sc.name}, {launch.n} vehicles ({args.autopilot}), MAVLink UDP "
         f"{launch.base_port}..{launch.base_port + launch.n - 1}, Zenoh {launch.sim_zenoh}, "
@@ -457,6 +466,11 @@ def main(argv: list[str] | None = None) -> int:
     p_up.add_argument("scenario", help="configs/<scenario>.yaml or a bare scenario name")
     p_up.add_argument("--out", default="runs/up", help="output folder (default runs/up)")
     p_up.add_argument("--autopilot", choices=("px4", "ardupilot"), default="px4")
+    p_up.add_argument(
+        "--setpoint-mode",
+        choices=SETPOINT_MODES,
+        help="every companion's setpoint mode (default: the scenario's setpoints.mode)",
+    )
     args = ap.parse_args(argv)
     if args.cmd == "up":
         return up(args)
