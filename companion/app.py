@@ -210,7 +210,17 @@ class Companion:
                     self.counters.late_ticks += 1
                     next_tick = now  # do not try to catch up a backlog
                 t0 = time.perf_counter()
-                self.tick()
+                try:
+                    self.tick()
+                except LinkError:
+                    raise
+                except Exception as exc:  # noqa: BLE001 - a bad tick must not end the flight
+                    # No setpoint this tick: the autopilot holds the last one, and its
+                    # offboard-loss failsafe takes over if the ticks keep failing.
+                    self.counters.reject("tick_error")
+                    if self._once("tick_error_event", 2.0):
+                        log.exception("tick failed")
+                        self.event("error", message=f"tick: {type(exc).__name__}: {exc}")
                 self._records["tick_ms"].append((time.perf_counter() - t0) * 1e3)
                 self._records["late_ms"].append(max(lateness, 0.0) * 1e3)
                 next_tick += self.tick_s

@@ -70,3 +70,39 @@ def test_membership_is_decided_by_ids_alone():
     assert a.changes == 3
     with pytest.raises(ValueError):
         a.formation_for([0, 8])
+
+
+def test_every_subset_of_the_delta_gives_a_formation_that_flies():
+    """Peers join one by one and leave in any order: every member subset of delta8 (collinear
+    ones included, e.g. three vehicles of one row) has a formation, and Algorithm 1 gives finite
+    forces that hold its distances (a companion once crashed on a collinear subset)."""
+    import itertools
+
+    from companion.guidance.flow import ObstacleSet
+    from companion.guidance.law import LawGains, formation_command
+    from companion.guidance.vrb import formation_rms_error
+
+    slots = load_formation("delta8")
+    traj = trajectory_from_dict({"kind": "hover", "position_m": [0.0, 0.0, 10.0]})
+    ref = traj(0.0)
+    m = Membership(slots)
+    collinear = 0
+    rng = np.random.default_rng(0)
+    for k in range(2, 9):
+        for members in itertools.combinations(range(8), k):
+            f = m.formation_for(members)
+            s = f.slots_local_m
+            if np.linalg.matrix_rank(s - s[0], tol=1e-6) <= 1:
+                collinear += 1
+                assert f.edges.shape[0] == k * (k - 1) // 2  # every pair
+            r = ref.position + s + rng.normal(scale=0.2, size=s.shape)
+            out = formation_command(
+                ref, r, np.zeros_like(r), np.ones(k), f, ObstacleSet.empty(), LawGains()
+            )
+            assert np.all(np.isfinite(out.f_cmd))
+            # the constraint force reduces the distance errors (points along -grad of sum c^2)
+            step = r + 1e-3 * out.f_c
+            assert formation_rms_error(step, f.edges, f.lengths) <= formation_rms_error(
+                r, f.edges, f.lengths
+            ) + 1e-9
+    assert collinear > 0  # the delta has collinear rows: the case is exercised

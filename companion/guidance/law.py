@@ -17,6 +17,7 @@ slot assignment in :class:`Formation` and the constraint integral). ENU (z up), 
 
 from __future__ import annotations
 
+import itertools
 from dataclasses import dataclass
 
 import numpy as np
@@ -126,7 +127,18 @@ class Formation:
     def from_slots(cls, slots_local_m: np.ndarray) -> Formation:
         """The formation with vehicle i in slot ``slots_local_m[i]``."""
         s = np.asarray(slots_local_m, dtype=float)
-        edges = as_edge_array(rigid_edges_for_slots(s)) if s.shape[0] > 1 else np.zeros((0, 2), int)
+        n = s.shape[0]
+        if n < 2:
+            edges = np.zeros((0, 2), dtype=np.intp)
+        else:
+            try:
+                edges = as_edge_array(rigid_edges_for_slots(s))
+            except ValueError:
+                # (Nearly) collinear slots, e.g. the members left of a delta after departures
+                # or while peers join one by one: no triangle to build on. Every pairwise
+                # distance then fixes the line of vehicles (its spin about itself moves no
+                # point); the damped VRB solve takes the redundant constraints.
+                edges = as_edge_array(list(itertools.combinations(range(n), 2)))
         return cls(s, edges, edge_lengths(s, edges))
 
 
