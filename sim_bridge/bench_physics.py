@@ -76,15 +76,20 @@ def bench_physics(
     }
 
 
-def bench_rows() -> list[tuple[str, str, str, str]]:
-    """Rows ``(benchmark, size, time/call, target)`` for ``companion.bench``'s table: one kernel
-    step (all vehicles) at 1 kHz for 1, 8 and 64 vehicles, with the multiple of real time."""
+def bench_rows(sizes: tuple[int, ...] = (1, 8, 64), steps: int = 10_000) -> list[dict]:
+    """Rows for ``companion.bench``'s table, as dicts ``name, size, value, unit, target``: for
+    each size, one kernel step (all vehicles) at 1 kHz (``value`` in seconds) and the multiple of
+    real time (need >= 100x for 8 vehicles). ``steps`` kernel steps up to 8 vehicles, a fifth of
+    them above."""
     rows = []
-    for n in (1, 8, 64):
-        r = bench_physics(n, steps=10_000 if n <= 8 else 2_000)
-        target = f"{r['realtime_factor']:.0f}x real time" + (" (need >= 100x)" if n == 8 else "")
-        rows.append(("sim physics+flight stack 1 kHz step", f"{n} vehicles",
-                     f"{r['us_per_step']:.2f} us", target))
+    for n in sizes:
+        r = bench_physics(n, steps=steps if n <= 8 else max(steps // 5, 20))
+        size = f"{n} vehicle" + ("s" if n != 1 else "")
+        rows.append({"name": "sim physics+flight stack 1 kHz step", "size": size,
+                     "value": r["us_per_step"] * 1e-6, "unit": "s", "target": ""})
+        rows.append({"name": "sim physics+flight stack speed", "size": size,
+                     "value": r["realtime_factor"], "unit": "x real time",
+                     "target": ">= 100x" if n == 8 else ""})
     return rows
 
 
