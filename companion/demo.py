@@ -1,10 +1,14 @@
-"""The point-mass demo (``make demo``): the paper's point-mass cases flown by the guidance core.
+"""The paper's section III cases in the fast batch mode (``make batch``): the guidance core and
+the simulated vehicles in one process, no sockets.
 
 1. one point mass past a moving doublet (sphere);
 2. one point mass past a moving, tilted triaxial ellipsoid (exact Lamb flow);
-3. the 8-vehicle delta forming up from random starts and re-orienting, no obstacles;
-4. the 8-vehicle delta through Table 3's two moving obstacles, noisy sensing + Kalman filter;
-5. case 4 again with Table 2 quadcopters under the emulated PX4-style flight stack (batch).
+3. the Table 2 quadcopter on the figure-eight past a stationary and a moving obstacle
+   (trajectory, clearance, reference against actual states);
+4. the 8-vehicle delta forming up from random starts and re-orienting, no obstacles, point
+   masses, and again as quadcopters (trajectories, the 18 distances, attitudes);
+5. the 8-vehicle delta through Table 3's two moving obstacles, noisy sensing + Kalman filter,
+   point masses and quadcopters under the emulated PX4-style flight stack.
 
 Writes PNG figures and ``results.json`` into ``--out`` and prints a results table.
 """
@@ -24,7 +28,9 @@ from sim_bridge.batch import RunRecord, run_batch
 DEMO_RUNS = (
     ("point_mass_doublet", "point_mass"),
     ("point_mass_ellipsoid", "point_mass"),
+    ("single_figure_eight", "quadcopter"),
     ("delta_formup", "point_mass"),
+    ("delta_formup", "quadcopter"),
     ("paper_delta_obstacles", "point_mass"),
     ("paper_delta_obstacles", "quadcopter"),
 )
@@ -71,7 +77,13 @@ def print_table(rows: list[dict], out=sys.stdout) -> None:
 def run(out_dir: str | Path = "runs/demo", runs=DEMO_RUNS, seed: int = 0) -> list[dict]:
     """Fly ``runs`` ((scenario, model) pairs), write figures and results.json into ``out_dir``;
     returns the rows."""
-    from sim_bridge.plots import plot_clearance, plot_distances, plot_trajectories
+    from sim_bridge.plots import (
+        plot_attitudes,
+        plot_clearance,
+        plot_distances,
+        plot_states,
+        plot_trajectories,
+    )
 
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
@@ -86,6 +98,10 @@ def run(out_dir: str | Path = "runs/demo", runs=DEMO_RUNS, seed: int = 0) -> lis
             plot_clearance(rec, out / f"{stem}_clearance.png")
         if len(rec.edges):
             plot_distances(rec, out / f"{stem}_distances.png")
+        if model == "quadcopter":
+            plot_attitudes(rec, out / f"{stem}_attitudes.png")
+        if sc.n_vehicles == 1:
+            plot_states(rec, out / f"{stem}_states.png")
         rows.append(summarise(rec))
     (out / "results.json").write_text(json.dumps(rows, indent=2) + "\n")
     return rows

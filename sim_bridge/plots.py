@@ -125,3 +125,40 @@ def plot_attitudes(rec: RunRecord, path: Path) -> Path:
     fig.savefig(path, dpi=110)
     plt.close(fig)
     return path
+
+
+def plot_states(rec: RunRecord, path: Path, vehicle: int = 0) -> Path:
+    """Reference against actual states of one vehicle: x, y, z position, speed, and attitude
+    (the paper's single-quadcopter figure)."""
+    from companion.guidance.rotations import quat_to_euler
+
+    p, r = rec.position_m[:, vehicle], rec.reference_m[:, vehicle]
+    fig, axes = plt.subplots(3, 2, figsize=(11, 8), sharex=True)
+    for a in range(3):
+        ax = axes[a, 0]
+        ax.plot(rec.t_s, r[:, a], "k--", lw=1.0, label="reference")
+        ax.plot(rec.t_s, p[:, a], lw=1.1, label="actual")
+        ax.set_ylabel("xyz"[a] + " (m)")
+        ax.grid(alpha=0.3)
+    axes[0, 0].legend(fontsize=8)
+    axes[0, 0].set_title(f"{rec.scenario}: vehicle {vehicle + 1} position (ENU)")
+    err = np.linalg.norm(p - r, axis=1)
+    axes[0, 1].plot(rec.t_s, err, lw=1.0)
+    axes[0, 1].set_ylabel("|r - r_d| (m)")
+    axes[0, 1].set_title("tracking error (grows while avoiding)")
+    axes[0, 1].grid(alpha=0.3)
+    axes[1, 1].plot(rec.t_s, np.linalg.norm(rec.velocity_mps[:, vehicle], axis=1), lw=1.0)
+    axes[1, 1].set_ylabel("speed (m/s)")
+    axes[1, 1].grid(alpha=0.3)
+    eul = np.degrees(quat_to_euler(rec.attitude_wxyz[:, vehicle]))
+    for a, name in enumerate(("roll", "pitch", "yaw")):
+        axes[2, 1].plot(rec.t_s, eul[:, a], lw=0.9, label=name)
+    axes[2, 1].set_ylabel("attitude (deg)")
+    axes[2, 1].legend(fontsize=8)
+    axes[2, 1].grid(alpha=0.3)
+    axes[2, 0].set_xlabel("t (s)")
+    axes[2, 1].set_xlabel("t (s)")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
