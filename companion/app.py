@@ -143,7 +143,8 @@ class Companion:
         )
         self.bus: SwarmBus | None = None
         if cfg.bus is not None:
-            self.bus = SwarmBus(cfg.bus, self.vid, max_age_s=cfg.max_peer_age_s)
+            # pull mode: peer states and detections are handled here, once per tick (_peers)
+            self.bus = SwarmBus(cfg.bus, self.vid, max_age_s=cfg.max_peer_age_s, pull=True)
             self.bus.subscribe_states()
             self.bus.subscribe_liveliness(on_join=self._on_join, on_leave=self._on_leave)
             self.bus.subscribe_detections(self._on_detections, include_local=True)
@@ -269,6 +270,8 @@ class Companion:
 
     def tick(self) -> None:
         self.link.poll(0.0)
+        if self.bus is not None:
+            self.bus.poll()  # peers' states and detections that arrived since the last tick
         self.counters.ticks += 1
         tau = self.tau()
         phase = self.timeline.phase(tau)
@@ -318,7 +321,7 @@ class Companion:
     def _peers(self) -> dict[int, wire.VehicleState]:
         if self.bus is None:
             return {}
-        snap = self.bus.peers_snapshot(time.time())
+        snap = self.bus.peers_snapshot(time.time())  # (bus.poll() ran at the top of the tick)
         alive = self.bus.alive_peers()
         peers = {}
         for vid, s in snap.items():

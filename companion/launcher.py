@@ -106,7 +106,7 @@ class Launch:
         out_dir: str | Path,
         autopilot: str = "px4",
         base_port: int | None = None,
-        startup_margin_s: float = 6.0,
+        startup_margin_s: float | None = None,
         setpoint_modes: str | dict[int, str] | None = None,
     ):
         """``setpoint_modes``: one mode for every companion, or a mode per vehicle id (the
@@ -120,7 +120,12 @@ class Launch:
         self.base_port = base_port or free_udp_block(self.n)
         self.sim_zenoh = f"tcp/127.0.0.1:{free_tcp_port()}"
         self.timeline = MissionTimeline.from_dict(self.sc.raw.get("mission"), self.sc.duration_s)
-        self.startup_margin_s = startup_margin_s
+        # Mission time 0 is this far after the launch: every process must be up by then. A
+        # companion spends about 2 CPU-s starting (imports: scipy, filterpy, numba, zenoh), so
+        # with N of them on this 2-core machine the last one is ready after about N s. Late
+        # starts eat into the form-up (measured: companions up at tau = 4 s with 6 s of margin
+        # on a loaded machine left the delta 3 m low when Table 3's obstacles arrived).
+        self.startup_margin_s = 3.0 + self.n if startup_margin_s is None else startup_margin_s
         if isinstance(setpoint_modes, str):
             setpoint_modes = dict.fromkeys(range(self.n), setpoint_modes)
         self.setpoint_modes: dict[int, str] = dict(setpoint_modes or {})

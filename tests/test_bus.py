@@ -441,3 +441,43 @@ def test_callbacks_and_snapshot_reads_from_two_threads(bus_factory):
     assert wait_until(lambda: a.received["state"] > 1)
     assert publish_until(b, a, 2)
     assert reads[0] > 0 and sum(a.rejected.values()) == 0
+
+
+def test_pull_mode_handles_samples_on_the_callers_thread(bus_factory):
+    """pull=True: nothing is handled until poll(); then every waiting state and detection batch
+    goes through the same checks and callbacks, on the calling thread; a full ring is counted."""
+    import threading
+
+    vehicle = bus_factory.bus(1, pull=True, pull_capacity=8)
+    peer = bus_factory.bus(2, connect=[vehicle.endpoint])
+    threads: list[int] = []
+    batches: list[DetectionBatch] = []
+    vehicle.subscribe_states(lambda s: threads.append(threading.get_ident()))
+    vehicle.subscribe_detections(batches.append)
+    batch = DetectionBatch(2, 1.0, [3], [[1.0, 2.0, 3.0]], [[1.0, 1.0, 1.0]], [[1, 0, 0, 0]])
+    seq = [0]
+
+    def step():
+        peer.publish_state(make_state(2, seq[0]))
+        peer.publish_detections(batch)
+        seq[0] += 1
+        vehicle.poll()
+        return 2 in vehicle.peers_snapshot() and batches
+
+    assert wait_until(step, 3.0, 0.02)
+    assert set(threads) == {threading.get_ident()}
+    assert batches[0] == batch
+    # samples wait in the ring until polled: the snapshot does not move without poll()
+    before = vehicle.peers_snapshot()[2].seq
+    for k in range(5):
+        peer.publish_state(make_state(2, seq[0] + k))
+    time.sleep(0.2)
+    assert vehicle.peers_snapshot()[2].seq == before
+    assert vehicle.poll() == 5 and vehicle.peers_snapshot()[2].seq == seq[0] + 4
+    # more than the ring holds: the newest survive, and the overflow is counted
+    for k in range(20):
+        peer.publish_state(make_state(2, seq[0] + 10 + k))
+    time.sleep(0.3)
+    assert vehicle.poll() == 8
+    assert vehicle.peers_snapshot()[2].seq == seq[0] + 29
+    assert vehicle.rejected["ring_overflow"] == 1

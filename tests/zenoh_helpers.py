@@ -103,7 +103,9 @@ class BusFactory:
     ) -> SwarmBus:
         """An open :class:`SwarmBus` listening on ``<proto>/127.0.0.1:<free port>`` (``max_age_s``
         and ``clock`` go to the bus, the other keywords to :class:`BusConfig`)."""
-        bus_kw = {k: kwargs.pop(k) for k in ("max_age_s", "clock") if k in kwargs}
+        bus_kw = {
+            k: kwargs.pop(k) for k in ("max_age_s", "clock", "pull", "pull_capacity") if k in kwargs
+        }
 
         def make(endpoint: str | None) -> SwarmBus:
             cfg = BusConfig(
