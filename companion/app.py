@@ -120,6 +120,7 @@ class Companion:
         self._detections: collections.deque = collections.deque(maxlen=1000)
         self._ghosts: dict[int, tuple[np.ndarray, float]] = {}  # id -> (position, since tau)
         self._last_peers: dict[int, wire.VehicleState] = {}
+        self._tracker_updates = 0
         self._lock = threading.Lock()
         self._stop = threading.Event()
         self._seq = 0
@@ -240,7 +241,11 @@ class Companion:
             ticks=self.counters.ticks,
             late_ticks=self.counters.late_ticks,
             cpu_s=round(time.process_time(), 3),
-            wall_s=round(time.monotonic() - self._t_start, 3),
+            run_s=round(time.monotonic() - self._t_start, 3),
+            bus_received=None if self.bus is None else self.bus.received,
+            bus_rejected=None if self.bus is None else self.bus.rejected,
+            tracker_rejected=self.tracker.rejected,
+            tracker_updates=self._tracker_updates,
         )
         try:
             self._save_records()
@@ -377,6 +382,7 @@ class Companion:
         np.add.at(mean, inv, pos[known])
         mean /= np.bincount(inv, minlength=uniq.size)[:, None]
         t_det = max(b.t_s for b, _ in keep)
+        self._tracker_updates += 1
         self.tracker.update(
             t_det - self.cfg.epoch_s,
             np.concatenate([mean, pos[~known]]),

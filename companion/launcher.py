@@ -331,7 +331,7 @@ def evaluate_run(sc: Scenario, out: Path, epoch: float, timeline: MissionTimelin
                 e = json.loads(line)
                 if e.get("event") == "stop" and "cpu_s" in e:
                     cpu += e["cpu_s"]
-                    wall = max(wall, e["wall_s"])
+                    wall = max(wall, e["run_s"])  # the process's run time
     all_ticks = np.concatenate(ticks) if ticks else np.zeros(0)
     all_loops = np.concatenate(loops) if loops else np.zeros(0)
     results = {
