@@ -125,7 +125,8 @@ class Launch:
         # with N of them on this 2-core machine the last one is ready after about N s. Late
         # starts eat into the form-up (measured: companions up at tau = 4 s with 6 s of margin
         # on a loaded machine left the delta 3 m low when Table 3's obstacles arrived).
-        self.startup_margin_s = 3.0 + self.n if startup_margin_s is None else startup_margin_s
+        auto_margin = max(6.0, 3.0 + self.n)
+        self.startup_margin_s = auto_margin if startup_margin_s is None else startup_margin_s
         if isinstance(setpoint_modes, str):
             setpoint_modes = dict.fromkeys(range(self.n), setpoint_modes)
         self.setpoint_modes: dict[int, str] = dict(setpoint_modes or {})

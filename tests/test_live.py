@@ -18,6 +18,7 @@ import pytest
 import yaml
 
 from companion.config import CONFIG_DIR
+from companion.guidance.setpoints import SETPOINT_MODES
 from companion.launcher import REFORM_THRESHOLD_M, Launch
 
 pytestmark = pytest.mark.live
@@ -33,8 +34,10 @@ def _scenario(tmp: Path, name: str, **changes) -> Path:
     return path
 
 
-def _fly(path: Path, out: Path, autopilot: str = "px4", during=None) -> tuple[dict, Launch]:
-    with Launch(path, out, autopilot=autopilot) as launch:
+def _fly(
+    path: Path, out: Path, autopilot: str = "px4", during=None, setpoint_modes=None
+) -> tuple[dict, Launch]:
+    with Launch(path, out, autopilot=autopilot, setpoint_modes=setpoint_modes) as launch:
         launch.start()
         if during is not None:
             during(launch)
@@ -53,6 +56,7 @@ def _events(out: Path, k: int) -> list[dict]:
     return [json.loads(x) for x in (out / f"vehicle_{k}.events.jsonl").read_text().splitlines()]
 
 
+SETPOINT_MESSAGES = ["SET_ATTITUDE_TARGET", "SET_POSITION_TARGET_LOCAL_NED"]
 FAST = {"takeoff_at_s": 1.0, "offboard_at_s": 5.0, "trajectory_at_s": 18.0}
 
 
@@ -81,11 +85,50 @@ def test_single_vehicle_figure_eight(tmp_path, autopilot):
     ticks = np.load(run / "vehicle_0.ticks.npz")
     assert ticks["position"].shape[1] == 3 and np.isfinite(ticks["compute_ms"]).all()
     assert (run / "trajectories.png").stat().st_size > 10_000
+    if autopilot == "px4":
+        _batch_agrees_with_live(path, res)
 
 
-def test_table_3_delta_live(tmp_path):
+#: How far a live run's minimum clearance may be from the batch run's of the same scenario file
+#: (measured: 0.01-0.02 m; the live loop adds MAVLink/Zenoh latency and a jittery 50 Hz tick).
+BATCH_LIVE_CLEARANCE_TOL_M = 0.2
+
+
+def _batch_agrees_with_live(path: Path, live: dict) -> None:
+    """The fast batch mode (same guidance code, same simulated vehicle and flight stack, no
+    sockets or processes) flies the same scenario file to the same outcome as the live system."""
+    from companion.scenario import load_scenario
+    from sim_bridge.batch import run_batch
+
+    rec = run_batch(load_scenario(path), "quadcopter")
+    assert rec.collisions == live["collisions"]
+    batch_clearance = rec.min_clearance_m
+    assert batch_clearance.shape == (len(live["min_clearance_m"]),)
+    np.testing.assert_allclose(
+        live["min_clearance_m"], batch_clearance, atol=BATCH_LIVE_CLEARANCE_TOL_M
+    )
+
+
+#: The four setpoint modes, two vehicles each, fly Table 3 together in one live run.
+MIXED_MODES = dict(enumerate(2 * SETPOINT_MODES))
+
+
+def test_table_3_delta_live_every_setpoint_mode(tmp_path):
+    """Table 3 live, with vehicles k and k + 4 in the k-th setpoint mode: every mode flies the
+    paper's scenario against the sim over MAVLink (the batch twin is tests/test_setpoints.py)."""
     path = _scenario(tmp_path, "paper_delta_obstacles", mission=FAST)
-    res, _ = _fly(path, tmp_path / "run")
+    out = tmp_path / "run"
+    res, _ = _fly(path, out, setpoint_modes=MIXED_MODES)
+    from pymavlink import mavutil
+
+    for k, mode in MIXED_MODES.items():
+        assert _events(out, k)[0]["setpoint_mode"] == mode
+        log = mavutil.mavlink_connection(str(out / f"vehicle_{k}.tlog"))
+        sent = set()
+        while (msg := log.recv_match(type=SETPOINT_MESSAGES)) is not None:
+            sent.add(msg.get_type())  # only the companion sends these
+        want = SETPOINT_MESSAGES[0] if mode == "attitude_thrust" else SETPOINT_MESSAGES[1]
+        assert sent == {want}, (k, mode, sent)
     assert res["mission_completed"], res
     assert res["collisions"] == 0, res["collision_events"]
     assert all(c > 0.2 for c in res["min_clearance_m"]), res  # measured 0.56-1.5 m
