@@ -8,7 +8,7 @@ PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed-stamp
 OUT    ?= runs/demo
 
-.PHONY: venv demo batch test test-fast lint bench clean
+.PHONY: venv demo batch test test-fast lint bench report clean
 
 venv: $(STAMP)
 
@@ -40,6 +40,11 @@ test-fast: venv lint
 
 bench: venv
 	$(PY) -m companion.bench
+
+# docs/results.md and its figures: the paper's cases, the avoidance-law campaign, the benchmarks
+# (about 15 minutes on 2 cores).
+report: venv
+	MPLBACKEND=Agg $(PY) -m companion.report --out docs
 
 clean:
 	rm -rf $(VENV) runs .pytest_cache .ruff_cache

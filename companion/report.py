@@ -1,0 +1,402 @@
+"""``make report``: regenerate ``docs/results.md`` and its figures from scratch.
+
+One command runs, in this order, and writes everything under ``--out`` (default ``docs``):
+
+1. the paper's section III cases in the fast batch mode (:mod:`companion.demo`): figures in
+   ``OUT/figures/paper/``, the results table, and what the scenario files chose where the paper
+   is silent (their header comments);
+2. the Monte-Carlo campaign of the avoidance laws on the same randomised encounters
+   (:mod:`companion.campaign`): ``OUT/figures/campaign/``, the per-law tables, and a section that
+   says, metric by metric, which law does best (so a loss of the flow field is stated, not hidden);
+3. the benchmark table (:mod:`companion.bench`);
+4. optionally (``--live``) the live system on Table 3 (``flowswarm up``): its results table.
+
+Every section carries the command that made it. Progress goes to stderr.
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime as _dt
+import json
+import os
+import platform
+import shutil
+import subprocess
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+from companion.config import CONFIG_DIR
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def _log(msg: str) -> None:
+    print(f"[report] {msg}", file=sys.stderr, flush=True)
+
+
+def _git_commit() -> str:
+    try:
+        out = subprocess.run(
+            ["git", "-C", str(REPO), "rev-parse", "--short", "HEAD"],
+            capture_output=True,
+            text=True,
+            timeout=10,
+        )
+        dirty = subprocess.run(
+            ["git", "-C", str(REPO), "status", "--porcelain", "--untracked-files=no"],
+            capture_output=True,
+            text=True,
+            timeout=10,
+        )
+        return out.stdout.strip() + (" (with local changes)" if dirty.stdout.strip() else "")
+    except (OSError, subprocess.SubprocessError):
+        return "unknown"
+
+
+def scenario_notes(name: str) -> str:
+    """The header comment of ``configs/<name>.yaml``: what the file chose where the paper is
+    silent, as one paragraph."""
+    lines = []
+    for line in (CONFIG_DIR / f"{name}.yaml").read_text().splitlines():
+        if not line.startswith("#"):
+            break
+        lines.append(line.lstrip("#").strip())
+    return " ".join(x for x in lines if x)
+
+
+def _md_table(head: list[str], rows: list[list[Any]]) -> str:
+    out = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for r in rows:
+        out.append("| " + " | ".join("-" if x is None else str(x) for x in r) + " |")
+    return "\n".join(out)
+
+
+def _rel(path: Path, base: Path) -> str:
+    return os.path.relpath(path, base).replace(os.sep, "/")
+
+
+# ---------------------------------------------------------------------------------- sections
+def paper_section(out: Path, seed: int = 0) -> str:
+    from companion import demo
+
+    fig_dir = out / "figures" / "paper"
+    if fig_dir.exists():
+        shutil.rmtree(fig_dir)
+    _log("paper cases (batch) ...")
+    t0 = time.perf_counter()
+    rows = demo.run(fig_dir, demo.DEMO_RUNS, seed)
+    wall = time.perf_counter() - t0
+    table = _md_table(
+        [
+            "scenario",
+            "model",
+            "N",
+            "M",
+            "collisions",
+            "min clearance (m)",
+            "min separation (m)",
+            "final formation RMS (m)",
+            "x real time",
+        ],
+        [
+            [
+                r["scenario"],
+                r["model"],
+                r["vehicles"],
+                r["obstacles"],
+                r["collisions"],
+                ", ".join(f"{c:.2f}" for c in r["min_clearance_m"]) or None,
+                r["min_separation_m"],
+                f"{r['final_formation_rms_m']:.3g}",
+                f"{r['simulated_s'] / max(r['wall_s'], 1e-9):.0f}",
+            ]
+            for r in rows
+        ],
+    )
+    parts = [
+        "## 1. The paper's section III, reproduced",
+        "",
+        "Command: `make batch` (or `python -m companion.demo --out DIR`), the fast batch mode: the "
+        "companion's guidance code and the simulator's vehicle models in one process, no "
+        "sockets. Point masses as in the paper; the quadcopter runs use Table 2's vehicle under "
+        "the emulated PX4-style flight stack of `sim_bridge` (the same code the live simulator "
+        f"runs). Sensing-noise seed {seed}; {wall:.0f} s of wall time for all runs.",
+        "",
+        table,
+        "",
+        "Clearance is from a vehicle's centre to the obstacle's surface; a collision is the "
+        "vehicle's radius (0.25 m) reaching it. The final formation RMS is the RMS of the 3N-6 "
+        "distance errors at the end of the run.",
+        "",
+        "### What the paper leaves out, and what the scenario files chose",
+        "",
+    ]
+    seen = []
+    for name, _ in demo.DEMO_RUNS:
+        if name in seen:
+            continue
+        seen.append(name)
+        parts.append(f"- **`configs/{name}.yaml`**: {scenario_notes(name)}")
+    parts += ["", "### Figures", ""]
+    for png in sorted(fig_dir.glob("*.png")):
+        parts.append(f"![{png.stem}]({_rel(png, out)})")
+        parts.append("")
+    return "\n".join(parts)
+
+
+def _fmt(x: Any, digits: int = 3) -> str:
+    if x is None:
+        return "-"
+    if isinstance(x, float):
+        return f"{x:.{digits}g}"
+    return str(x)
+
+
+def campaign_section(
+    out: Path, n_encounters: int | None, workers: int, seed: int | None
+) -> tuple[str, dict]:
+    from companion import campaign
+
+    cdir = out / "figures" / "campaign"
+    if cdir.exists():
+        shutil.rmtree(cdir)
+    cdir.mkdir(parents=True)
+    config = CONFIG_DIR / "campaign.yaml"
+    _log("Monte-Carlo campaign ...")
+    t0 = time.perf_counter()
+    result = campaign.run_campaign(
+        config, n_encounters=n_encounters, workers=workers, seed=seed, progress=True
+    )
+    wall = time.perf_counter() - t0
+    campaign.write_outputs(result, cdir)
+    md = campaign.markdown_report(result)
+    # the campaign's own title becomes a sub-heading here
+    md = "\n".join("###" + ln[1:] if ln.startswith("# ") else ln for ln in md.splitlines())
+    cmd = f"python -m companion.campaign --config configs/campaign.yaml --workers {workers}"
+    if n_encounters:
+        cmd += f" --encounters {n_encounters}"
+    parts = [
+        "## 2. Flow-field avoidance against its rivals",
+        "",
+        f"Command: `{cmd} --out DIR` ({wall / 60:.1f} min of wall time here, {workers} worker "
+        "processes). Every law flies exactly the same randomised encounters (seeds recorded in "
+        f"`{_rel(cdir / 'campaign.json', out)}`).",
+        "",
+        md.strip(),
+        "",
+        verdicts(result),
+        "",
+    ]
+    for png in sorted(cdir.glob("*.png")):
+        parts.append(f"![{png.stem}]({_rel(png, out)})")
+        parts.append("")
+    return "\n".join(parts), result
+
+
+#: Metrics of the campaign summary that decide "who does best", and which way is better.
+VERDICT_METRICS = (
+    ("collision_rate", "collision rate", min),
+    ("min_clearance_p1_m", "clearance p1 (m)", max),
+    ("min_clearance_p5_m", "clearance p5 (m)", max),
+    ("min_separation_min_m", "closest vehicle pair (m)", max),
+    ("path_ratio_median", "path-length ratio, median", min),
+    ("rms_jerk_median_mps3", "RMS jerk, median (m/s^3)", min),
+    ("formation_rms_after_median_m", "formation RMS after, median (m)", min),
+    ("reform_time_median_s", "time to re-form, median (s)", min),
+    ("us_per_encounter_tick", "compute per encounter-tick (us)", min),
+)
+
+
+def verdicts(result: dict) -> str:
+    """Metric by metric over all encounters: the best law among the avoiding ones (``none``
+    excluded: it wins path length and jerk by not avoiding), and where the flow field stands.
+    Generated from the numbers, so a loss of the flow field is stated whatever the run says."""
+    allr = result["summary"]["subsets"]["all"]
+    laws = [law for law in allr if law != "none"]
+    rows = []
+    losses = []
+    for key, label, pick in VERDICT_METRICS:
+        vals = {law: allr[law].get(key) for law in laws if allr[law].get(key) is not None}
+        if not vals:
+            continue
+        best = pick(vals, key=vals.get)
+        flow = vals.get("flow")
+        rows.append([label, best, _fmt(vals[best], 3), _fmt(flow, 3)])
+        if flow is not None and best != "flow" and flow != vals[best]:
+            losses.append(f"{label} ({best} {_fmt(vals[best], 3)} against flow {_fmt(flow, 3)})")
+    text = [
+        "### Who does best, metric by metric (generated from the table above)",
+        "",
+        _md_table(["metric", "best avoiding law", "its value", "flow (exact ellipsoids)"], rows),
+        "",
+    ]
+    if losses:
+        text.append("The flow field loses on: " + "; ".join(losses) + ".")
+    else:
+        text.append("The flow field is best or tied on every metric in this run.")
+    return "\n".join(text)
+
+
+def bench_section(out: Path, quick: bool) -> str:
+    _log("benchmarks ...")
+    path = out / "figures" / "bench.json"
+    path.parent.mkdir(parents=True, exist_ok=True)
+    args = [sys.executable, "-m", "companion.bench", "--json", str(path)]
+    if quick:
+        args.append("--quick")
+    proc = subprocess.run(args, capture_output=True, text=True, timeout=1800)
+    if proc.returncode != 0:
+        raise RuntimeError(f"companion.bench failed:\n{proc.stderr[-2000:]}")
+    rows = json.loads(path.read_text())
+    groups: dict[str, list] = {}
+    for r in rows:
+        groups.setdefault(r.get("group", ""), []).append(r)
+    parts = [
+        "## 3. Benchmarks and scaling",
+        "",
+        f"Command: `make bench` (here `python -m companion.bench{' --quick' if quick else ''}`): "
+        "best of repeated timed loops, per call, on this 2-core machine; the same run measures "
+        "every row, the rivals included. Targets are the issues' figures. Nothing timed is "
+        "asserted in the tests.",
+        "",
+    ]
+    for g, rs in groups.items():
+        parts.append(f"**{g}**" if g else "")
+        parts.append("")
+        parts.append(
+            _md_table(
+                ["benchmark", "size", "value", "target"],
+                [
+                    [
+                        r["name"],
+                        r["size"],
+                        f"{_fmt(r['value'], 4)} {r.get('unit', '')}".strip(),
+                        r.get("target") or "",
+                    ]
+                    for r in rs
+                ],
+            )
+        )
+        parts.append("")
+    return "\n".join(parts)
+
+
+def live_section(out: Path) -> str:
+    _log("live system on Table 3 (flowswarm up) ...")
+    run_dir = out / "figures" / "live"
+    if run_dir.exists():
+        shutil.rmtree(run_dir)
+    proc = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "companion.launcher",
+            "up",
+            "paper_delta_obstacles",
+            "--out",
+            str(run_dir),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=900,
+    )
+    res_path = run_dir / "results.json"
+    if not res_path.exists():
+        raise RuntimeError(f"flowswarm up failed:\n{proc.stderr[-2000:]}")
+    res = json.loads(res_path.read_text())
+    keep = {k: v for k, v in res.items() if not isinstance(v, (list, dict)) or k.startswith("min")}
+    # only the figures: the logs of the run stay out of the docs
+    for f in run_dir.iterdir():
+        if f.suffix != ".png" and f.name != "results.json":
+            if f.is_dir():
+                shutil.rmtree(f)
+            else:
+                f.unlink()
+    parts = [
+        "## 4. The live system",
+        "",
+        "Command: `make demo` (`flowswarm up paper_delta_obstacles --out DIR`): the simulator "
+        "and one companion process per vehicle, MAVLink over UDP and Zenoh on loopback, in real "
+        "time.",
+        "",
+        _md_table(["quantity", "value"], [[k, _fmt(v, 4)] for k, v in keep.items()]),
+        "",
+    ]
+    for png in sorted(run_dir.glob("*.png")):
+        parts.append(f"![{png.stem}]({_rel(png, out)})")
+        parts.append("")
+    return "\n".join(parts)
+
+
+def write_report(
+    out: Path,
+    *,
+    n_encounters: int | None = None,
+    workers: int = 2,
+    seed: int | None = None,
+    quick_bench: bool = False,
+    live: bool = False,
+    skip: tuple[str, ...] = (),
+) -> Path:
+    out.mkdir(parents=True, exist_ok=True)
+    t0 = time.perf_counter()
+    sections = []
+    if "paper" not in skip:
+        sections.append(paper_section(out))
+    if "campaign" not in skip:
+        text, _ = campaign_section(out, n_encounters, workers, seed)
+        sections.append(text)
+    if "bench" not in skip:
+        sections.append(bench_section(out, quick_bench))
+    if live:
+        sections.append(live_section(out))
+    now = _dt.datetime.now(_dt.UTC).strftime("%Y-%m-%d %H:%M UTC")
+    head = [
+        "# flowswarm: results",
+        "",
+        f"Generated by `make report` on {now} from commit {_git_commit()}, on "
+        f"{platform.machine()} with {os.cpu_count()} cores, Python {platform.python_version()}. "
+        f"Total {(time.perf_counter() - t0) / 60:.1f} min. Do not edit by hand: regenerate.",
+        "",
+    ]
+    path = out / "results.md"
+    path.write_text("\n".join(head + sections) + "\n")
+    _log(f"wrote {path}")
+    return path
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(
+        prog="python -m companion.report", description=__doc__.split("\n")[0]
+    )
+    ap.add_argument("--out", default="docs", help="output folder (default docs)")
+    ap.add_argument("--encounters", type=int, help="campaign encounters (default: the config's)")
+    ap.add_argument("--workers", type=int, default=2, help="campaign worker processes")
+    ap.add_argument("--seed", type=int, help="campaign master seed (default: the config's)")
+    ap.add_argument("--quick-bench", action="store_true", help="make bench --quick")
+    ap.add_argument("--live", action="store_true", help="also fly the live system (~2 min)")
+    ap.add_argument(
+        "--skip",
+        action="append",
+        default=[],
+        choices=("paper", "campaign", "bench"),
+        help="leave a section out (repeatable)",
+    )
+    a = ap.parse_args(argv)
+    write_report(
+        Path(a.out),
+        n_encounters=a.encounters,
+        workers=a.workers,
+        seed=a.seed,
+        quick_bench=a.quick_bench,
+        live=a.live,
+        skip=tuple(a.skip),
+    )
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
