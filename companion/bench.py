@@ -96,6 +96,7 @@ class BenchConfig:
     sim_cpu_s: float = 10.0  # the real-time simulator subprocess (0: no row)
     latency_s: float = 5.0  # Zenoh latency recording window (0: no row)
     latency_rate_hz: float = 50.0
+    stack_cpu_s: float = 15.0  # whole-stack CPU window in a live Table 3 flight (0: no row)
 
     @classmethod
     def quick(cls) -> BenchConfig:
@@ -108,6 +109,7 @@ class BenchConfig:
             batch_repeat=1,
             sim_cpu_s=5.0,
             latency_s=3.0,
+            stack_cpu_s=10.0,
         )
 
 
@@ -692,6 +694,75 @@ def zenoh_latency_rows(cfg: BenchConfig, ended: list[int] | None = None) -> list
 # ------------------------------------------------------------------------------------------------
 
 
+def _cpu_ticks(pid: int) -> int:
+    """utime + stime of process ``pid`` (all its threads), in clock ticks (Linux /proc)."""
+    with open(f"/proc/{pid}/stat") as f:
+        fields = f.read().rsplit(")", 1)[1].split()
+    return int(fields[11]) + int(fields[12])
+
+
+def stack_cpu_rows(cfg: BenchConfig) -> list[Row]:
+    """The whole live stack on Table 3: the simulator and 8 companion processes (MAVLink over
+    UDP, Zenoh peers, setpoints at 50 Hz), CPU of every process over ``stack_cpu_s`` of the
+    trajectory phase (after start-up, before landing), from /proc. Every process is stopped."""
+    import tempfile
+
+    import yaml
+
+    from companion.config import CONFIG_DIR
+    from companion.launcher import Launch
+
+    group = "whole stack, live"
+    d = yaml.safe_load((CONFIG_DIR / "paper_delta_obstacles.yaml").read_text())
+    d["vehicle"] = str(CONFIG_DIR / d.get("vehicle", "vehicles/quad_table2.yaml"))
+    d["mission"] = {"takeoff_at_s": 1.0, "offboard_at_s": 5.0, "trajectory_at_s": 18.0}
+    d["duration_s"] = 20.0 + cfg.stack_cpu_s
+    hz = os.sysconf("SC_CLK_TCK")
+    with tempfile.TemporaryDirectory(prefix="flowswarm-bench-") as tmp:
+        path = Path(tmp) / "stack.yaml"
+        path.write_text(yaml.safe_dump(d))
+        with Launch(path, Path(tmp) / "run") as launch:
+            launch.start()
+            while launch.tau() < 20.0:  # trajectory phase, 2 s in
+                time.sleep(0.1)
+            procs = {"sim": [launch.procs.sim]} | {
+                "companions": list(launch.procs.companions.values())
+            }
+            pids = {k: [p.pid for p in v] for k, v in procs.items()}
+            t0 = time.monotonic()
+            a = {k: sum(_cpu_ticks(p) for p in v) for k, v in pids.items()}
+            time.sleep(cfg.stack_cpu_s)
+            b = {k: sum(_cpu_ticks(p) for p in v) for k, v in pids.items()}
+            span = time.monotonic() - t0
+    share = {k: 100.0 * (b[k] - a[k]) / hz / span for k in a}
+    n = len(pids["companions"])
+    return [
+        Row(
+            group,
+            "simulator (8 vehicles, 1 kHz physics)",
+            "50 Hz setpoints",
+            share["sim"],
+            UNIT_CORE,
+        ),
+        Row(group, "companions, sum", f"{n} processes", share["companions"], UNIT_CORE),
+        Row(
+            group,
+            "companions, each (mean)",
+            "1 + 7 peers",
+            share["companions"] / max(n, 1),
+            UNIT_CORE,
+        ),
+        Row(
+            group,
+            "whole stack",
+            f"sim + {n} companions",
+            share["sim"] + share["companions"],
+            UNIT_CORE,
+            "< 100 % (one core)",
+        ),
+    ]
+
+
 def _builders(cfg: BenchConfig) -> list[tuple[str, Callable[[], list[Row]]]]:
     out: list[tuple[str, Callable[[], list[Row]]]] = [
         ("guidance kernels", lambda: guidance_rows(cfg)),
@@ -707,6 +778,8 @@ def _builders(cfg: BenchConfig) -> list[tuple[str, Callable[[], list[Row]]]]:
         out.append(("simulator MAVLink serving", lambda: [sim_cpu_row(cfg)]))
     if cfg.latency_s > 0:
         out.append(("zenoh state latency", lambda: zenoh_latency_rows(cfg)))
+    if cfg.stack_cpu_s > 0:
+        out.append(("whole stack, live", lambda: stack_cpu_rows(cfg)))
     return out
 
 

@@ -28,7 +28,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-from companion.config import CONFIG_DIR
+from companion.config import CONFIG_DIR, load_vehicle
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -128,8 +128,8 @@ def paper_section(out: Path, seed: int = 0) -> str:
         table,
         "",
         "Clearance is from a vehicle's centre to the obstacle's surface; a collision is the "
-        "vehicle's radius (0.25 m) reaching it. The final formation RMS is the RMS of the 3N-6 "
-        "distance errors at the end of the run.",
+        f"vehicle's radius ({load_vehicle().radius_m:.2f} m) reaching it. The final formation "
+        "RMS is the RMS of the 3N-6 distance errors at the end of the run.",
         "",
         "### What the paper leaves out, and what the scenario files chose",
         "",
@@ -240,6 +240,18 @@ def verdicts(result: dict) -> str:
     return "\n".join(text)
 
 
+def _bench_value(r: dict) -> str:
+    """A bench row's value as the table prints it (times in us / ms / s)."""
+    v, unit = r.get("value"), r.get("unit", "")
+    if v is None:
+        return "n/a"
+    if unit == "s":
+        return f"{v * 1e6:.1f} us" if v < 1e-3 else f"{v * 1e3:.2f} ms" if v < 1 else f"{v:.2f} s"
+    if unit == "x real time":
+        return f"{v:.1f}x real time"
+    return f"{v:.4g} {unit}".strip()
+
+
 def bench_section(out: Path, quick: bool) -> str:
     _log("benchmarks ...")
     path = out / "figures" / "bench.json"
@@ -273,7 +285,7 @@ def bench_section(out: Path, quick: bool) -> str:
                     [
                         r["name"],
                         r["size"],
-                        f"{_fmt(r['value'], 4)} {r.get('unit', '')}".strip(),
+                        _bench_value(r),
                         r.get("target") or "",
                     ]
                     for r in rs

@@ -31,6 +31,7 @@ TINY = bench.BenchConfig(
     batch_repeat=1,
     sim_cpu_s=0.0,
     latency_s=0.5,
+    stack_cpu_s=0.0,  # a live 8-vehicle flight: measured by make bench only
 )
 
 
