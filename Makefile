@@ -42,7 +42,7 @@ bench: venv
 	$(PY) -m companion.bench
 
 # docs/results.md and its figures: the paper's cases, the avoidance-law campaign, the benchmarks
-# (about 15 minutes on 2 cores).
+# (about 10 minutes on 2 cores).
 report: venv
 	MPLBACKEND=Agg $(PY) -m companion.report --out docs
 

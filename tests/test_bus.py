@@ -467,17 +467,26 @@ def test_pull_mode_handles_samples_on_the_callers_thread(bus_factory):
     assert wait_until(step, 3.0, 0.02)
     assert set(threads) == {threading.get_ident()}
     assert batches[0] == batch
+    time.sleep(0.2)
+    vehicle.poll()  # what the last step published may have arrived after its poll()
     # samples wait in the ring until polled: the snapshot does not move without poll()
     before = vehicle.peers_snapshot()[2].seq
     for k in range(5):
         peer.publish_state(make_state(2, seq[0] + k))
     time.sleep(0.2)
     assert vehicle.peers_snapshot()[2].seq == before
-    assert vehicle.poll() == 5 and vehicle.peers_snapshot()[2].seq == seq[0] + 4
+    got = [0]
+
+    def drained() -> bool:
+        got[0] += vehicle.poll()
+        return got[0] >= 5
+
+    assert wait_until(drained, 3.0) and got[0] == 5
+    assert vehicle.peers_snapshot()[2].seq == seq[0] + 4
     # more than the ring holds: the newest survive, and the overflow is counted
     for k in range(20):
         peer.publish_state(make_state(2, seq[0] + 10 + k))
-    time.sleep(0.3)
+    time.sleep(1.0)  # loopback delivers in about a millisecond; margin for a loaded machine
     assert vehicle.poll() == 8
     assert vehicle.peers_snapshot()[2].seq == seq[0] + 29
     assert vehicle.rejected["ring_overflow"] == 1

@@ -13,7 +13,10 @@ import yaml
 from companion.config import CONFIG_DIR, ConfigError, load_vehicle, vehicle_from_dict
 from companion.scenario import load_formation, load_scenario, scenario_from_dict
 
-SCENARIOS = sorted(p.stem for p in CONFIG_DIR.glob("*.yaml") if p.stem != "formations")
+#: every scenario file (formations.yaml holds shapes, campaign.yaml the avoidance campaign)
+SCENARIOS = sorted(
+    p.stem for p in CONFIG_DIR.glob("*.yaml") if p.stem not in ("formations", "campaign")
+)
 
 
 def test_table_2_vehicle():
