@@ -486,7 +486,7 @@ def test_pull_mode_handles_samples_on_the_callers_thread(bus_factory):
     # more than the ring holds: the newest survive, and the overflow is counted
     for k in range(20):
         peer.publish_state(make_state(2, seq[0] + 10 + k))
-    time.sleep(1.0)  # loopback delivers in about a millisecond; margin for a loaded machine
+    time.sleep(0.4)  # loopback delivers in about 1 ms; below the 0.5 s staleness limit
     assert vehicle.poll() == 8
     assert vehicle.peers_snapshot()[2].seq == seq[0] + 29
     assert vehicle.rejected["ring_overflow"] == 1
