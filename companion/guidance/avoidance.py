@@ -37,7 +37,6 @@ from __future__ import annotations
 from dataclasses import dataclass, fields
 
 import numpy as np
-import osqp
 import rvo23d
 import scipy.sparse as sp
 from numpy.typing import ArrayLike
@@ -503,6 +502,8 @@ def _osqp(
     prm: RivalParams,
 ) -> tuple[np.ndarray | None, np.ndarray | None]:
     """Solve with OSQP; ``(x, y)`` or ``(None, None)`` unless solved with a finite solution."""
+    import osqp  # here, not at the top: a companion flying the flow law never pays its import
+
     solver = osqp.OSQP()
     solver.setup(
         P,
