@@ -268,7 +268,13 @@ def evaluate_run(sc: Scenario, out: Path, epoch: float, timeline: MissionTimelin
     tau = run["wall_time_s"] - epoch
     pos = run["position_enu_m"]
     world = ObstacleWorld(sc.obstacles)
-    t_obs = tau - timeline.trajectory_at_s
+    # The obstacles' own clock, as the simulator ran them: on sim time, which pauses when the
+    # simulator's loop stalls (it re-anchors instead of racing), so after a stall it is behind
+    # the mission's wall clock. Runs without it (older files): the mission clock.
+    if "obstacle_t0_s" in run:
+        t_obs = run["t_s"] - float(run["obstacle_t0_s"])
+    else:
+        t_obs = tau - timeline.trajectory_at_s
     m = len(world)
     clearance = np.zeros((tau.size, pos.shape[1], m))
     if m:

@@ -632,6 +632,9 @@ class SimServer:
             scenario=np.array(self.config.scenario.name if self.config.scenario else ""),
             vehicle_radius_m=np.array(self.radius_m),
             vehicle_separation_m=np.array(self.separation_m),
+            # the obstacles' clock is t_s - obstacle_t0_s (sim time: it pauses with the physics
+            # when the loop stalls and re-anchors, while wall_time_s runs on)
+            obstacle_t0_s=np.array(self.config.obstacle_t0_s),
             link_stats_json=np.array(
                 json.dumps(getattr(self, "_final_link_stats", None) or self.link_stats())
             ),
