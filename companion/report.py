@@ -8,8 +8,9 @@ One command runs, in this order, and writes everything under ``--out`` (default 
 2. the Monte-Carlo campaign of the avoidance laws on the same randomised encounters
    (:mod:`companion.campaign`): ``OUT/figures/campaign/``, the per-law tables, and a section that
    says, metric by metric, which law does best (so a loss of the flow field is stated, not hidden);
-3. the benchmark table (:mod:`companion.bench`);
-4. optionally (``--live``) the live system on Table 3 (``flowswarm up``): its results table.
+3. the benchmark table (:mod:`companion.bench`), which includes the live stack's CPU.
+
+The live system's own results table is ``make demo``'s.
 
 Every section carries the command that made it. Progress goes to stderr.
 """
@@ -251,15 +252,12 @@ def verdicts(result: dict) -> str:
 
 
 def _bench_value(r: dict) -> str:
-    """A bench row's value as the table prints it (times in us / ms / s)."""
-    v, unit = r.get("value"), r.get("unit", "")
-    if v is None:
-        return "n/a"
-    if unit == "s":
-        return f"{v * 1e6:.1f} us" if v < 1e-3 else f"{v * 1e3:.2f} ms" if v < 1 else f"{v:.2f} s"
-    if unit == "x real time":
-        return f"{v:.1f}x real time"
-    return f"{v:.4g} {unit}".strip()
+    """A bench row's value exactly as ``make bench`` prints it (:meth:`bench.Row.shown`)."""
+    from companion.bench import Row
+
+    fields = {k: r.get(k, "") for k in ("group", "name", "size", "unit", "target")}
+    value = float("nan") if r.get("value") is None else float(r["value"])
+    return Row(value=value, **fields).shown().strip()
 
 
 def bench_section(out: Path, quick: bool) -> str:
@@ -306,53 +304,6 @@ def bench_section(out: Path, quick: bool) -> str:
     return "\n".join(parts)
 
 
-def live_section(out: Path) -> str:
-    _log("live system on Table 3 (flowswarm up) ...")
-    run_dir = out / "figures" / "live"
-    if run_dir.exists():
-        shutil.rmtree(run_dir)
-    proc = subprocess.run(
-        [
-            sys.executable,
-            "-m",
-            "companion.launcher",
-            "up",
-            "paper_delta_obstacles",
-            "--out",
-            str(run_dir),
-        ],
-        capture_output=True,
-        text=True,
-        timeout=900,
-    )
-    res_path = run_dir / "results.json"
-    if not res_path.exists():
-        raise RuntimeError(f"flowswarm up failed:\n{proc.stderr[-2000:]}")
-    res = json.loads(res_path.read_text())
-    keep = {k: v for k, v in res.items() if not isinstance(v, (list, dict)) or k.startswith("min")}
-    # only the figures: the logs of the run stay out of the docs
-    for f in run_dir.iterdir():
-        if f.suffix != ".png" and f.name != "results.json":
-            if f.is_dir():
-                shutil.rmtree(f)
-            else:
-                f.unlink()
-    parts = [
-        "## 4. The live system",
-        "",
-        "Command: `make demo` (`flowswarm up paper_delta_obstacles --out DIR`): the simulator "
-        "and one companion process per vehicle, MAVLink over UDP and Zenoh on loopback, in real "
-        "time.",
-        "",
-        _md_table(["quantity", "value"], [[k, _fmt(v, 4)] for k, v in keep.items()]),
-        "",
-    ]
-    for png in sorted(run_dir.glob("*.png")):
-        parts.append(f"![{png.stem}]({_rel(png, out)})")
-        parts.append("")
-    return "\n".join(parts)
-
-
 def write_report(
     out: Path,
     *,
@@ -360,7 +311,6 @@ def write_report(
     workers: int = 2,
     seed: int | None = None,
     quick_bench: bool = False,
-    live: bool = False,
     skip: tuple[str, ...] = (),
 ) -> Path:
     out.mkdir(parents=True, exist_ok=True)
@@ -374,8 +324,6 @@ def write_report(
         sections.append(text)
     if "bench" not in skip:
         sections.append(bench_section(out, quick_bench))
-    if live:
-        sections.append(live_section(out))
     now = _dt.datetime.now(_dt.UTC).strftime("%Y-%m-%d %H:%M UTC")
     head = [
         "# flowswarm: results",
@@ -400,7 +348,6 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--workers", type=int, default=2, help="campaign worker processes")
     ap.add_argument("--seed", type=int, help="campaign master seed (default: the config's)")
     ap.add_argument("--quick-bench", action="store_true", help="make bench --quick")
-    ap.add_argument("--live", action="store_true", help="also fly the live system (~2 min)")
     ap.add_argument(
         "--skip",
         action="append",
@@ -415,7 +362,6 @@ def main(argv: list[str] | None = None) -> int:
         workers=a.workers,
         seed=a.seed,
         quick_bench=a.quick_bench,
-        live=a.live,
         skip=tuple(a.skip),
     )
     return 0

@@ -337,7 +337,7 @@ def test_orca_takes_only_half_the_avoidance_against_a_pinned_obstacle():
     half = r.velocity[0] - vo
     full = vinf[0] + 2.0 * (r.velocity[0] - vinf[0]) - vo
     assert _min_distance(d0, vinf[0] - vo, tau) < keep_out - 1.0  # on a collision course
-    assert _min_distance(d0, half, tau) < keep_out - 0.2  # half is not enough
+    assert _min_distance(d0, half, tau) < keep_out - 0.3  # half is not enough (1.19 m)
     np.testing.assert_allclose(_min_distance(d0, full, tau), keep_out, atol=1e-3)  # u grazes
     for law in ("orca", "flow"):
         q, v, po = p.copy(), vinf.copy(), obs.position.copy()

@@ -131,8 +131,8 @@ def test_table_3_delta_live_every_setpoint_mode(tmp_path):
         assert sent == {want}, (k, mode, sent)
     assert res["mission_completed"], res
     assert res["collisions"] == 0, res["collision_events"]
-    assert all(c > 0.2 for c in res["min_clearance_m"]), res  # measured 0.56-1.5 m
-    assert res["min_separation_m"] > 0.5  # measured 1.7-2.0 m
+    assert all(c > 0.2 for c in res["min_clearance_m"]), res  # measured 0.69-1.1 m (mixed modes)
+    assert res["min_separation_m"] > 0.5  # measured 1.4-2.0 m
     assert res["formation_rms_during_m"] > 0.1  # the formation gave way ...
     assert res["formation_rms_m"] < REFORM_THRESHOLD_M, res  # ... and re-formed
     assert res["reform_time_s"] is not None

@@ -38,9 +38,9 @@ def test_scenario_notes_are_the_files_header_comment():
     assert "#" not in notes and "name:" not in notes
 
 
-def test_bench_values_are_shown_in_readable_units():
+def test_bench_values_are_shown_as_make_bench_prints_them():
     assert _bench_value({"value": 1.5e-5, "unit": "s"}) == "15.0 us"
     assert _bench_value({"value": 2.5e-3, "unit": "s"}) == "2.50 ms"
     assert _bench_value({"value": 3.0, "unit": "s"}) == "3.00 s"
-    assert _bench_value({"value": 24.0, "unit": "x real time"}) == "24.0x real time"
+    assert _bench_value({"value": 24.0, "unit": "x real time"}) == "24.0x"
     assert _bench_value({"value": None, "unit": "s"}) == "n/a"

@@ -378,8 +378,7 @@ def constraint_forces(
         raise ValueError("method='sparse' needs damping > 0 (damping=0 is dense-only)")
     if m == 0:
         return np.zeros((n, 3))
-    if np.any(e[:, 0] == e[:, 1]) or e.min() < 0 or e.max() >= n:
-        raise ValueError("edges must join two distinct vehicles with indices in [0, N)")
+    _check_edges(e, n)
     if method == "dense" and damping > 0.0 and compiled:
         fc = _dense_compiled(r, v, f, w, e, d, alpha, beta, gamma, integral, damping, edge_weights)
         return fc[0]
@@ -452,8 +451,8 @@ def constraint_forces_with_errors(
     r = np.asarray(positions, dtype=float)
     e = as_edge_array(edges)
     n, m = r.shape[0], e.shape[0]
-    dense_ok = n <= DENSE_MAX_VEHICLES and damping > 0.0 and m > 0
-    if dense_ok and not (np.any(e[:, 0] == e[:, 1]) or e.min() < 0 or e.max() >= n):
+    if n <= DENSE_MAX_VEHICLES and damping > 0.0 and m > 0:
+        _check_edges(e, n)
         return _dense_compiled(
             r,
             np.asarray(velocities, dtype=float),
@@ -484,6 +483,11 @@ def constraint_forces_with_errors(
     )
     c, c_dot = constraint_errors(r, velocities, e, lengths)
     return fc, c, c_dot
+
+
+def _check_edges(e: IntArray, n: int) -> None:
+    if np.any(e[:, 0] == e[:, 1]) or e.min() < 0 or e.max() >= n:
+        raise ValueError("edges must join two distinct vehicles with indices in [0, N)")
 
 
 def _dense_compiled(
