@@ -25,6 +25,7 @@ from __future__ import annotations
 import argparse
 import collections
 import dataclasses
+import gc
 import json
 import logging
 import math
@@ -64,6 +65,21 @@ STREAMS_HZ = {
     74: 0.0,  # VFR_HUD
     141: 0.0,  # ALTITUDE
     24: 0.0,  # GPS_RAW_INT
+}
+#: Health bits and the mode a phase publishes, as ints (the state is packed from plain values).
+_LINK_OK, _ARMED, _IN_AIR = (
+    int(wire.Health.LINK_OK),
+    int(wire.Health.ARMED),
+    int(wire.Health.IN_AIR),
+)
+_POSITION_OK, _TRACKING = int(wire.Health.POSITION_OK), int(wire.Health.TRACKING)
+_AVOIDING, _IN_FORMATION = int(wire.Health.AVOIDING), int(wire.Health.IN_FORMATION)
+_PHASE_MODE = {
+    Phase.WAIT: int(wire.Mode.STANDBY),
+    Phase.TAKEOFF: int(wire.Mode.TAKEOFF),
+    Phase.FORM_UP: int(wire.Mode.OFFBOARD),
+    Phase.TRAJECTORY: int(wire.Mode.OFFBOARD),
+    Phase.LAND: int(wire.Mode.LAND),
 }
 #: A departed peer is assumed to hold its last position (PX4's offboard-loss failsafe) and is
 #: kept as a stationary sphere obstacle of this many vehicle radii for ``ghost_timeout_s``.
@@ -190,6 +206,14 @@ class Companion:
     def stop(self) -> None:
         self._stop.set()
 
+    def _next_grid_tick(self, now_mono: float) -> float:
+        """The first tick instant (monotonic clock) at or after ``now_mono`` on the mission's
+        tick grid ``epoch + k * tick_s`` (wall clock): every companion of the swarm ticks, and
+        publishes, in phase."""
+        tau = self.tau()
+        k = math.ceil(tau / self.tick_s - 1e-9)
+        return now_mono + (k * self.tick_s - tau)
+
     # --- the loop --------------------------------------------------------------------------------
     def run(self) -> int:
         try:
@@ -197,12 +221,23 @@ class Companion:
             self.event("autopilot", flavour=self.link.flavour, system=self.vid + 1)
             for msg_id, hz in STREAMS_HZ.items():
                 self.link.set_message_interval(msg_id, hz)
-            next_tick = time.monotonic()
+            # Everything made so far (modules, compiled kernels, the scenario) lives as long as
+            # the process: keep it out of the collector's full passes, which would otherwise
+            # walk it all again every few seconds of flight.
+            gc.collect()
+            gc.freeze()
+            # A tick frees nearly everything it makes: a young-generation pass every 700 net
+            # allocations (the default) is a few per second of cold-cache work for nothing.
+            gc.set_threshold(20_000, 20, 100)
+            next_tick = self._next_grid_tick(time.monotonic())
             last_hb = 0.0
             while not self._stop.is_set() and not self.done:
                 now = time.monotonic()
-                if now < next_tick:  # drain the link until the tick is due
-                    self.link.poll(next_tick - now)
+                if now < next_tick:
+                    # Sleep to the tick; the tick drains the link (the kernel queues what
+                    # arrived). One wake-up per tick, not one per telemetry datagram: on a
+                    # loaded machine every wake-up costs far more CPU than its work.
+                    time.sleep(next_tick - now)
                     continue
                 if now - last_hb >= 1.0:
                     self.link.send_heartbeat()
@@ -210,7 +245,7 @@ class Companion:
                 lateness = now - next_tick
                 if lateness > self.tick_s:
                     self.counters.late_ticks += 1
-                    next_tick = now  # do not try to catch up a backlog
+                    next_tick = self._next_grid_tick(now) - self.tick_s  # skip the backlog
                 t0 = time.perf_counter()
                 try:
                     self.tick()
@@ -389,6 +424,7 @@ class Companion:
             ids=np.concatenate([uniq, ids[~known]]),
             semi_axes=np.concatenate([axes[known][first], axes[~known]]),
             rotations=quat_to_dcm(np.concatenate([quat[known][first], quat[~known]])),
+            return_tracks=False,  # _obstacles predicts them to the tick's time
         )
 
     def _obstacles(self, tau: float) -> ObstacleSet:
@@ -491,46 +527,36 @@ class Companion:
         if self.bus is None:
             return
         st, link = self.link.state, self.link
-        health = wire.Health.NONE
-        if link.link_ok:
-            health |= wire.Health.LINK_OK
-        if st.armed:
-            health |= wire.Health.ARMED
-        if st.in_air:
-            health |= wire.Health.IN_AIR
-        if st.valid:
-            health |= wire.Health.POSITION_OK
-        if len(self.tracker):
-            health |= wire.Health.TRACKING
-        if self._activity > 0.0:
-            health |= wire.Health.AVOIDING
-        if link.in_offboard:
-            health |= wire.Health.IN_FORMATION
-        mode = {
-            Phase.WAIT: wire.Mode.STANDBY,
-            Phase.TAKEOFF: wire.Mode.TAKEOFF,
-            Phase.FORM_UP: wire.Mode.OFFBOARD,
-            Phase.TRAJECTORY: wire.Mode.OFFBOARD,
-            Phase.LAND: wire.Mode.LAND,
-        }[phase]
         if not st.valid:
             return
+        health = 0
+        if link.link_ok:
+            health |= _LINK_OK
+        if st.armed:
+            health |= _ARMED
+        if st.in_air:
+            health |= _IN_AIR
+        health |= _POSITION_OK  # st.valid
+        if len(self.tracker):
+            health |= _TRACKING
+        if self._activity > 0.0:
+            health |= _AVOIDING
+        if link.in_offboard:
+            health |= _IN_FORMATION
         self._seq = (self._seq + 1) & 0xFFFFFFFF
-        q = st.quaternion_wxyz / np.linalg.norm(st.quaternion_wxyz)
+        qw, qx, qy, qz = st.quaternion_wxyz.tolist()
+        qn = math.sqrt(qw * qw + qx * qx + qy * qy + qz * qz)
         try:
-            self.bus.publish_state(
-                wire.VehicleState(
-                    vehicle_id=self.vid,
-                    seq=self._seq,
-                    send_time_s=time.time(),
-                    position_enu_m=tuple(st.position_m),
-                    velocity_enu_mps=tuple(st.velocity_mps),
-                    attitude_wxyz=tuple(q),
-                    mode=mode,
-                    health=health,
-                    force_enu_n=tuple(self._applied),
-                    avoidance=min(max(self._activity, 0.0), 1.0),
-                )
+            self.bus.publish_state_values(
+                seq=self._seq,
+                send_time_s=time.time(),
+                position_enu_m=st.position_m.tolist(),
+                velocity_enu_mps=st.velocity_mps.tolist(),
+                attitude_wxyz=(qw / qn, qx / qn, qy / qn, qz / qn) if qn > 0 else (qw, qx, qy, qz),
+                mode=_PHASE_MODE[phase],
+                health=health,
+                force_enu_n=self._applied.tolist(),
+                avoidance=min(max(self._activity, 0.0), 1.0),
             )
         except wire.WireError as exc:
             self.counters.reject(f"publish_{exc.reason}")

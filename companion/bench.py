@@ -97,6 +97,9 @@ class BenchConfig:
     latency_s: float = 5.0  # Zenoh latency recording window (0: no row)
     latency_rate_hz: float = 50.0
     stack_cpu_s: float = 15.0  # whole-stack CPU window in a live Table 3 flight (0: no row)
+    mesh_cpu_s: float = 10.0  # CPU window of the Zenoh mesh alone (0: no row)
+    mesh_n: int = 8
+    cold_samples: int = 200  # companion tick samples each after a 20 ms sleep (0: no row)
 
     @classmethod
     def quick(cls) -> BenchConfig:
@@ -110,6 +113,8 @@ class BenchConfig:
             sim_cpu_s=5.0,
             latency_s=3.0,
             stack_cpu_s=10.0,
+            mesh_cpu_s=5.0,
+            cold_samples=100,
         )
 
 
@@ -292,6 +297,18 @@ def guidance_rows(cfg: BenchConfig) -> list[Row]:
     for q, target in ((50, "< 0.3 ms"), (99, "< 1 ms")):
         value = float(np.percentile(samples, q))
         rows.append(Row(g, f"companion guidance tick p{q}", size, value, UNIT_S, target))
+    if cfg.cold_samples > 0:
+        # The same tick as the live loop runs it: once per 20 ms, after sleeping. CPU time of
+        # the calling thread, so this is the work of a tick whose caches went cold while it
+        # slept (on this VM, several times the back-to-back figure above).
+        cold = []
+        for _ in range(cfg.cold_samples):
+            time.sleep(0.02)
+            t0 = time.thread_time()
+            tick()
+            cold.append(time.thread_time() - t0)
+        value = float(np.median(cold))
+        rows.append(Row(g, "companion guidance tick p50, 50 Hz", size, value, UNIT_S))
     return rows
 
 
@@ -560,11 +577,14 @@ def zenoh_publisher_main(argv: list[str] | None = None) -> int:
     ap.add_argument("--connect", action="append", default=[])
     ap.add_argument("--rate-hz", type=float, default=50.0)
     ap.add_argument("--duration-s", type=float, default=60.0)
+    ap.add_argument("--pull", action="store_true", help="also take every peer's state, per tick")
     a = ap.parse_args(argv)
     cfg = BusConfig(
         swarm=a.swarm, mode="peer", listen=a.listen, connect=a.connect, multicast_scouting=False
     )
-    with SwarmBus(cfg, a.id) as bus:
+    with SwarmBus(cfg, a.id, pull=a.pull) as bus:
+        if a.pull:
+            bus.subscribe_states()
         print("READY", flush=True)
         period = 1.0 / a.rate_hz
         start = time.monotonic()
@@ -583,6 +603,9 @@ def zenoh_publisher_main(argv: list[str] | None = None) -> int:
             )
             seq += 1
             time.sleep(max(0.0, start + seq * period - time.monotonic()))
+            if a.pull:
+                bus.poll()
+                bus.peers_snapshot()
     return 0
 
 
@@ -763,6 +786,56 @@ def stack_cpu_rows(cfg: BenchConfig) -> list[Row]:
     ]
 
 
+def mesh_floor_rows(cfg: BenchConfig, ended: list[int] | None = None) -> list[Row]:
+    """The Zenoh peer mesh alone, the floor under the whole-stack row: ``mesh_n`` processes,
+    each a peer :class:`~companion.bus.SwarmBus` publishing its state at 50 Hz and taking every
+    peer's (pull mode, once per tick, as a companion does), nothing else. CPU of all of them
+    over ``mesh_cpu_s`` from /proc, after 3 s to connect. Every process is killed by its pid
+    and reaped (pids appended to ``ended``)."""
+    env = dict(os.environ)
+    env["PYTHONPATH"] = os.pathsep.join(filter(None, [str(REPO_ROOT), env.get("PYTHONPATH")]))
+    n = cfg.mesh_n
+    ports = [_free_tcp_port() for _ in range(n)]
+    procs: list[subprocess.Popen] = []
+    hz = os.sysconf("SC_CLK_TCK")
+    try:
+        for k in range(n):
+            args = ["--swarm", "benchmesh", "--id", str(k), "--pull"]
+            args += ["--listen", f"tcp/127.0.0.1:{ports[k]}", "--rate-hz", "50"]
+            args += ["--duration-s", str(cfg.mesh_cpu_s + 60.0)]
+            for j in range(k):
+                args += ["--connect", f"tcp/127.0.0.1:{ports[j]}"]
+            procs.append(
+                subprocess.Popen(
+                    [sys.executable, "-c", _PUBLISHER_CODE, *args],
+                    stdout=subprocess.DEVNULL,
+                    stderr=subprocess.DEVNULL,
+                    env=env,
+                    cwd=str(REPO_ROOT),
+                )
+            )
+        time.sleep(3.0)
+        if any(p.poll() is not None for p in procs):
+            raise RuntimeError("a mesh process exited early (a port taken?)")
+        t0 = time.monotonic()
+        a = sum(_cpu_ticks(p.pid) for p in procs)
+        time.sleep(cfg.mesh_cpu_s)
+        b = sum(_cpu_ticks(p.pid) for p in procs)
+        span = time.monotonic() - t0
+    finally:
+        for p in procs:
+            _end_process(p)
+            if ended is not None:
+                ended.append(p.pid)
+    share = 100.0 * (b - a) / hz / span
+    g = "whole stack, live"
+    size = f"{n} peers x 50 Hz, 99 B"
+    return [
+        Row(g, "zenoh mesh alone, sum", size, share, UNIT_CORE),
+        Row(g, "zenoh mesh alone, each", size, share / n, UNIT_CORE),
+    ]
+
+
 def _builders(cfg: BenchConfig) -> list[tuple[str, Callable[[], list[Row]]]]:
     out: list[tuple[str, Callable[[], list[Row]]]] = [
         ("guidance kernels", lambda: guidance_rows(cfg)),
@@ -778,6 +851,8 @@ def _builders(cfg: BenchConfig) -> list[tuple[str, Callable[[], list[Row]]]]:
         out.append(("simulator MAVLink serving", lambda: [sim_cpu_row(cfg)]))
     if cfg.latency_s > 0:
         out.append(("zenoh state latency", lambda: zenoh_latency_rows(cfg)))
+    if cfg.mesh_cpu_s > 0:
+        out.append(("zenoh mesh alone", lambda: mesh_floor_rows(cfg)))
     if cfg.stack_cpu_s > 0:
         out.append(("whole stack, live", lambda: stack_cpu_rows(cfg)))
     return out

@@ -306,6 +306,7 @@ class SwarmBus:
         self.pull = bool(pull)
         self.pull_capacity = int(pull_capacity)
         self._rings: list[tuple[Any, Callable[[zenoh.Sample], None]]] = []
+        self._state_key: str | None = None
         self._session = open_session(config)
 
     # ------------------------------------------------------------------ lifetime
@@ -412,6 +413,17 @@ class SwarmBus:
             raise ValueError(f"state of vehicle {state.vehicle_id} on bus of {self.vehicle_id}")
         key = wire.state_key(self.swarm, state.vehicle_id)
         self._publisher(key).put(wire.encode_state(state))
+
+    def publish_state_values(self, **values: Any) -> None:
+        """Publish this bus's vehicle's state from plain values (the :class:`VehicleState`
+        fields but ``vehicle_id``), without building the state: the companion's path at the
+        tick rate. Invalid values raise :class:`WireError` as the constructor would."""
+        self._check_open()
+        if self.vehicle_id is None:
+            raise ValueError("publish_state_values needs the bus's vehicle id")
+        key = self._state_key or wire.state_key(self.swarm, self.vehicle_id)
+        self._state_key = key
+        self._publisher(key).put(wire.encode_state_values(vehicle_id=self.vehicle_id, **values))
 
     def publish_detections(self, batch: DetectionBatch) -> None:
         """Publish one sensor batch on the sensing vehicle's detections key."""

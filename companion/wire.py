@@ -51,6 +51,7 @@ Float32 fields are stored in the dataclasses already rounded to float32, so
 from __future__ import annotations
 
 import enum
+import functools
 import math
 import re
 import struct
@@ -86,6 +87,7 @@ __all__ = [
     "detections_key_all",
     "encode_detections",
     "encode_state",
+    "encode_state_values",
     "parse_alive_key",
     "parse_detections_key",
     "parse_state_key",
@@ -142,6 +144,7 @@ MAX_DETECTIONS = 1024  # 57 kB: a sensor batch larger than this is garbage
 QUAT_NORM_TOL = 0.01
 
 _STATE = struct.Struct("<BBHId3d3d4f3ffHB")
+_STATE_Q = struct.Struct("<4f")
 STATE_SIZE = _STATE.size  # 99
 _DET_HEADER = struct.Struct("<BBHHHd")
 DETECTION_HEADER_SIZE = _DET_HEADER.size  # 16
@@ -342,13 +345,117 @@ def encode_state(state: VehicleState) -> bytes:
     )
 
 
+_MODES = {int(m): m for m in Mode}
+_HEALTHS: dict[int, Health] = {}  # every valid bit pattern, made once (IntFlag() is slow)
+
+
+def encode_state_values(
+    vehicle_id: int,
+    seq: int,
+    send_time_s: float,
+    position_enu_m: Any,
+    velocity_enu_mps: Any,
+    attitude_wxyz: Any,
+    mode: int,
+    health: int,
+    force_enu_n: Any,
+    avoidance: float,
+) -> bytes:
+    """``encode_state(VehicleState(...))`` without building the state: the publisher's path at
+    the tick rate. The same checks as the constructor, at once; values failing any of them go
+    through the constructor, which raises the :class:`WireError` naming the defect."""
+    try:
+        fields = (
+            (float(send_time_s),),
+            tuple(map(float, position_enu_m)),
+            tuple(map(float, velocity_enu_mps)),
+            tuple(map(float, attitude_wxyz)),
+            tuple(map(float, force_enu_n)),
+            (float(avoidance),),
+        )
+        vid, sq, md, hl = int(vehicle_id), int(seq), int(mode), int(health)
+    except (TypeError, ValueError, OverflowError):
+        fields = ()
+    if tuple(map(len, fields)) == (1, 3, 3, 4, 3, 1):
+        floats = sum(fields, ())
+        if (
+            0 <= vid <= VEHICLE_ID_MAX
+            and 0 <= sq <= SEQ_MAX
+            and all(map(math.isfinite, floats))
+            and floats[0] >= 0.0
+            and 0.0 <= floats[14] <= 1.0
+            and md in _MODES
+            and 0 <= hl
+            and not hl & ~_HEALTH_MASK
+            and max(map(abs, floats[7:14])) < 3.0e38  # float32 range (struct would raise)
+        ):
+            q32 = _STATE_Q.unpack(_STATE_Q.pack(*floats[7:11]))
+            if abs(math.sqrt(sum(x * x for x in q32)) - 1.0) <= QUAT_NORM_TOL:
+                return _STATE.pack(STATE_MAGIC, VERSION, vid, sq, *floats, hl, md)
+    return encode_state(
+        VehicleState(
+            vehicle_id=vehicle_id,
+            seq=seq,
+            send_time_s=send_time_s,
+            position_enu_m=position_enu_m,
+            velocity_enu_mps=velocity_enu_mps,
+            attitude_wxyz=attitude_wxyz,
+            mode=mode,
+            health=health,
+            force_enu_n=force_enu_n,
+            avoidance=avoidance,
+        )
+    )
+
+
 def decode_state(data: bytes | bytearray | memoryview) -> VehicleState:
-    """Parse and validate a :class:`VehicleState`; any defect raises :class:`WireError`."""
+    """Parse and validate a :class:`VehicleState`; any defect raises :class:`WireError`.
+
+    A peer's state arrives at the tick rate from every peer, so a valid message takes a fast
+    path: the same checks as :class:`VehicleState`'s constructor, on the unpacked tuple at
+    once (the float32 fields are float32 already). A message failing any of them goes through
+    the constructor, which names the defect."""
     view = _buffer(data)
     _check_head(view, STATE_MAGIC, STATE_SIZE)
     if len(view) > STATE_SIZE:
         raise WireError("length", f"{len(view)} > {STATE_SIZE} bytes")
     f = _STATE.unpack(view)
+    q = f[11:15]
+    h = f[19]
+    if (
+        f[2] <= VEHICLE_ID_MAX
+        and all(map(math.isfinite, f[4:19]))
+        and f[4] >= 0.0
+        and abs(math.sqrt(q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3]) - 1.0)
+        <= QUAT_NORM_TOL
+        and 0.0 <= f[18] <= 1.0
+        and f[20] in _MODES
+        and not h & ~_HEALTH_MASK
+    ):
+        health = _HEALTHS.get(h)
+        if health is None:
+            health = _HEALTHS[h] = Health(h)
+        state = object.__new__(VehicleState)
+        state.__dict__.update(
+            vehicle_id=f[2],
+            seq=f[3],
+            send_time_s=f[4],
+            position_enu_m=f[5:8],
+            velocity_enu_mps=f[8:11],
+            attitude_wxyz=q,
+            mode=_MODES[f[20]],
+            health=health,
+            force_enu_n=f[15:18],
+            avoidance=f[18],
+        )
+        return state
+    return _state_from_fields(f)
+
+
+def _state_from_fields(f: tuple) -> VehicleState:
+    """The :data:`_STATE` fields through :class:`VehicleState`'s constructor (which names any
+    defect): :func:`decode_state`'s slow path, and the reference its fast path is tested
+    against."""
     try:
         return VehicleState(
             vehicle_id=f[2],
@@ -518,6 +625,43 @@ def decode_detections(data: bytes | bytearray | memoryview) -> DetectionBatch:
     if len(view) > expected:
         raise WireError("length", f"{len(view)} > {expected} bytes for K={k}")
     rec = np.frombuffer(view, dtype=_DET_RECORD, count=k, offset=DETECTION_HEADER_SIZE)
+    # Fast path (every vehicle's sensor batch reaches every companion): the constructor's
+    # checks on the records at once; a batch failing any goes through the constructor, which
+    # names the defect. Semi-axes and quaternions are float32 on the wire already.
+    with np.errstate(all="ignore"):
+        pos = rec["position"].astype(np.float64)
+        axes = rec["semi_axes"].astype(np.float64)
+        quat = rec["quat"].astype(np.float64)
+        ids = rec["id"].astype(np.int64)
+        valid = (
+            vid <= VEHICLE_ID_MAX
+            and math.isfinite(t_s)
+            and t_s >= 0.0
+            and bool(np.isfinite(pos).all())
+            and bool((axes > 0.0).all())  # NaN compares False
+            and bool(np.isfinite(axes).all())
+            and bool(
+                (np.abs(np.sqrt(np.einsum("ij,ij->i", quat, quat)) - 1.0) <= QUAT_NORM_TOL).all()
+            )
+            and bool((ids >= -1).all())
+        )
+    if valid:
+        batch = object.__new__(DetectionBatch)
+        batch.__dict__.update(
+            vehicle_id=vid,
+            t_s=t_s,
+            ids=_readonly(ids),
+            position_enu_m=_readonly(pos),
+            semi_axes_m=_readonly(axes),
+            quat_wxyz=_readonly(quat),
+        )
+        return batch
+    return _batch_from_records(vid, t_s, rec)
+
+
+def _batch_from_records(vid: int, t_s: float, rec: np.ndarray) -> DetectionBatch:
+    """The records through :class:`DetectionBatch`'s constructor (which names any defect):
+    :func:`decode_detections`' slow path, and the reference its fast path is tested against."""
     try:
         return DetectionBatch(
             vehicle_id=vid,
@@ -539,9 +683,14 @@ _ID_RE = re.compile(r"0|[1-9][0-9]{0,4}")
 _PREFIX = "flowswarm"
 
 
+@functools.lru_cache(maxsize=64)
+def _swarm_ok(swarm: str) -> bool:
+    return _SWARM_RE.fullmatch(swarm) is not None
+
+
 def validate_swarm(swarm: str) -> str:
     """``swarm`` if it is a valid swarm name (``[A-Za-z0-9_-]{1,64}``), else WireError."""
-    if not isinstance(swarm, str) or not _SWARM_RE.fullmatch(swarm):
+    if not isinstance(swarm, str) or not _swarm_ok(swarm):
         raise WireError("bad_swarm", f"{swarm!r}: expected [A-Za-z0-9_-]{{1,64}}")
     return swarm
 

@@ -25,14 +25,16 @@ Main loop, one *chunk* (``--chunk-ms``, default 8 ms of simulated time = 8 physi
 1 kHz, a 125 Hz loop): poll every link (non-blocking), :meth:`Commander.update` for every
 vehicle (so at 125 Hz), the physics and flight stack (:func:`~sim_bridge.flight_stack.step_many`),
 the telemetry due on every link, sensing at the scenario's rate, the ground-truth record at
-``--record-hz`` (default 50). In real time (``--speed 1``) the loop waits for the next chunk's
-wall deadline in ``select`` on all sockets and handles (and answers) input the moment it
-arrives; ``--speed X`` runs X times faster than wall time (``0``: as fast as possible).
+``--record-hz`` (default 50). In real time (``--speed 1``) the loop sleeps until the next
+chunk's wall deadline; input waits in the sockets for that chunk's poll (at most one chunk:
+setpoints take effect at a chunk boundary in any case); ``--speed X`` runs X times faster than
+wall time (``0``: as fast as possible).
 Streams keep their average rate at any chunk (a 100 Hz stream on an 8 ms chunk goes out at
 8/16 ms spacing, stamped with the chunk's simulated time). Why 8 ms and not 4: on the
-development VM every wake-up from ``select`` costs tens of microseconds of cold caches, so the
-loop rate, not the physics, dominates the CPU share; 8 vehicles with 8 clients streaming
-setpoints measured 24 % of one core at 4 ms and 18 % at 8 ms (``--chunk-ms 4`` is available).
+development VM every wake-up costs tens of microseconds of cold caches, so the loop rate, not
+the physics, dominates the CPU share; 8 vehicles with 8 clients streaming setpoints measured
+24 % of one core at 4 ms and 18 % at 8 ms (``--chunk-ms 4`` is available), when the loop still
+woke for every datagram as well.
 Status: one line per vehicle at start and a compact line every ``--status-period`` s on stderr
 (sim time, real-time factor, CPU share, per-vehicle mode and rejected-input count).
 
@@ -514,26 +516,13 @@ class SimServer:
         self.cpu_s = time.process_time() - cpu0
 
     def _wait_until(self, target: float, stop: threading.Event) -> None:
-        fds = self._selectables()
-        keys = self._fd_list
-        version = self._fds_version
-        while not stop.is_set():
-            timeout = target - time.monotonic()
-            if timeout <= 0:
-                return
-            try:
-                ready, _, _ = select.select(keys, [], [], timeout)
-            except (OSError, ValueError):  # a TCP client went away under us
-                return
-            if not ready:
-                return
-            for fd in ready:
-                fds[fd]()  # type: ignore[operator]
-            for ep in self.endpoints:
-                for lk in ep.links:
-                    lk.flush()
-            if sum(ep.version for ep in self.endpoints) != version:
-                return  # a TCP client joined or left: rebuild the set
+        """Sleep until ``target`` (monotonic) or ``stop``. What arrives meanwhile waits in the
+        sockets for the next chunk's :meth:`poll`: setpoints take effect at a chunk boundary
+        anyway, and waking for every datagram (8 vehicles x 50 Hz) costs more CPU than the
+        datagrams do."""
+        timeout = target - time.monotonic()
+        if timeout > 0:
+            stop.wait(timeout)
 
     # --- status --------------------------------------------------------------------------
     def rejected_counts(self) -> list[Counter]:

@@ -32,6 +32,9 @@ TINY = bench.BenchConfig(
     sim_cpu_s=0.0,
     latency_s=0.5,
     stack_cpu_s=0.0,  # a live 8-vehicle flight: measured by make bench only
+    mesh_cpu_s=0.5,
+    mesh_n=3,
+    cold_samples=3,
 )
 
 
@@ -45,7 +48,7 @@ def _check(rows: list[bench.Row], n_expected: int) -> None:
 
 
 def test_kernel_rows():
-    _check(bench.guidance_rows(TINY), 6)
+    _check(bench.guidance_rows(TINY), 7)
     _check(bench.formation_rows(TINY), 2)
     vrb = bench.vrb_rows(TINY)
     _check(vrb, 2)
@@ -105,6 +108,17 @@ def test_table_and_json(tmp_path, capsys):
     assert [d["name"] for d in data] == ["a", "b", "c"]
     assert set(data[0]) >= {"name", "size", "value", "unit", "target"}
     assert data[0]["value"] == 1.5e-5 and data[2]["value"] is None
+
+
+def test_mesh_floor_rows_end_every_process():
+    ended: list[int] = []
+    rows = bench.mesh_floor_rows(TINY, ended)
+    _check(rows, 2)
+    assert rows[0].value == pytest.approx(3 * rows[1].value)
+    assert len(ended) == 3
+    for pid in ended:  # reaped: no such process (nor zombie) any more
+        with pytest.raises(ProcessLookupError):
+            os.kill(pid, 0)
 
 
 def test_sim_cpu_row():

@@ -4,6 +4,8 @@ deletion and input rejection. Noise 0.05 m (std), 20 Hz, obstacles at 0.75 m/s (
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import pytest
 
@@ -305,3 +307,25 @@ def test_process_noise_matches_filterpy(dt):
     np.testing.assert_allclose(process_noise(dt, 0.3), expected, rtol=1e-14, atol=0.0)
     f = transition(dt)
     np.testing.assert_array_equal(f[:3, 3:], dt * np.eye(3))
+
+
+def test_update_without_returning_tracks_changes_nothing_else():
+    """``return_tracks=False`` (the companion's call) returns None; the tracker ends in the same
+    state as with the default, bad batches included."""
+    rng = np.random.default_rng(3)
+    a, b = ObstacleTracker(), ObstacleTracker()
+    for k in range(30):
+        t = 0.05 * k if k != 17 else 0.0  # one batch out of order
+        z = np.array([[1.0 + 0.1 * k, 2.0, 3.0], [5.0, -0.2 * k, 1.0]]) + rng.normal(
+            0, 0.05, (2, 3)
+        )
+        ids = [3, -1] if k % 3 else [3, 4]
+        assert isinstance(a.update(t, z, ids=ids), tracking.TrackSet)
+        assert b.update(t, z, ids=ids, return_tracks=False) is None
+    assert a.update(math.nan, np.zeros((1, 3))) is not None
+    assert b.update(math.nan, np.zeros((1, 3)), return_tracks=False) is None
+    ta, tb = a.tracks_at(2.0), b.tracks_at(2.0)
+    np.testing.assert_array_equal(ta.ids, tb.ids)
+    np.testing.assert_array_equal(ta.positions, tb.positions)
+    np.testing.assert_array_equal(ta.position_covariances, tb.position_covariances)
+    assert a.rejected == b.rejected and a.rejected["out_of_order"] == 2

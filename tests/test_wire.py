@@ -175,6 +175,164 @@ def test_state_decodes_from_any_buffer_and_rounds_float32_fields_once():
     assert isinstance(decode_state(data).mode, Mode) and isinstance(s.health, Health)
 
 
+def _decode_by_constructor(data: bytes) -> VehicleState:
+    """The reference decoder: every field through VehicleState's validating constructor."""
+    return wire._state_from_fields(struct.unpack("<BBHId3d3d4f3ffHB", data))
+
+
+def _outcome(fn, data):
+    try:
+        return fn(data)
+    except WireError as exc:
+        return exc.reason
+
+
+@settings(max_examples=300)
+@given(
+    states(),
+    st.lists(
+        st.tuples(
+            st.sampled_from([2, 8, 16, 40, 64, 68, 80, 92, 96, 98]),
+            st.sampled_from([0.0, -1.0, 1.5, 0.999, 1.011, 0.989, math.nan, math.inf, 7.0]),
+        ),
+        max_size=3,
+    ),
+)
+def test_state_fast_decode_agrees_with_the_constructor(state, edits):
+    """decode_state's fast path (a valid message skips the per-field constructor) accepts and
+    rejects exactly what the constructor does, with the same reason and the same fields."""
+    data = bytearray(encode_state(state))
+    for off, value in edits:
+        if off == 2:
+            struct.pack_into(
+                "<H", data, off, int(value * 1000) & 0xFFFF if math.isfinite(value) else 0xFFFF
+            )
+        elif off in (96,):
+            struct.pack_into(
+                "<H", data, off, int(abs(value) * 37) & 0xFFFF if math.isfinite(value) else 0x80
+            )
+        elif off == 98:
+            struct.pack_into("<B", data, off, int(abs(value)) & 0xFF if math.isfinite(value) else 9)
+        elif off in (8, 16, 40):
+            struct.pack_into("<d", data, off, value)
+        else:
+            struct.pack_into("<f", data, off, value)
+    data = bytes(data)
+    fast, slow = _outcome(decode_state, data), _outcome(_decode_by_constructor, data)
+    assert fast == slow
+    if isinstance(fast, VehicleState):
+        assert type(fast.mode) is Mode and type(fast.health) is Health
+        assert all(type(x) is float for x in (*fast.position_enu_m, *fast.attitude_wxyz))
+
+
+def _decode_detections_by_constructor(data: bytes) -> DetectionBatch:
+    _, _, vid, k, _, t_s = struct.unpack_from("<BBHHHd", data)
+    return wire._batch_from_records(
+        vid, t_s, np.frombuffer(data, dtype=wire._DET_RECORD, count=k, offset=16)
+    )
+
+
+@settings(max_examples=300)
+@given(
+    batches(max_k=4),
+    st.lists(
+        st.tuples(
+            st.integers(0, 3),
+            st.sampled_from([0, 8, 16, 24, 28, 32, 36, 40, 44, 48, 52]),
+            st.sampled_from([0.0, -1.0, -2.0, 1.005, 1.02, 0.97, math.nan, -math.inf, 5.0]),
+        ),
+        max_size=3,
+    ),
+    st.sampled_from([None, -1.0, math.nan, 3.0]),
+)
+def test_detections_fast_decode_agrees_with_the_constructor(batch, edits, t_s):
+    data = bytearray(encode_detections(batch))
+    if t_s is not None:
+        struct.pack_into("<d", data, 8, t_s)
+    for row, off, value in edits if len(batch) else ():
+        at = 16 + 56 * (row % len(batch)) + off
+        if off == 24:  # the obstacle id: -1 (unknown) .. int32; -2, -3, -7 are bad
+            struct.pack_into("<i", data, at, int(value) - 1 if math.isfinite(value) else -7)
+        elif off < 24:
+            struct.pack_into("<d", data, at, value)
+        else:
+            struct.pack_into("<f", data, at, value)
+    data = bytes(data)
+    fast = _outcome(decode_detections, data)
+    slow = _outcome(_decode_detections_by_constructor, data)
+    assert fast == slow
+    if isinstance(fast, DetectionBatch):
+        for a in (fast.ids, fast.position_enu_m, fast.semi_axes_m, fast.quat_wxyz):
+            assert not a.flags.writeable
+        assert fast.ids.dtype == np.int64 and fast.quat_wxyz.dtype == np.float64
+
+
+def _encode_outcome(fn, kw):
+    try:
+        return fn(**kw)
+    except WireError as exc:
+        return exc.reason
+    except (TypeError, ValueError, OverflowError) as exc:  # the constructor's own, e.g. int(nan)
+        return type(exc).__name__
+
+
+@settings(max_examples=300)
+@given(
+    states(),
+    st.lists(
+        st.tuples(
+            st.sampled_from(
+                [
+                    "vehicle_id",
+                    "seq",
+                    "send_time_s",
+                    "position_enu_m",
+                    "velocity_enu_mps",
+                    "attitude_wxyz",
+                    "force_enu_n",
+                    "avoidance",
+                    "mode",
+                    "health",
+                ]
+            ),
+            st.sampled_from(
+                [
+                    -1,
+                    0,
+                    7,
+                    2**32,
+                    0xFFFF,
+                    1.5,
+                    -0.5,
+                    1.0 + 2e-8,
+                    math.nan,
+                    math.inf,
+                    4e38,
+                    (1.0, 2.0),
+                    (0.0, 0.0, 0.0, 0.0),
+                    (0.5, 0.5, 0.5, 0.5),
+                    (1.0, 0.0, 0.0, 0.0),
+                    (1.0, 2.0, 3.0),
+                    np.array([1.0, math.nan, 0.0]),
+                    1 << 7,
+                    9,
+                    "x",
+                ]
+            ),
+        ),
+        max_size=3,
+    ),
+)
+def test_encode_state_values_agrees_with_the_constructor(state, edits):
+    """The publisher's fast encoder gives the constructor's bytes, or its WireError reason."""
+    kw = {f: getattr(state, f) for f in state.__dataclass_fields__}
+    for name, value in edits:
+        kw[name] = value
+    fast = _encode_outcome(wire.encode_state_values, kw)
+    slow = _encode_outcome(lambda **k: encode_state(VehicleState(**k)), kw)
+    assert fast == slow
+
+
 # ----------------------------------------------------------------------------- rejections
 STATE_F64_OFFSETS = [8] + [16 + 8 * i for i in range(6)]
 STATE_F32_OFFSETS = [64 + 4 * i for i in range(8)]  # quat (4), force (3), avoidance

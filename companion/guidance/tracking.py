@@ -273,8 +273,12 @@ class ObstacleTracker:
         ids: ArrayLike | None = None,
         semi_axes: ArrayLike | None = None,
         rotations: ArrayLike | None = None,
-    ) -> TrackSet:
-        """Absorb one batch of detections stamped ``t_s`` (s); return the tracks at ``t_s``.
+        *,
+        return_tracks: bool = True,
+    ) -> TrackSet | None:
+        """Absorb one batch of detections stamped ``t_s`` (s); return the tracks at ``t_s``
+        (None with ``return_tracks=False``: a caller that predicts them to its own time anyway
+        skips predicting them twice).
 
         ``detections`` is a :class:`Detections`, or a bare (K, 3) position array (m) with the
         optional ``ids`` (K,), ``semi_axes`` (K, 3) m and ``rotations`` (K, 3, 3) given as
@@ -292,10 +296,12 @@ class ObstacleTracker:
         t_s = float(t_s)
         if not math.isfinite(t_s):
             self._rejected["bad_time"] += 1
+            if not return_tracks:
+                return None
             return self.tracks_at(self._t_latest_s if self._t_latest_s is not None else 0.0)
         if self._t_latest_s is not None and t_s < self._t_latest_s:
             self._rejected["out_of_order"] += k
-            return self.tracks_at(self._t_latest_s)
+            return self.tracks_at(self._t_latest_s) if return_tracks else None
 
         ids = (
             np.full(k, -1, dtype=np.int64)
@@ -345,7 +351,7 @@ class ObstacleTracker:
             if shape_ok[d]:
                 tr.semi_axes, tr.rotation, tr.has_shape = axes[d].copy(), rots[d].copy(), True
         self._t_latest_s = t_s
-        return self.tracks_at(t_s)
+        return self.tracks_at(t_s) if return_tracks else None
 
     # ------------------------------------------------------------------ internals
     def _shapes(self, det: Detections, k: int) -> tuple[FloatArray, FloatArray, NDArray[np.bool_]]:
