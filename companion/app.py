@@ -43,6 +43,7 @@ from companion import wire
 from companion.autopilot import AutopilotLink, LinkError
 from companion.bus import BusConfig, SwarmBus
 from companion.frames import MapProjection
+from companion.guidance import law as guidance_law
 from companion.guidance.flow import ObstacleSet
 from companion.guidance.law import formation_command
 from companion.guidance.reference import trajectory_from_dict
@@ -166,6 +167,7 @@ class Companion:
             self.bus.subscribe_liveliness(on_join=self._on_join, on_leave=self._on_leave)
             self.bus.subscribe_detections(self._on_detections, include_local=True)
             self.bus.declare_alive(self.vid)
+        guidance_law.warm_up()  # the compiled kernels, now rather than in the first tick
         self.event(
             "start", fc=cfg.fc, epoch=cfg.epoch_s, scenario=sc.name, setpoint_mode=sc.setpoints.mode
         )

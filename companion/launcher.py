@@ -64,14 +64,11 @@ def warm_up_kernel() -> float:
     of all compiling at once. Returns the seconds it took."""
     t0 = time.perf_counter()
     from companion.config import load_vehicle
-    from companion.guidance.flow import ObstacleSet, induced_velocity
-    from companion.guidance.vrb import constraint_forces_with_errors
+    from companion.guidance import law
     from sim_bridge.flight_stack import Swarm
 
     Swarm(load_vehicle(), 1, positions_enu_m=np.zeros((1, 3))).step(2)
-    r = np.eye(3)
-    induced_velocity(r, r, r, ObstacleSet.spheres(r[:1] + 5.0, r[:1], 1.0))
-    constraint_forces_with_errors(r, r, np.ones(3), [(0, 1), (1, 2), (0, 2)], np.ones(3), r, 1, 1)
+    law.warm_up()
     return time.perf_counter() - t0
 
 
@@ -436,9 +433,7 @@ def print_results(r: dict, out=sys.stdout) -> None:
 
 def up(args: argparse.Namespace) -> int:
     out = Path(args.out)
-    launch = Launch(
-        args.scenario, out, autopilot=args.autopilot, setpoint_modes=args.setpoint_mode
-    )
+    launch = Launch(args.scenario, out, autopilot=args.autopilot, setpoint_modes=args.setpoint_mode)
     print(
         f"flowswarm up: {launch.sc.name}, {launch.n} vehicles ({args.autopilot}), MAVLink UDP "
         f"{launch.base_port}..{launch.base_port + launch.n - 1}, Zenoh {launch.sim_zenoh}, "

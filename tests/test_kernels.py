@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 
@@ -145,3 +147,85 @@ def test_vehicle_references_one_time_equals_batched() -> None:
         for a, b in zip(one, many, strict=True):
             _close(a, b[0])
     assert np.abs(vehicle_references(traj(3.7), slots)[2]).max() > 0.1  # the terms are not zero
+
+
+def _law_case(rng: np.random.Generator):
+    from companion.guidance.law import Formation, LawGains, LawState
+
+    n = int(rng.integers(2, 11))
+    slots = rng.uniform(-6, 6, (n, 3)) * [1, 1, 0.3]
+    formation = Formation.from_slots(slots - slots.mean(axis=0))
+    traj = trajectory_from_dict(
+        {"kind": "line", "start_m": [0, 0, 20], "velocity_mps": list(rng.normal(size=3))}
+    )
+    ref = traj(float(rng.uniform(0, 5)))
+    r_d, v_d, _ = vehicle_references(ref, formation.slots_local_m)
+    pos = r_d + rng.normal(scale=float(rng.choice([0.05, 0.5, 2.0])), size=r_d.shape)
+    vel = v_d + rng.normal(scale=0.5, size=v_d.shape)
+    m_obs = int(rng.integers(0, 5))
+    op = pos[rng.integers(0, n, m_obs)] + rng.normal(scale=2.0, size=(m_obs, 3))
+    obs = ObstacleSet.spheres(op, rng.normal(size=(m_obs, 3)), rng.uniform(0.3, 1.5, m_obs))
+    gains = LawGains(
+        avoidance=str(rng.choice(["flow", "flow_sphere", "apf", "none"])),
+        freestream=str(rng.choice(["reference", "vehicle"])),
+        gamma=float(rng.choice([0.0, 0.3])),
+        edge_hold_fraction=float(rng.uniform(0.3, 0.9)),
+        vrb_damping=float(rng.choice([1e-3, 1e-2])),
+    )
+    m_e = formation.edges.shape[0]
+    state = LawState(rng.normal(scale=0.1, size=m_e), rng.uniform(0, 1, n), rng.uniform(0, 1, n))
+    masses = rng.uniform(0.8, 1.5, n)
+    return ref, pos, vel, masses, formation, obs, gains, state
+
+
+@pytest.mark.parametrize("seed", range(30))
+def test_compiled_law_tail_equals_numpy_formation_command(seed: int) -> None:
+    """formation_command with the compiled tail (kernels.blend_tail) gives the numpy code's
+    forces, errors, weights and next state, over ticks of random formations, obstacles (some
+    vehicles inside), gains and carried states."""
+    from companion.guidance.law import formation_command
+
+    rng = np.random.default_rng(100 + seed)
+    ref, pos, vel, masses, formation, obs, gains, state = _law_case(rng)
+    fast_state = ref_state = state
+    for _ in range(3):
+        dt = float(rng.uniform(0.0, 0.05))
+        args = (ref, pos, vel, masses, formation, obs, gains, 9.81)
+        fast = formation_command(*args, fast_state, dt, compiled=True)
+        slow = formation_command(*args, ref_state, dt, compiled=False)
+        for name in ("f_cmd", "f_h", "f_s", "f_g", "f_c", "c", "c_dot", "edge_weights"):
+            _close(getattr(fast, name), getattr(slow, name))
+        for name in ("integral", "activity", "release"):
+            _close(getattr(fast.state, name), getattr(slow.state, name))
+        fast_state, ref_state = fast.state, slow.state
+        pos = pos + vel * dt
+
+
+def test_compiled_law_tail_falls_back_where_it_does_not_apply() -> None:
+    """A NaN position still raises (the numpy code names it); a state of another formation,
+    edge_hold_fraction 0 and a paper blending take the numpy code."""
+    from companion.guidance.law import LawGains, LawState, formation_command
+
+    rng = np.random.default_rng(7)
+    ref, pos, vel, masses, formation, obs, gains, state = _law_case(rng)
+    bad = pos.copy()
+    bad[0, 1] = np.nan
+    messages = []
+    for compiled in (True, False):
+        with pytest.raises(ValueError) as info:
+            formation_command(
+                ref, bad, vel, masses, formation, obs, gains, 9.81, state, 0.02, compiled=compiled
+            )
+        messages.append(str(info.value))
+    assert messages[0] == messages[1]
+    other = LawState(np.zeros(formation.edges.shape[0] + 1), state.activity, state.release)
+    with pytest.raises(ValueError):  # the numpy code's broadcasting error, not a bad read
+        formation_command(ref, pos, vel, masses, formation, obs, gains, 9.81, other, 0.02)
+    assert formation._compiled_graph is not None
+    hold0 = dataclasses.replace(gains, edge_hold_fraction=0.0, blending="paper")
+    out = formation_command(ref, pos, vel, masses, formation, obs, hold0, 9.81, state, 0.02)
+    ref_out = formation_command(
+        ref, pos, vel, masses, formation, obs, hold0, 9.81, state, 0.02, compiled=False
+    )
+    _close(out.f_cmd, ref_out.f_cmd)
+    assert isinstance(gains, LawGains)

@@ -1,4 +1,4 @@
-"""Compiled (numba) versions of the two hot parts of a guidance tick, for small problems.
+"""Compiled (numba) versions of the hot parts of a guidance tick, for small problems.
 
 A companion's tick is one vehicle with a handful of peers and obstacles: the vectorised numpy
 implementations in :mod:`flow` and :mod:`vrb` are then dominated by per-call overhead (tens of
@@ -9,7 +9,9 @@ scalar loops:
   gates, the same farthest-first / nearest-last order with the same tie-breaks, the same escape
   policy inside a buffered body;
 * :func:`dense_constraint_forces` - the dense branch of :func:`vrb.constraint_forces` (damped,
-  optionally edge-weighted) together with :func:`vrb.constraint_errors`.
+  optionally edge-weighted) together with :func:`vrb.constraint_errors`;
+* :func:`blend_tail` - :func:`law.formation_command` after the avoidance field (``"blend"``):
+  activity, edge release, slot force, gravity, edge weights and the dense solve in one call.
 
 The numpy functions remain the reference; ``tests/test_kernels.py`` checks that both give the same
 numbers (to round-off) on random problems, inside-the-body and degenerate cases included. The
@@ -249,3 +251,119 @@ def dense_constraint_forces(
             fc[j, c] -= x
     c_err = dist - lengths
     return fc, c_err, cdot
+
+
+@njit(cache=True)
+def blend_tail(
+    r: np.ndarray,  # (N, 3) positions
+    v: np.ndarray,  # (N, 3) velocities
+    mass: np.ndarray,  # (N,) kg
+    r_d: np.ndarray,  # (N, 3) slot references
+    a_d: np.ndarray,  # (N, 3) feed-forward accelerations
+    freestream: np.ndarray,  # (N, 3)
+    v_h: np.ndarray,  # (N, 3) induced velocity (the flow's)
+    f_h: np.ndarray,  # (N, 3) flow tracking force
+    deflection: np.ndarray,  # (N,)
+    inside: np.ndarray,  # (N, M) bool
+    prev_activity: np.ndarray,  # (N,)
+    prev_release: np.ndarray,  # (N,)
+    prev_integral: np.ndarray,  # (m,)
+    e: np.ndarray,  # (m, 2) edges
+    lengths: np.ndarray,  # (m,)
+    dt: float,
+    kp: float,
+    kd: float,
+    gravity: float,
+    activity_scale: float,
+    activity_decay_s: float,
+    release_lo: float,
+    release_hi: float,
+    release_decay_s: float,
+    hold_fraction: float,  # > 0
+    alpha: float,
+    beta: float,
+    gamma: float,
+    damping: float,  # > 0
+):
+    """The blended law after the flow field, :func:`law.formation_command` with
+    ``blending="blend"`` and the dense damped VRB solve: activity, edge release, slot force,
+    gravity, edge weights and ``f_c`` in one pass. Returns ``f_cmd, f_s, f_g, f_c, c, c_dot,
+    edge_w, integral, activity, release``; ``ok`` False (and nothing else meaningful) when an
+    input is not finite, for the caller to take the numpy path, which names the defect."""
+    n = r.shape[0]
+    m = e.shape[0]
+    ok = True
+    for i in range(n):
+        if not (
+            mass[i] > 0.0
+            and math.isfinite(deflection[i])
+            and math.isfinite(prev_activity[i])
+            and math.isfinite(prev_release[i])
+        ):
+            ok = False
+        for k in range(3):
+            if not (
+                math.isfinite(r[i, k])
+                and math.isfinite(v[i, k])
+                and math.isfinite(r_d[i, k])
+                and math.isfinite(a_d[i, k])
+                and math.isfinite(v_h[i, k])
+                and math.isfinite(f_h[i, k])
+                and math.isfinite(freestream[i, k])
+            ):
+                ok = False
+    for k in range(m):
+        if not math.isfinite(prev_integral[k]):
+            ok = False
+    if not ok:  # (the dense solve would raise on a NaN)
+        z1 = np.zeros(0)
+        z2 = np.zeros((0, 3))
+        return False, z2, z2, z2, z2, z1, z1, z1, z1, z1, z1
+    act = np.empty(n)
+    rel = np.empty(n)
+    f_s = np.empty((n, 3))
+    f_g = np.zeros((n, 3))
+    decay = math.exp(-dt / activity_decay_s)
+    for i in range(n):
+        sp = math.sqrt(freestream[i, 0] ** 2 + freestream[i, 1] ** 2 + freestream[i, 2] ** 2)
+        inst = min(max(deflection[i] / (activity_scale * max(sp, 0.5)), 0.0), 1.0)
+        for j in range(inside.shape[1]):
+            if inside[i, j]:
+                inst = 1.0
+        a = max(inst, prev_activity[i] * decay)
+        act[i] = a
+        ex = r[i, 0] - r_d[i, 0]
+        ey = r[i, 1] - r_d[i, 1]
+        ez = r[i, 2] - r_d[i, 2]
+        err = math.sqrt(ex * ex + ey * ey + ez * ez)
+        s = min(max((err - release_lo) / (release_hi - release_lo), 0.0), 1.0)
+        rel[i] = max(a, prev_release[i] * math.exp(-dt * (1.0 - s) / release_decay_s))
+        kpi = kp * (1.0 - a)
+        for k in range(3):
+            f_s[i, k] = mass[i] * (
+                a_d[i, k] + kpi * (r_d[i, k] - r[i, k]) + kd * (v_h[i, k] - v[i, k])
+            )
+        f_g[i, 2] = mass[i] * gravity
+    w_edge = np.empty(m)
+    soft = np.empty(m)
+    for k in range(m):
+        i = e[k, 0]
+        j = e[k, 1]
+        weight = 1.0 - max(rel[i], rel[j])
+        dx = r[i, 0] - r[j, 0]
+        dy = r[i, 1] - r[j, 1]
+        dz = r[i, 2] - r[j, 2]
+        dist = math.sqrt(dx * dx + dy * dy + dz * dz)
+        d_hold = hold_fraction * lengths[k]
+        hold = min(max((d_hold - dist) / (0.5 * d_hold), 0.0), 1.0)
+        wk = max(weight, hold)
+        w_edge[k] = wk
+        soft[k] = min((1.0 - wk) / max(wk, 1e-9), 1e9)
+    applied = f_h + f_s
+    inv_mass = 1.0 / mass
+    f_c, c, c_dot = dense_constraint_forces(
+        r, v, applied, inv_mass, e, lengths, alpha, beta, gamma, prev_integral, damping, soft
+    )
+    f_cmd = applied + f_g + f_c
+    integral = prev_integral + c * dt
+    return ok, f_cmd, f_s, f_g, f_c, c, c_dot, w_edge, integral, act, rel

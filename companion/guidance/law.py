@@ -17,6 +17,7 @@ slot assignment in :class:`Formation` and the constraint integral). ENU (z up), 
 
 from __future__ import annotations
 
+import functools
 import itertools
 from dataclasses import dataclass
 
@@ -25,9 +26,11 @@ import numpy as np
 from companion.guidance.avoidance import AVOIDANCE_LAWS, avoidance_field
 from companion.guidance.command import gravity_force, slot_force
 from companion.guidance.flow import FlowGains, FlowResult, ObstacleSet
+from companion.guidance.kernels import blend_tail
 from companion.guidance.reference import FormationState, vehicle_references
 from companion.guidance.slots import assign_slots
 from companion.guidance.vrb import (
+    DENSE_MAX_VEHICLES,
     as_edge_array,
     constraint_forces_with_errors,
     edge_lengths,
@@ -110,6 +113,23 @@ class Formation:
     @property
     def n(self) -> int:
         return int(self.slots_local_m.shape[0])
+
+    @functools.cached_property
+    def _compiled_graph(self) -> tuple[np.ndarray, np.ndarray] | None:
+        """``(edges, lengths)`` as the compiled law takes them (contiguous intp / float), or None
+        where it does not apply: no edges, more than DENSE_MAX_VEHICLES, an edge that is not
+        two distinct vehicles of the formation, a zero or non-finite length. Checked once per
+        formation (the kernel does not bound-check indices)."""
+        e = np.ascontiguousarray(self.edges, dtype=np.intp)
+        d = np.ascontiguousarray(self.lengths, dtype=float)
+        n = self.n
+        if not (0 < e.shape[0] and n <= DENSE_MAX_VEHICLES) or e.ndim != 2 or e.shape[1] != 2:
+            return None
+        if d.shape != (e.shape[0],) or not (np.all(np.isfinite(d)) and np.all(d > 0.0)):
+            return None
+        if np.any(e[:, 0] == e[:, 1]) or e.min() < 0 or e.max() >= n:
+            return None
+        return e, d
 
     @classmethod
     def allocate(
@@ -252,6 +272,8 @@ def formation_command(
     gravity_mps2: float = 9.81,
     state: LawState | None = None,
     dt_s: float = 0.0,
+    *,
+    compiled: bool = True,
 ) -> LawOutput:
     """One tick of Algorithm 1 for every vehicle of ``formation``.
 
@@ -266,6 +288,11 @@ def formation_command(
     flow: ``f_s = m (a_d + (1 - a) kp (r_d - r) + kd (v_h - v))`` tracks the induced velocity
     instead of the slot's, and its rigid-graph edges are released (:func:`edge_release`); the
     formation re-forms as ``a`` decays and the vehicle regains its slot.
+
+    ``compiled``: with ``"blend"``, a formation of at most DENSE_MAX_VEHICLES with edges and a
+    damped solve, everything after the avoidance field runs in the compiled kernel
+    :func:`kernels.blend_tail` (the same arithmetic; ``tests/test_kernels.py`` holds it to this
+    numpy code); False forces the numpy code.
     """
     prev = LawState.initial(formation) if state is None else state
     r_d, v_d, a_d = vehicle_references(reference, formation.slots_local_m)
@@ -274,6 +301,13 @@ def formation_command(
         gains.avoidance, positions, velocities, freestream, obstacles, gains.flow_gains
     )
     f_h = flow.force
+    if compiled and gains.blending == "blend":
+        out = _compiled_tail(
+            positions, velocities, masses, formation, gains, gravity_mps2, prev, dt_s,
+            r_d, v_d, a_d, freestream, flow,
+        )  # fmt: skip
+        if out is not None:
+            return out
     if gains.blending == "paper":
         act = release = np.zeros(formation.n)
         f_s = slot_force(positions, velocities, r_d, v_d, a_d, masses, gains.kp, gains.kd)
@@ -311,3 +345,77 @@ def formation_command(
     return LawOutput(
         f_h + f_s + f_g + f_c, f_h, f_s, f_g, f_c, r_d, v_d, a_d, flow, c, c_dot, edge_w, nxt
     )
+
+
+def _compiled_tail(
+    positions: np.ndarray,
+    velocities: np.ndarray,
+    masses: np.ndarray,
+    formation: Formation,
+    gains: LawGains,
+    gravity_mps2: float,
+    prev: LawState,
+    dt_s: float,
+    r_d: np.ndarray,
+    v_d: np.ndarray,
+    a_d: np.ndarray,
+    freestream: np.ndarray,
+    flow: FlowResult,
+) -> LawOutput | None:
+    """formation_command after the flow field by :func:`kernels.blend_tail`; None where that
+    does not apply (see ``compiled``) or an input is not finite (the numpy code then raises)."""
+    graph = formation._compiled_graph
+    if graph is None or not (gains.vrb_damping > 0.0 and gains.edge_hold_fraction > 0.0):
+        return None
+    n, m = formation.n, graph[0].shape[0]
+
+    def f64(x, shape):
+        a = np.ascontiguousarray(x, dtype=float)
+        return a if a.shape == shape else None
+
+    args = (
+        f64(positions, (n, 3)),
+        f64(velocities, (n, 3)),
+        f64(np.broadcast_to(np.asarray(masses, dtype=float), (n,)), (n,)),
+        f64(r_d, (n, 3)),
+        f64(a_d, (n, 3)),
+        f64(freestream, (n, 3)),
+        f64(flow.velocity, (n, 3)),
+        f64(flow.force, (n, 3)),
+        f64(flow.deflection, (n,)),
+    )
+    state = (
+        f64(prev.activity, (n,)),
+        f64(prev.release, (n,)),
+        f64(prev.integral, (m,)),
+    )
+    inside = np.ascontiguousarray(flow.inside, dtype=np.bool_)
+    if any(a is None for a in args + state) or inside.ndim != 2 or inside.shape[0] != n:
+        return None
+    lo, hi = gains.release_slot_error_m
+    ok, f_cmd, f_s, f_g, f_c, c, c_dot, edge_w, integral, act, release = blend_tail(
+        *args, inside, *state, graph[0], graph[1], float(dt_s), float(gains.kp),
+        float(gains.kd), float(gravity_mps2), float(gains.activity_scale),
+        float(gains.activity_decay_s), float(lo), float(hi), float(gains.release_decay_s),
+        float(gains.edge_hold_fraction), float(gains.alpha), float(gains.beta),
+        float(gains.gamma), float(gains.vrb_damping),
+    )  # fmt: skip
+    if not ok:
+        return None
+    return LawOutput(
+        f_cmd, flow.force, f_s, f_g, f_c, r_d, v_d, a_d, flow, c, c_dot, edge_w,
+        LawState(integral, act, release),
+    )  # fmt: skip
+
+
+def warm_up() -> None:
+    """Compile (or load from numba's cache) the kernels one tick of the law uses, on a tiny
+    case: a process calls this before its real-time loop, not in its first tick."""
+    from companion.guidance.reference import trajectory_from_dict
+
+    slots = np.array([[0.0, 0.0, 0.0], [2.0, 0.0, 0.0], [0.0, 2.0, 0.0], [0.0, 0.0, 2.0]])
+    formation = Formation.from_slots(slots)
+    ref = trajectory_from_dict({"kind": "line", "start_m": [0, 0, 0], "velocity_mps": [1, 0, 0]})
+    obstacle = ObstacleSet.spheres([[3.0, 0.0, 0.0]], [[-1.0, 0.0, 0.0]], 0.5)
+    formation_command(ref(0.0), slots, np.zeros((4, 3)), np.ones(4), formation, obstacle,
+                      LawGains(), 9.81, None, 0.02)  # fmt: skip
