@@ -120,6 +120,7 @@ class Companion:
 
     def __init__(self, cfg: CompanionConfig):
         self.cfg = cfg
+        guidance_law.warm_up()  # the compiled kernels, now rather than in the first tick
         sc = cfg.scenario
         self.sc = sc
         self.vid = int(cfg.vehicle_id)
@@ -167,7 +168,6 @@ class Companion:
             self.bus.subscribe_liveliness(on_join=self._on_join, on_leave=self._on_leave)
             self.bus.subscribe_detections(self._on_detections, include_local=True)
             self.bus.declare_alive(self.vid)
-        guidance_law.warm_up()  # the compiled kernels, now rather than in the first tick
         self.event(
             "start", fc=cfg.fc, epoch=cfg.epoch_s, scenario=sc.name, setpoint_mode=sc.setpoints.mode
         )

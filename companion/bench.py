@@ -578,16 +578,23 @@ def zenoh_publisher_main(argv: list[str] | None = None) -> int:
     ap.add_argument("--rate-hz", type=float, default=50.0)
     ap.add_argument("--duration-s", type=float, default=60.0)
     ap.add_argument("--pull", action="store_true", help="also take every peer's state, per tick")
+    ap.add_argument("--mode", choices=("peer", "client", "router"), default="peer")
     a = ap.parse_args(argv)
     cfg = BusConfig(
-        swarm=a.swarm, mode="peer", listen=a.listen, connect=a.connect, multicast_scouting=False
+        swarm=a.swarm, mode=a.mode, listen=a.listen, connect=a.connect, multicast_scouting=False
     )
     with SwarmBus(cfg, a.id, pull=a.pull) as bus:
+        if a.mode == "router":  # routes only
+            print("READY", flush=True)
+            time.sleep(a.duration_s)
+            return 0
         if a.pull:
             bus.subscribe_states()
         print("READY", flush=True)
         period = 1.0 / a.rate_hz
         start = time.monotonic()
+        if a.pull:  # in phase on the wall clock's grid, as the companions tick
+            start += period - time.time() % period
         seq = 0
         while time.monotonic() - start < a.duration_s:
             bus.publish_state(
@@ -724,10 +731,11 @@ def _cpu_ticks(pid: int) -> int:
     return int(fields[11]) + int(fields[12])
 
 
-def stack_cpu_rows(cfg: BenchConfig) -> list[Row]:
+def stack_cpu_rows(cfg: BenchConfig, zenoh: str = "peer") -> list[Row]:
     """The whole live stack on Table 3: the simulator and 8 companion processes (MAVLink over
-    UDP, Zenoh peers, setpoints at 50 Hz), CPU of every process over ``stack_cpu_s`` of the
-    trajectory phase (after start-up, before landing), from /proc. Every process is stopped."""
+    UDP, Zenoh peers or clients of the simulator's router (``zenoh``), setpoints at 50 Hz), CPU
+    of every process over ``stack_cpu_s`` of the trajectory phase (after start-up, before
+    landing), from /proc. Every process is stopped."""
     import tempfile
 
     import yaml
@@ -735,7 +743,7 @@ def stack_cpu_rows(cfg: BenchConfig) -> list[Row]:
     from companion.config import CONFIG_DIR
     from companion.launcher import Launch
 
-    group = "whole stack, live"
+    group = "whole stack, live" + ("" if zenoh == "peer" else f" (zenoh {zenoh})")
     d = yaml.safe_load((CONFIG_DIR / "paper_delta_obstacles.yaml").read_text())
     d["vehicle"] = str(CONFIG_DIR / d.get("vehicle", "vehicles/quad_table2.yaml"))
     d["mission"] = {"takeoff_at_s": 1.0, "offboard_at_s": 5.0, "trajectory_at_s": 18.0}
@@ -744,7 +752,7 @@ def stack_cpu_rows(cfg: BenchConfig) -> list[Row]:
     with tempfile.TemporaryDirectory(prefix="flowswarm-bench-") as tmp:
         path = Path(tmp) / "stack.yaml"
         path.write_text(yaml.safe_dump(d))
-        with Launch(path, Path(tmp) / "run") as launch:
+        with Launch(path, Path(tmp) / "run", zenoh=zenoh) as launch:
             launch.start()
             while launch.tau() < 20.0:  # trajectory phase, 2 s in
                 time.sleep(0.1)
@@ -786,25 +794,33 @@ def stack_cpu_rows(cfg: BenchConfig) -> list[Row]:
     ]
 
 
-def mesh_floor_rows(cfg: BenchConfig, ended: list[int] | None = None) -> list[Row]:
-    """The Zenoh peer mesh alone, the floor under the whole-stack row: ``mesh_n`` processes,
-    each a peer :class:`~companion.bus.SwarmBus` publishing its state at 50 Hz and taking every
-    peer's (pull mode, once per tick, as a companion does), nothing else. CPU of all of them
-    over ``mesh_cpu_s`` from /proc, after 3 s to connect. Every process is killed by its pid
-    and reaped (pids appended to ``ended``)."""
+def mesh_floor_rows(
+    cfg: BenchConfig, ended: list[int] | None = None, zenoh: str = "peer"
+) -> list[Row]:
+    """The Zenoh network alone, the floor under the whole-stack rows: ``mesh_n`` processes,
+    each a :class:`~companion.bus.SwarmBus` publishing its state at 50 Hz in phase and taking
+    every peer's (pull mode, once per tick, as a companion does), nothing else; as peers
+    (``zenoh="peer"``) or as clients of one more process, a router (``"router"``, counted
+    in). CPU of all of them over ``mesh_cpu_s`` from /proc, after 3 s to connect. Every
+    process is killed by its pid and reaped (pids appended to ``ended``)."""
     env = dict(os.environ)
     env["PYTHONPATH"] = os.pathsep.join(filter(None, [str(REPO_ROOT), env.get("PYTHONPATH")]))
     n = cfg.mesh_n
-    ports = [_free_tcp_port() for _ in range(n)]
+    ports = [_free_tcp_port() for _ in range(n + 1)]
     procs: list[subprocess.Popen] = []
     hz = os.sysconf("SC_CLK_TCK")
+    runs = [("router", ["--listen", f"tcp/127.0.0.1:{ports[n]}"])] if zenoh == "router" else []
+    for k in range(n):
+        if zenoh == "router":
+            runs.append(("client", ["--connect", f"tcp/127.0.0.1:{ports[n]}"]))
+        else:
+            links = ["--listen", f"tcp/127.0.0.1:{ports[k]}"]
+            runs.append(("peer", links + sum((["--connect", f"tcp/127.0.0.1:{ports[j]}"]
+                                             for j in range(k)), [])))  # fmt: skip
     try:
-        for k in range(n):
-            args = ["--swarm", "benchmesh", "--id", str(k), "--pull"]
-            args += ["--listen", f"tcp/127.0.0.1:{ports[k]}", "--rate-hz", "50"]
-            args += ["--duration-s", str(cfg.mesh_cpu_s + 60.0)]
-            for j in range(k):
-                args += ["--connect", f"tcp/127.0.0.1:{ports[j]}"]
+        for k, (mode, links) in enumerate(runs):
+            args = ["--swarm", "benchmesh", "--id", str(k), "--pull", "--mode", mode, *links]
+            args += ["--rate-hz", "50", "--duration-s", str(cfg.mesh_cpu_s + 60.0)]
             procs.append(
                 subprocess.Popen(
                     [sys.executable, "-c", _PUBLISHER_CODE, *args],
@@ -828,11 +844,13 @@ def mesh_floor_rows(cfg: BenchConfig, ended: list[int] | None = None) -> list[Ro
             if ended is not None:
                 ended.append(p.pid)
     share = 100.0 * (b - a) / hz / span
-    g = "whole stack, live"
-    size = f"{n} peers x 50 Hz, 99 B"
+    if zenoh == "router":
+        g, size = "whole stack, live (zenoh router)", f"{n} clients + router, 50 Hz"
+    else:
+        g, size = "whole stack, live", f"{n} peers x 50 Hz, 99 B"
     return [
-        Row(g, "zenoh mesh alone, sum", size, share, UNIT_CORE),
-        Row(g, "zenoh mesh alone, each", size, share / n, UNIT_CORE),
+        Row(g, "zenoh network alone, sum", size, share, UNIT_CORE),
+        Row(g, "zenoh network alone, per vehicle", size, share / n, UNIT_CORE),
     ]
 
 
@@ -855,6 +873,8 @@ def _builders(cfg: BenchConfig) -> list[tuple[str, Callable[[], list[Row]]]]:
         out.append(("zenoh mesh alone", lambda: mesh_floor_rows(cfg)))
     if cfg.stack_cpu_s > 0:
         out.append(("whole stack, live", lambda: stack_cpu_rows(cfg)))
+        out.append(("zenoh router alone", lambda: mesh_floor_rows(cfg, zenoh="router")))
+        out.append(("whole stack, live, router", lambda: stack_cpu_rows(cfg, "router")))
     return out
 
 

@@ -3,7 +3,8 @@
 What travels (encodings in :mod:`companion.wire`, keys there too):
 
 - each vehicle's :class:`~companion.wire.VehicleState` on ``flowswarm/<swarm>/vehicle/<id>/state``
-  (DROP congestion control, express: a lost state is better than a backlog of stale ones);
+  (DROP congestion control: a lost state is better than a backlog of stale ones; not express,
+  so that zenoh may batch what leaves at one instant: the companions tick in phase);
 - obstacle detections (:class:`~companion.wire.DetectionBatch`) on ``.../vehicle/<id>/detections``
   (the simulator publishes each vehicle's simulated sensor there);
 - a liveliness token ``flowswarm/<swarm>/alive/<id>`` per live companion: a killed peer is seen
@@ -401,7 +402,11 @@ class SwarmBus:
                 key,
                 congestion_control=zenoh.CongestionControl.DROP,
                 priority=zenoh.Priority.DATA_HIGH,
-                express=True,
+                # Not express: zenoh then batches messages bound for one link at one instant
+                # (the peers' states of a tick, the simulator's detections of a sensor
+                # sweep). Measured, 8 peers at 50 Hz in phase: 34 % -> 30 % of a core for the
+                # mesh, latency p50 0.73 -> 0.75 ms, p99 1.1 -> 1.5 ms.
+                express=False,
             )
             self._publishers[key] = pub
         return pub

@@ -105,9 +105,19 @@ class Launch:
         base_port: int | None = None,
         startup_margin_s: float | None = None,
         setpoint_modes: str | dict[int, str] | None = None,
+        zenoh: str = "peer",
     ):
         """``setpoint_modes``: one mode for every companion, or a mode per vehicle id (the
-        others fly the scenario's ``setpoints.mode``); None: the scenario's."""
+        others fly the scenario's ``setpoints.mode``); None: the scenario's.
+
+        ``zenoh``: ``"peer"`` (default): the companions and the simulator form a peer mesh
+        (each companion listens on a free port and seeds from the simulator's). ``"router"``:
+        the simulator's Zenoh session is a router and every companion a client of it, one link
+        each (fewer messages to wake up for; measured on the mesh alone, 8 x 50 Hz in phase:
+        30 % of a core as peers, 21 % through the router)."""
+        if zenoh not in ("peer", "router"):
+            raise ValueError(f"zenoh must be 'peer' or 'router', got {zenoh!r}")
+        self.zenoh = zenoh
         self.scenario_path = str(scenario)
         self.sc: Scenario = load_scenario(scenario)
         self.out = Path(out_dir)
@@ -162,6 +172,8 @@ class Launch:
             repr(self.epoch),
             "--zenoh-listen",
             self.sim_zenoh,
+            "--zenoh-mode",
+            self.zenoh,
             "--status-period",
             "5",
         ]
@@ -181,8 +193,11 @@ class Launch:
             f"udpin:127.0.0.1:{self.base_port + k}",
             "--epoch",
             repr(self.epoch),
-            "--zenoh-listen",
-            f"tcp/127.0.0.1:{free_tcp_port()}",
+            *(
+                ["--zenoh-mode", "client"]
+                if self.zenoh == "router"
+                else ["--zenoh-listen", f"tcp/127.0.0.1:{free_tcp_port()}"]
+            ),
             "--zenoh-connect",
             self.sim_zenoh,
             "--out",
@@ -433,10 +448,17 @@ def print_results(r: dict, out=sys.stdout) -> None:
 
 def up(args: argparse.Namespace) -> int:
     out = Path(args.out)
-    launch = Launch(args.scenario, out, autopilot=args.autopilot, setpoint_modes=args.setpoint_mode)
+    launch = Launch(
+        args.scenario,
+        out,
+        autopilot=args.autopilot,
+        setpoint_modes=args.setpoint_mode,
+        zenoh=args.zenoh,
+    )
     print(
         f"flowswarm up: {launch.sc.name}, {launch.n} vehicles ({args.autopilot}), MAVLink UDP "
-        f"{launch.base_port}..{launch.base_port + launch.n - 1}, Zenoh {launch.sim_zenoh}, "
+        f"{launch.base_port}..{launch.base_port + launch.n - 1}, Zenoh "
+        f"{'peers seeded at' if launch.zenoh == 'peer' else 'router at'} {launch.sim_zenoh}, "
         f"logs in {out}/",
         file=sys.stderr,
     )
@@ -477,6 +499,13 @@ def main(argv: list[str] | None = None) -> int:
         "--setpoint-mode",
         choices=SETPOINT_MODES,
         help="every companion's setpoint mode (default: the scenario's setpoints.mode)",
+    )
+    p_up.add_argument(
+        "--zenoh",
+        choices=("peer", "router"),
+        default="peer",
+        help="peer: a mesh of the companions and the simulator (default); router: the "
+        "simulator's session routes, every companion is its client",
     )
     args = ap.parse_args(argv)
     if args.cmd == "up":

@@ -110,12 +110,13 @@ def test_table_and_json(tmp_path, capsys):
     assert data[0]["value"] == 1.5e-5 and data[2]["value"] is None
 
 
-def test_mesh_floor_rows_end_every_process():
+@pytest.mark.parametrize("zenoh, processes", [("peer", 3), ("router", 4)])
+def test_mesh_floor_rows_end_every_process(zenoh, processes):
     ended: list[int] = []
-    rows = bench.mesh_floor_rows(TINY, ended)
+    rows = bench.mesh_floor_rows(TINY, ended, zenoh=zenoh)
     _check(rows, 2)
     assert rows[0].value == pytest.approx(3 * rows[1].value)
-    assert len(ended) == 3
+    assert len(ended) == processes
     for pid in ended:  # reaped: no such process (nor zombie) any more
         with pytest.raises(ProcessLookupError):
             os.kill(pid, 0)

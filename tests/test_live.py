@@ -35,9 +35,16 @@ def _scenario(tmp: Path, name: str, **changes) -> Path:
 
 
 def _fly(
-    path: Path, out: Path, autopilot: str = "px4", during=None, setpoint_modes=None
+    path: Path,
+    out: Path,
+    autopilot: str = "px4",
+    during=None,
+    setpoint_modes=None,
+    zenoh: str = "peer",
 ) -> tuple[dict, Launch]:
-    with Launch(path, out, autopilot=autopilot, setpoint_modes=setpoint_modes) as launch:
+    with Launch(
+        path, out, autopilot=autopilot, setpoint_modes=setpoint_modes, zenoh=zenoh
+    ) as launch:
         launch.start()
         if during is not None:
             during(launch)
@@ -115,14 +122,21 @@ MIXED_MODES = dict(enumerate(2 * SETPOINT_MODES))
 
 def test_table_3_delta_live_every_setpoint_mode(tmp_path):
     """Table 3 live, with vehicles k and k + 4 in the k-th setpoint mode: every mode flies the
-    paper's scenario against the sim over MAVLink (the batch twin is tests/test_setpoints.py)."""
+    paper's scenario against the sim over MAVLink (the batch twin is tests/test_setpoints.py).
+    The swarm talks through the simulator's Zenoh router here (``flowswarm up --zenoh
+    router``: every companion a client); the kill test flies the default peer mesh."""
     path = _scenario(tmp_path, "paper_delta_obstacles", mission=FAST)
     out = tmp_path / "run"
-    res, _ = _fly(path, out, setpoint_modes=MIXED_MODES)
+    res, _ = _fly(path, out, setpoint_modes=MIXED_MODES, zenoh="router")
     from pymavlink import mavutil
 
+    for k in MIXED_MODES:  # every companion heard every peer (through the router)
+        stop = [e for e in _events(out, k) if e["event"] == "stop"][-1]
+        assert stop["bus_received"]["state"] > 0 and stop["bus_received"]["join"] >= 7, stop
+
     for k, mode in MIXED_MODES.items():
-        assert _events(out, k)[0]["setpoint_mode"] == mode
+        start = next(e for e in _events(out, k) if e["event"] == "start")
+        assert start["setpoint_mode"] == mode
         log = mavutil.mavlink_connection(str(out / f"vehicle_{k}.tlog"))
         sent = set()
         while (msg := log.recv_match(type=SETPOINT_MESSAGES)) is not None:
