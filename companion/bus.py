@@ -404,8 +404,8 @@ class SwarmBus:
                 priority=zenoh.Priority.DATA_HIGH,
                 # Not express: zenoh then batches messages bound for one link at one instant
                 # (the peers' states of a tick, the simulator's detections of a sensor
-                # sweep). Measured, 8 peers at 50 Hz in phase: 34 % -> 30 % of a core for the
-                # mesh, latency p50 0.73 -> 0.75 ms, p99 1.1 -> 1.5 ms.
+                # sweep). Measured with bare zenoh sessions, 8 peers at 50 Hz in phase: 34 ->
+                # 30 % of a core for the mesh; latency p50 0.73 -> 0.75 ms, p99 1.1 -> 1.5 ms.
                 express=False,
             )
             self._publishers[key] = pub

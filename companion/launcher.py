@@ -113,8 +113,8 @@ class Launch:
         ``zenoh``: ``"peer"`` (default): the companions and the simulator form a peer mesh
         (each companion listens on a free port and seeds from the simulator's). ``"router"``:
         the simulator's Zenoh session is a router and every companion a client of it, one link
-        each (fewer messages to wake up for; measured on the mesh alone, 8 x 50 Hz in phase:
-        30 % of a core as peers, 21 % through the router)."""
+        each (fewer messages to wake up for; ``make bench``'s "zenoh network alone" rows, 8
+        vehicles at 50 Hz: 45-56 % of a core as peers, 37 % through the router)."""
         if zenoh not in ("peer", "router"):
             raise ValueError(f"zenoh must be 'peer' or 'router', got {zenoh!r}")
         self.zenoh = zenoh
