@@ -809,14 +809,14 @@ def mesh_floor_rows(
     ports = [_free_tcp_port() for _ in range(n + 1)]
     procs: list[subprocess.Popen] = []
     hz = os.sysconf("SC_CLK_TCK")
-    runs = [("router", ["--listen", f"tcp/127.0.0.1:{ports[n]}"])] if zenoh == "router" else []
-    for k in range(n):
-        if zenoh == "router":
-            runs.append(("client", ["--connect", f"tcp/127.0.0.1:{ports[n]}"]))
-        else:
-            links = ["--listen", f"tcp/127.0.0.1:{ports[k]}"]
-            runs.append(("peer", links + sum((["--connect", f"tcp/127.0.0.1:{ports[j]}"]
-                                             for j in range(k)), [])))  # fmt: skip
+    ep = [f"tcp/127.0.0.1:{p}" for p in ports]
+    if zenoh == "router":  # the router (ep[n]), then n clients of it
+        runs = [("router", ["--listen", ep[n]])] + [("client", ["--connect", ep[n]])] * n
+    else:  # peer k listens on ep[k] and seeds from every earlier peer
+        runs = [("peer", ["--listen", ep[k]]) for k in range(n)]
+        for k, (_, links) in enumerate(runs):
+            for j in range(k):
+                links += ["--connect", ep[j]]
     try:
         for k, (mode, links) in enumerate(runs):
             args = ["--swarm", "benchmesh", "--id", str(k), "--pull", "--mode", mode, *links]

@@ -307,7 +307,7 @@ class SwarmBus:
         self.pull = bool(pull)
         self.pull_capacity = int(pull_capacity)
         self._rings: list[tuple[Any, Callable[[zenoh.Sample], None]]] = []
-        self._state_key: str | None = None
+        self._state_key = None if vehicle_id is None else wire.state_key(self.swarm, vehicle_id)
         self._session = open_session(config)
 
     # ------------------------------------------------------------------ lifetime
@@ -424,11 +424,10 @@ class SwarmBus:
         fields but ``vehicle_id``), without building the state: the companion's path at the
         tick rate. Invalid values raise :class:`WireError` as the constructor would."""
         self._check_open()
-        if self.vehicle_id is None:
+        if self._state_key is None:
             raise ValueError("publish_state_values needs the bus's vehicle id")
-        key = self._state_key or wire.state_key(self.swarm, self.vehicle_id)
-        self._state_key = key
-        self._publisher(key).put(wire.encode_state_values(vehicle_id=self.vehicle_id, **values))
+        payload = wire.encode_state_values(vehicle_id=self.vehicle_id, **values)
+        self._publisher(self._state_key).put(payload)
 
     def publish_detections(self, batch: DetectionBatch) -> None:
         """Publish one sensor batch on the sensing vehicle's detections key."""

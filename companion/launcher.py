@@ -114,7 +114,7 @@ class Launch:
         (each companion listens on a free port and seeds from the simulator's). ``"router"``:
         the simulator's Zenoh session is a router and every companion a client of it, one link
         each (fewer messages to wake up for; ``make bench``'s "zenoh network alone" rows, 8
-        vehicles at 50 Hz: 45-56 % of a core as peers, 37 % through the router)."""
+        vehicles at 50 Hz: 45-56 % of a core as peers, 34-37 % through the router)."""
         if zenoh not in ("peer", "router"):
             raise ValueError(f"zenoh must be 'peer' or 'router', got {zenoh!r}")
         self.zenoh = zenoh

@@ -144,7 +144,7 @@ MAX_DETECTIONS = 1024  # 57 kB: a sensor batch larger than this is garbage
 QUAT_NORM_TOL = 0.01
 
 _STATE = struct.Struct("<BBHId3d3d4f3ffHB")
-_STATE_Q = struct.Struct("<4f")
+_STATE_F32 = struct.Struct("<4f3ff")  # attitude, force, avoidance
 STATE_SIZE = _STATE.size  # 99
 _DET_HEADER = struct.Struct("<BBHHHd")
 DETECTION_HEADER_SIZE = _DET_HEADER.size  # 16
@@ -349,6 +349,26 @@ _MODES = {int(m): m for m in Mode}
 _HEALTHS: dict[int, Health] = {}  # every valid bit pattern, made once (IntFlag() is slow)
 
 
+def _state_fields_ok(f: tuple) -> bool:
+    """Whether the :data:`_STATE` fields ``f`` (float32 fields already float32) pass every
+    check of :class:`VehicleState`'s constructor: the fast paths of :func:`decode_state` and
+    :func:`encode_state_values` (which send anything else through the constructor)."""
+    q = f[11:15]
+    h = f[19]
+    return (
+        0 <= f[2] <= VEHICLE_ID_MAX
+        and 0 <= f[3] <= SEQ_MAX
+        and all(map(math.isfinite, f[4:19]))
+        and f[4] >= 0.0
+        and abs(math.sqrt(q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3]) - 1.0)
+        <= QUAT_NORM_TOL
+        and 0.0 <= f[18] <= 1.0
+        and f[20] in _MODES
+        and 0 <= h
+        and not h & ~_HEALTH_MASK
+    )
+
+
 def encode_state_values(
     vehicle_id: int,
     seq: int,
@@ -362,36 +382,24 @@ def encode_state_values(
     avoidance: float,
 ) -> bytes:
     """``encode_state(VehicleState(...))`` without building the state: the publisher's path at
-    the tick rate. The same checks as the constructor, at once; values failing any of them go
-    through the constructor, which raises the :class:`WireError` naming the defect."""
+    the tick rate. Values that fail any of the constructor's checks go through the
+    constructor, which raises the :class:`WireError` naming the defect."""
     try:
-        fields = (
-            (float(send_time_s),),
+        vectors = (
             tuple(map(float, position_enu_m)),
             tuple(map(float, velocity_enu_mps)),
             tuple(map(float, attitude_wxyz)),
             tuple(map(float, force_enu_n)),
-            (float(avoidance),),
         )
-        vid, sq, md, hl = int(vehicle_id), int(seq), int(mode), int(health)
-    except (TypeError, ValueError, OverflowError):
-        fields = ()
-    if tuple(map(len, fields)) == (1, 3, 3, 4, 3, 1):
-        floats = sum(fields, ())
-        if (
-            0 <= vid <= VEHICLE_ID_MAX
-            and 0 <= sq <= SEQ_MAX
-            and all(map(math.isfinite, floats))
-            and floats[0] >= 0.0
-            and 0.0 <= floats[14] <= 1.0
-            and md in _MODES
-            and 0 <= hl
-            and not hl & ~_HEALTH_MASK
-            and max(map(abs, floats[7:14])) < 3.0e38  # float32 range (struct would raise)
-        ):
-            q32 = _STATE_Q.unpack(_STATE_Q.pack(*floats[7:11]))
-            if abs(math.sqrt(sum(x * x for x in q32)) - 1.0) <= QUAT_NORM_TOL:
-                return _STATE.pack(STATE_MAGIC, VERSION, vid, sq, *floats, hl, md)
+        if tuple(map(len, vectors)) == (3, 3, 4, 3):
+            # float32 fields rounded as the wire carries them (out of range: OverflowError)
+            f32 = _STATE_F32.unpack(_STATE_F32.pack(*vectors[2], *vectors[3], float(avoidance)))
+            f = (STATE_MAGIC, VERSION, int(vehicle_id), int(seq), float(send_time_s))
+            f += vectors[0] + vectors[1] + f32 + (int(health), int(mode))
+            if _state_fields_ok(f):
+                return _STATE.pack(*f)
+    except (TypeError, ValueError, OverflowError, struct.error):
+        pass
     return encode_state(
         VehicleState(
             vehicle_id=vehicle_id,
@@ -412,26 +420,16 @@ def decode_state(data: bytes | bytearray | memoryview) -> VehicleState:
     """Parse and validate a :class:`VehicleState`; any defect raises :class:`WireError`.
 
     A peer's state arrives at the tick rate from every peer, so a valid message takes a fast
-    path: the same checks as :class:`VehicleState`'s constructor, on the unpacked tuple at
-    once (the float32 fields are float32 already). A message failing any of them goes through
-    the constructor, which names the defect."""
+    path (:func:`_state_fields_ok` on the unpacked tuple; the float32 fields are float32
+    already). A message failing any check goes through the constructor, which names the
+    defect."""
     view = _buffer(data)
     _check_head(view, STATE_MAGIC, STATE_SIZE)
     if len(view) > STATE_SIZE:
         raise WireError("length", f"{len(view)} > {STATE_SIZE} bytes")
     f = _STATE.unpack(view)
-    q = f[11:15]
-    h = f[19]
-    if (
-        f[2] <= VEHICLE_ID_MAX
-        and all(map(math.isfinite, f[4:19]))
-        and f[4] >= 0.0
-        and abs(math.sqrt(q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3]) - 1.0)
-        <= QUAT_NORM_TOL
-        and 0.0 <= f[18] <= 1.0
-        and f[20] in _MODES
-        and not h & ~_HEALTH_MASK
-    ):
+    if _state_fields_ok(f):
+        h = f[19]
         health = _HEALTHS.get(h)
         if health is None:
             health = _HEALTHS[h] = Health(h)
@@ -442,7 +440,7 @@ def decode_state(data: bytes | bytearray | memoryview) -> VehicleState:
             send_time_s=f[4],
             position_enu_m=f[5:8],
             velocity_enu_mps=f[8:11],
-            attitude_wxyz=q,
+            attitude_wxyz=f[11:15],
             mode=_MODES[f[20]],
             health=health,
             force_enu_n=f[15:18],

@@ -204,7 +204,7 @@ def test_compiled_law_tail_equals_numpy_formation_command(seed: int) -> None:
 def test_compiled_law_tail_falls_back_where_it_does_not_apply() -> None:
     """A NaN position still raises (the numpy code names it); a state of another formation,
     edge_hold_fraction 0 and a paper blending take the numpy code."""
-    from companion.guidance.law import LawGains, LawState, formation_command
+    from companion.guidance.law import LawState, formation_command
 
     rng = np.random.default_rng(7)
     ref, pos, vel, masses, formation, obs, gains, state = _law_case(rng)
@@ -222,10 +222,13 @@ def test_compiled_law_tail_falls_back_where_it_does_not_apply() -> None:
     with pytest.raises(ValueError):  # the numpy code's broadcasting error, not a bad read
         formation_command(ref, pos, vel, masses, formation, obs, gains, 9.81, other, 0.02)
     assert formation._compiled_graph is not None
-    hold0 = dataclasses.replace(gains, edge_hold_fraction=0.0, blending="paper")
-    out = formation_command(ref, pos, vel, masses, formation, obs, hold0, 9.81, state, 0.02)
-    ref_out = formation_command(
-        ref, pos, vel, masses, formation, obs, hold0, 9.81, state, 0.02, compiled=False
-    )
-    _close(out.f_cmd, ref_out.f_cmd)
-    assert isinstance(gains, LawGains)
+    for changes in ({"edge_hold_fraction": 0.0}, {"blending": "paper"}):
+        # (the kernel would divide by zero at hold 0; paper blending is another law)
+        g = dataclasses.replace(gains, **({"blending": "blend"} | changes))
+        with np.errstate(divide="ignore", invalid="ignore"):
+            out = formation_command(ref, pos, vel, masses, formation, obs, g, 9.81, state, 0.02)
+            ref_out = formation_command(
+                ref, pos, vel, masses, formation, obs, g, 9.81, state, 0.02, compiled=False
+            )
+        _close(out.f_cmd, ref_out.f_cmd)
+        _close(out.state.release, ref_out.state.release)

@@ -276,60 +276,70 @@ def _encode_outcome(fn, kw):
         return type(exc).__name__
 
 
+STATE_FIELDS = [
+    "vehicle_id",
+    "seq",
+    "send_time_s",
+    "position_enu_m",
+    "velocity_enu_mps",
+    "attitude_wxyz",
+    "force_enu_n",
+    "avoidance",
+    "mode",
+    "health",
+]
+ODD_VALUES = [
+    -1,
+    0,
+    7,
+    2**32,
+    0xFFFF,
+    1.5,
+    -0.5,
+    1.0 + 2e-8,
+    math.nan,
+    math.inf,
+    4e38,
+    (1.0, 2.0),
+    (0.0, 0.0, 0.0, 0.0),
+    (0.5, 0.5, 0.5, 0.5),
+    (1.0, 0.0, 0.0, 0.0),
+    (1.0, 2.0, 3.0),
+    np.array([1.0, math.nan, 0.0]),
+    1 << 7,
+    9,
+    "x",
+]
+
+
+def _encode_both(kw):
+    fast = _encode_outcome(wire.encode_state_values, kw)
+    slow = _encode_outcome(lambda **k: encode_state(VehicleState(**k)), kw)
+    return fast, slow
+
+
+def test_encode_state_values_agrees_with_the_constructor_field_by_field():
+    """The publisher's fast encoder gives the constructor's bytes, or its error reason, for
+    every field set to every odd value in turn."""
+    base = a_state()
+    for name in STATE_FIELDS:
+        for value in ODD_VALUES:
+            kw = {f: getattr(base, f) for f in STATE_FIELDS} | {name: value}
+            fast, slow = _encode_both(kw)
+            assert fast == slow, (name, value, fast, slow)
+
+
 @settings(max_examples=300)
 @given(
     states(),
-    st.lists(
-        st.tuples(
-            st.sampled_from(
-                [
-                    "vehicle_id",
-                    "seq",
-                    "send_time_s",
-                    "position_enu_m",
-                    "velocity_enu_mps",
-                    "attitude_wxyz",
-                    "force_enu_n",
-                    "avoidance",
-                    "mode",
-                    "health",
-                ]
-            ),
-            st.sampled_from(
-                [
-                    -1,
-                    0,
-                    7,
-                    2**32,
-                    0xFFFF,
-                    1.5,
-                    -0.5,
-                    1.0 + 2e-8,
-                    math.nan,
-                    math.inf,
-                    4e38,
-                    (1.0, 2.0),
-                    (0.0, 0.0, 0.0, 0.0),
-                    (0.5, 0.5, 0.5, 0.5),
-                    (1.0, 0.0, 0.0, 0.0),
-                    (1.0, 2.0, 3.0),
-                    np.array([1.0, math.nan, 0.0]),
-                    1 << 7,
-                    9,
-                    "x",
-                ]
-            ),
-        ),
-        max_size=3,
-    ),
+    st.lists(st.tuples(st.sampled_from(STATE_FIELDS), st.sampled_from(ODD_VALUES)), max_size=3),
 )
 def test_encode_state_values_agrees_with_the_constructor(state, edits):
-    """The publisher's fast encoder gives the constructor's bytes, or its WireError reason."""
-    kw = {f: getattr(state, f) for f in state.__dataclass_fields__}
+    """The same on random states with up to three odd fields at once."""
+    kw = {f: getattr(state, f) for f in STATE_FIELDS}
     for name, value in edits:
         kw[name] = value
-    fast = _encode_outcome(wire.encode_state_values, kw)
-    slow = _encode_outcome(lambda **k: encode_state(VehicleState(**k)), kw)
+    fast, slow = _encode_both(kw)
     assert fast == slow
 
 
