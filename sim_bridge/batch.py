@@ -20,7 +20,7 @@ import numpy as np
 from companion.guidance.flow import ObstacleSet
 from companion.guidance.law import Formation, formation_command
 from companion.guidance.reference import trajectory_from_dict
-from companion.guidance.setpoints import setpoints_from_force
+from companion.guidance.setpoints import SetpointShaper
 from companion.guidance.vrb import formation_rms_error
 from companion.scenario import Scenario
 from sim_bridge.pointmass import PointMassSwarm
@@ -115,7 +115,8 @@ class _PointMasses:
 class _Quadcopters:
     """Table 2 quadcopters under the emulated flight stack, hovering at the initial positions at
     t = 0 (in OFFBOARD, as after take-off); each guidance tick maps ``f_cmd`` to the scenario's
-    setpoint mode and runs the 1 kHz kernel for one setpoint period."""
+    setpoint mode (through a :class:`SetpointShaper`, which keeps the ``position_velocity``
+    reference state between ticks) and runs the 1 kHz kernel for one setpoint period."""
 
     def __init__(self, sc: Scenario, yaw0: float):
         from sim_bridge.flight_stack import Swarm
@@ -124,6 +125,7 @@ class _Quadcopters:
         n = sc.n_vehicles
         self.vp = vp
         self.mapping = sc.setpoints
+        self.shaper = SetpointShaper(self.mapping)
         self.swarm = Swarm(vp, n, positions_enu_m=sc.initial_positions_m, yaw_rad=yaw0)
         self.swarm.state.motor_speed[:] = vp.hover_motor_speed_radps
         self.swarm.state.landed[:] = False
@@ -148,13 +150,12 @@ class _Quadcopters:
     def apply(self, f_cmd: np.ndarray, yaw: float) -> None:
         from sim_bridge.flight_stack import ControllerSetpoint
 
-        sp = setpoints_from_force(
+        sp = self.shaper.setpoints(
             f_cmd,
             self.swarm.state.pos,
             self.swarm.state.vel,
             yaw,
             self.masses,
-            self.mapping,
             self.vp.max_thrust_n,
             self.vp.gravity_mps2,
         )
