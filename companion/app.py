@@ -11,10 +11,15 @@ Per tick (default 50 Hz, the scenario's setpoint period), Algorithm 1 end to end
 5. the own state published for the peers.
 
 The mission (take off, form up, fly the trajectory, land) follows mission time
-``tau = time.time() - epoch`` (:mod:`companion.mission`), so every companion agrees on the phase
-and the reference without talking. Bad input (a garbled or stale peer message, an unknown id, a
-NaN, a detection far outside the sensing region, a message from another system) is rejected and
-counted, and the loop keeps flying.
+``tau = swarm_time - epoch`` (:mod:`companion.mission`), so every companion agrees on the phase
+and the reference without talking. Swarm time is the autopilot's clock
+(:mod:`companion.clock`: GPS time on a real vehicle, simulated time against the simulator, at
+whatever speed it runs); the ticks, the peers' and detections' time stamps and every staleness
+test run on it, never on the computer's own clock.
+
+Bad input (a garbled or stale peer message, an unknown id, a NaN, a detection far outside the
+sensing region, a message from another system) is rejected and counted, and the loop keeps
+flying.
 
 Outputs in ``--out``: ``vehicle_<id>.tlog`` (MAVLink, both directions),
 ``vehicle_<id>.events.jsonl`` (structured events), ``vehicle_<id>.ticks.npz`` (per-tick records).
@@ -48,7 +53,7 @@ from companion.guidance.flow import ObstacleSet
 from companion.guidance.law import formation_command
 from companion.guidance.reference import trajectory_from_dict
 from companion.guidance.rotations import quat_to_dcm
-from companion.guidance.setpoints import SETPOINT_MODES, setpoints_from_force
+from companion.guidance.setpoints import SETPOINT_MODES, SetpointShaper
 from companion.guidance.tracking import ObstacleTracker, TrackerConfig
 from companion.mission import Membership, MissionTimeline, Phase, formation_reference
 from companion.scenario import Scenario, load_scenario
@@ -59,7 +64,8 @@ MAV_LANDED_ON_GROUND = 1
 #: What the companion asks its autopilot to stream on its link (message id -> Hz, 0 = off):
 #: state at the tick rate, the rest of PX4's onboard set off (it only costs parsing time).
 STREAMS_HZ = {
-    32: 50.0,  # LOCAL_POSITION_NED
+    32: 50.0,  # LOCAL_POSITION_NED (its time_boot_ms also paces the swarm clock)
+    2: 1.0,  # SYSTEM_TIME (the autopilot's Unix time: the swarm clock's offset)
     31: 10.0,  # ATTITUDE_QUATERNION (only published to peers; no control loop uses it)
     30: 0.0,  # ATTITUDE (100 Hz by default)
     33: 0.0,  # GLOBAL_POSITION_INT
@@ -92,7 +98,7 @@ class CompanionConfig:
     scenario: Scenario
     vehicle_id: int  # 0-based; MAVLink system id = vehicle_id + 1
     fc: str  # pymavlink connection string
-    epoch_s: float  # wall-clock instant of mission time 0
+    epoch_s: float  # swarm-time (the autopilot's Unix time) instant of mission time 0
     bus: BusConfig | None
     out_dir: Path
     baud: int = 57600
@@ -100,6 +106,12 @@ class CompanionConfig:
     ghost_timeout_s: float = 120.0
     detection_margin_m: float = 3.0  # slack on the sensing cylinder when validating detections
     stop_when_landed: bool = True
+    #: False: the companion's I/O only (the same streams, Zenoh traffic and setpoint stream, a
+    #: position hold instead of the law): the floor ``make bench`` measures a companion against.
+    guidance: bool = True
+    #: How long (s, local) to wait for the autopilot's SYSTEM_TIME before taking the Unix offset
+    #: from this computer's clock (an autopilot without a time source reports 0).
+    clock_unix_timeout_s: float = 5.0
     # Geodetic origin (lat deg, lon deg, alt m AMSL) of the swarm's shared ENU frame: the
     # scenario's frame. Default: PX4 SITL's home, which the built-in simulator also uses.
     home: tuple[float, float, float] = (47.397742, 8.545594, 488.0)
@@ -149,6 +161,12 @@ class Companion:
         self._applied = np.zeros(3)  # own f_h + f_s of the last tick, N (published for peers)
         self._activity = 0.0
         self._members_logged: tuple[int, ...] | None = None
+        self._hold_position: np.ndarray | None = None  # guidance off: where the vehicle holds
+        # the law's force -> the setpoint, with position_velocity's reference state (reset
+        # whenever the vehicle (re-)enters OFFBOARD/GUIDED or guidance skipped a tick)
+        self._shaper = SetpointShaper(sc.setpoints)
+        self._last_guide_tau: float | None = None
+        self._was_offboard = False
         cfg.out_dir.mkdir(parents=True, exist_ok=True)
         stem = cfg.out_dir / f"vehicle_{self.vid}"
         self._events = open(f"{stem}.events.jsonl", "w", encoding="utf-8")  # noqa: SIM115
@@ -160,10 +178,14 @@ class Companion:
             tlog_path=f"{stem}.tlog",
             swarm_origin=MapProjection(*cfg.home),
         )
+        self.clock = self.link.autopilot_clock
         self.bus: SwarmBus | None = None
         if cfg.bus is not None:
-            # pull mode: peer states and detections are handled here, once per tick (_peers)
-            self.bus = SwarmBus(cfg.bus, self.vid, max_age_s=cfg.max_peer_age_s, pull=True)
+            # pull mode: peer states and detections are handled here, once per tick (_peers),
+            # on the swarm clock (the bus is polled only once the clock is synchronised)
+            self.bus = SwarmBus(
+                cfg.bus, self.vid, max_age_s=cfg.max_peer_age_s, pull=True, clock=self.swarm_now
+            )
             self.bus.subscribe_states()
             self.bus.subscribe_liveliness(on_join=self._on_join, on_leave=self._on_leave)
             self.bus.subscribe_detections(self._on_detections, include_local=True)
@@ -174,7 +196,12 @@ class Companion:
 
     # --- events and bus callbacks (zenoh threads) ------------------------------------------
     def event(self, kind: str, **fields) -> None:
-        rec = {"wall_s": round(time.time(), 4), "tau_s": round(self.tau(), 4), "event": kind}
+        tau = self.tau()
+        rec = {
+            "wall_s": round(time.time(), 4),
+            "tau_s": round(tau, 4) if math.isfinite(tau) else None,
+            "event": kind,
+        }
         rec.update(fields)
         with self._lock:
             self._events.write(json.dumps(rec) + "\n")
@@ -202,27 +229,66 @@ class Companion:
             self._detections.append(batch)
 
     # --- time ------------------------------------------------------------------------------------
+    def swarm_now(self) -> float:
+        """Swarm time now (the autopilot's Unix time, s); NaN until the clock is synchronised."""
+        return self.clock.now() if self.clock.synced else math.nan
+
     def tau(self) -> float:
-        return time.time() - self.cfg.epoch_s
+        """Mission time now (s of swarm time since the epoch); NaN until synchronised."""
+        return self.swarm_now() - self.cfg.epoch_s
 
     def stop(self) -> None:
         self._stop.set()
 
-    def _next_grid_tick(self, now_mono: float) -> float:
-        """The first tick instant (monotonic clock) at or after ``now_mono`` on the mission's
-        tick grid ``epoch + k * tick_s`` (wall clock): every companion of the swarm ticks, and
-        publishes, in phase."""
-        tau = self.tau()
-        k = math.ceil(tau / self.tick_s - 1e-9)
-        return now_mono + (k * self.tick_s - tau)
+    def _grid_k(self) -> int:
+        """Index of the first tick at or after now on the mission's grid ``epoch + k tick_s``
+        (swarm time): every companion of the swarm ticks, and publishes, in phase."""
+        return math.ceil(self.tau() / self.tick_s - 1e-9)
+
+    def _tick_instant(self, k: int) -> float:
+        """The local monotonic instant of grid tick ``k`` (from the clock's present fit)."""
+        return self.clock.monotonic_at(self.cfg.epoch_s + k * self.tick_s)
+
+    def _sync_clock(self) -> None:
+        """Wait for the autopilot's clock: its telemetry stamps and SYSTEM_TIME. Without a
+        Unix time from the autopilot after ``clock_unix_timeout_s``, this computer's clock gives
+        the offset (and every companion's computer must then be synchronised)."""
+        t0 = last_hb = time.monotonic()
+        while not self.clock.synced and not self._stop.is_set():
+            self.link.poll(0.05)
+            waited = time.monotonic() - t0
+            if time.monotonic() - last_hb >= 1.0:
+                self.link.send_heartbeat()
+                last_hb = time.monotonic()
+            if self.clock.has_samples and waited > self.cfg.clock_unix_timeout_s:
+                self.clock.use_local_unix()
+            if waited > 60.0 and not self.link.link_ok:
+                raise LinkError("the autopilot went silent before its clock was known")
+        self.event(
+            "clock",
+            source=self.clock.unix_source,
+            rate=round(self.clock.rate, 4),
+            offset_to_local_s=round(self.swarm_now() - time.time(), 4),
+        )
 
     # --- the loop --------------------------------------------------------------------------------
     def run(self) -> int:
         try:
-            self.link.wait_heartbeat(timeout_s=60.0)
+            deadline = time.monotonic() + 300.0
+            while not self._stop.is_set():  # (a SIGTERM while waiting ends the process)
+                try:
+                    self.link.wait_heartbeat(timeout_s=1.0)
+                    break
+                except LinkError:
+                    if time.monotonic() > deadline:
+                        raise
+            if self._stop.is_set():
+                return 0
+            self.link.send_heartbeat()  # a udpin link now knows where to answer
             self.event("autopilot", flavour=self.link.flavour, system=self.vid + 1)
             for msg_id, hz in STREAMS_HZ.items():
                 self.link.set_message_interval(msg_id, hz)
+            self._sync_clock()
             # Everything made so far (modules, compiled kernels, the scenario) lives as long as
             # the process: keep it out of the collector's full passes, which would otherwise
             # walk it all again every few seconds of flight.
@@ -231,23 +297,25 @@ class Companion:
             # A tick frees nearly everything it makes: a young-generation pass every 700 net
             # allocations (the default) is a few per second of cold-cache work for nothing.
             gc.set_threshold(20_000, 20, 100)
-            next_tick = self._next_grid_tick(time.monotonic())
+            k = self._grid_k()
             last_hb = 0.0
             while not self._stop.is_set() and not self.done:
                 now = time.monotonic()
-                if now < next_tick:
+                due = self._tick_instant(k)
+                if now < due:
                     # Sleep to the tick; the tick drains the link (the kernel queues what
                     # arrived). One wake-up per tick, not one per telemetry datagram: on a
-                    # loaded machine every wake-up costs far more CPU than its work.
-                    time.sleep(next_tick - now)
+                    # loaded machine every wake-up costs far more CPU than its work. The
+                    # instant is recomputed after the sleep: the clock's fit may have moved.
+                    time.sleep(min(due - now, 1.0))
                     continue
                 if now - last_hb >= 1.0:
                     self.link.send_heartbeat()
                     last_hb = now
-                lateness = now - next_tick
+                lateness = (now - due) * self.clock.rate  # in swarm time
                 if lateness > self.tick_s:
                     self.counters.late_ticks += 1
-                    next_tick = self._next_grid_tick(now) - self.tick_s  # skip the backlog
+                    k = self._grid_k() - 1  # skip the backlog
                 t0 = time.perf_counter()
                 try:
                     self.tick()
@@ -262,7 +330,7 @@ class Companion:
                         self.event("error", message=f"tick: {type(exc).__name__}: {exc}")
                 self._records["tick_ms"].append((time.perf_counter() - t0) * 1e3)
                 self._records["late_ms"].append(max(lateness, 0.0) * 1e3)
-                next_tick += self.tick_s
+                k += 1
             return 0
         except LinkError as exc:
             self.event("error", message=str(exc))
@@ -363,7 +431,7 @@ class Companion:
     def _peers(self) -> dict[int, wire.VehicleState]:
         if self.bus is None:
             return {}
-        snap = self.bus.peers_snapshot(time.time())  # (bus.poll() ran at the top of the tick)
+        snap = self.bus.peers_snapshot()  # swarm time (bus.poll() ran at the top of the tick)
         alive = self.bus.alive_peers()
         peers = {}
         for vid, s in snap.items():
@@ -465,6 +533,9 @@ class Companion:
         if not st.valid:
             self.counters.reject("own_state_invalid")
             return
+        if not self.cfg.guidance:
+            self._hold(st)
+            return
         peers = self._peers()
         members = tuple(sorted({self.vid, *peers}))
         formation = self.membership.formation_for(members)
@@ -496,15 +567,21 @@ class Companion:
         )
         self.membership.law_state = out.state
         k = idx[self.vid]
-        sp = setpoints_from_force(
+        offboard = self.link.in_offboard
+        last = self._last_guide_tau
+        if (offboard and not self._was_offboard) or last is None or tau - last > 3 * self.tick_s:
+            self._shaper.reset()
+            last = None
+        self._was_offboard, self._last_guide_tau = offboard, tau
+        sp = self._shaper.setpoints(
             out.f_cmd[k : k + 1],
             pos[k : k + 1],
             vel[k : k + 1],
             float(ref.yaw),
             masses[k : k + 1],
-            self.sc.setpoints,
             self.vp.max_thrust_n,
             self.vp.gravity_mps2,
+            dt_s=None if last is None else tau - last,
         )
         self._records["compute_ms"].append((time.perf_counter() - t_start) * 1e3)
         if not self.link.send_setpoint(sp, 0):
@@ -524,6 +601,19 @@ class Companion:
         r["f_c"].append(out.f_c[k].copy())
         r["activity"].append(self._activity)
         r["formation_rms"].append(float(np.sqrt(np.mean(out.c**2))) if out.c.size else 0.0)
+
+    def _hold(self, st) -> None:
+        """Guidance off (the I/O floor): take the peers and detections as a flying companion
+        does, and stream a position hold where the vehicle was when guidance would have begun."""
+        self._peers()
+        with self._lock:
+            self._detections.clear()
+        if self._hold_position is None:
+            self._hold_position = st.position_m.copy()
+        self.link.send_position_hold(self._hold_position, 0.0)
+        if not self.link.in_offboard and self._once("offboard", 1.0):
+            self.link.set_offboard(on_done=lambda r: self.event("offboard_ack", result=r))
+        self._records["tau"].append(self.tau())
 
     def _publish(self, phase: Phase) -> None:
         if self.bus is None:
@@ -551,7 +641,8 @@ class Companion:
         try:
             self.bus.publish_state_values(
                 seq=self._seq,
-                send_time_s=time.time(),
+                # the instant the state was measured (its telemetry stamp, on the swarm clock)
+                send_time_s=self.clock.boot_to_swarm(st.position_boot_s),
                 position_enu_m=st.position_m.tolist(),
                 velocity_enu_mps=st.velocity_mps.tolist(),
                 attitude_wxyz=(qw / qn, qx / qn, qy / qn, qz / qn) if qn > 0 else (qw, qx, qy, qz),
@@ -575,7 +666,10 @@ def build_parser() -> argparse.ArgumentParser:
     )
     ap.add_argument("--baud", type=int, default=57600, help="serial baud rate")
     ap.add_argument(
-        "--epoch", type=float, help="wall-clock time (s) of mission time 0 (default now)"
+        "--epoch",
+        type=float,
+        help="swarm time (the autopilot's Unix time, s) of mission time 0 (default: this "
+        "computer's clock now)",
     )
     ap.add_argument("--swarm", default="flowswarm", help="swarm name (Zenoh key prefix)")
     ap.add_argument("--zenoh-mode", default="peer", choices=("peer", "client"))
@@ -588,6 +682,12 @@ def build_parser() -> argparse.ArgumentParser:
         "--zenoh-tls-mutual", action="store_true", help="mutual TLS: present and require certs"
     )
     ap.add_argument("--no-zenoh", action="store_true", help="fly alone, without the swarm bus")
+    ap.add_argument(
+        "--no-guidance",
+        action="store_true",
+        help="I/O only (streams, Zenoh traffic, a position hold instead of the law): the CPU "
+        "floor make bench measures a companion against",
+    )
     ap.add_argument(
         "--setpoint-mode",
         choices=SETPOINT_MODES,
@@ -638,6 +738,7 @@ def main(argv: list[str] | None = None) -> int:
         bus=bus,
         out_dir=Path(args.out),
         baud=args.baud,
+        guidance=not args.no_guidance,
         home=tuple(float(x) for x in args.home.split(",")),
     )
     comp = Companion(cfg)

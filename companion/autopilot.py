@@ -28,6 +28,7 @@ os.environ.setdefault("MAVLINK20", "1")
 from pymavlink import mavutil  # noqa: E402
 
 from companion import frames  # noqa: E402
+from companion.clock import AutopilotClock  # noqa: E402
 from companion.guidance.setpoints import SetpointBatch  # noqa: E402
 
 MAV = mavutil.mavlink
@@ -62,6 +63,7 @@ class OwnState:
     velocity_mps: np.ndarray = field(default_factory=lambda: np.full(3, np.nan))
     quaternion_wxyz: np.ndarray = field(default_factory=lambda: np.array([1.0, 0, 0, 0]))
     position_time_s: float = -math.inf  # local monotonic time of the last LOCAL_POSITION_NED
+    position_boot_s: float = math.nan  # the autopilot's time_boot_ms of it, s
     armed: bool = False
     custom_mode: int = 0
     base_mode: int = 0
@@ -130,6 +132,8 @@ class AutopilotLink:
         self.retries = retries
         self.link_timeout_s = link_timeout_s
         self.state = OwnState()
+        #: the autopilot's clock (swarm time), fitted from telemetry stamps and SYSTEM_TIME
+        self.autopilot_clock = AutopilotClock(clock)
         self.rejected: dict[str, int] = {}
         self.acks: dict[int, int] = {}  # command id -> last MAV_RESULT
         self.lost_links = 0
@@ -251,6 +255,8 @@ class AutopilotLink:
             st.base_mode = int(msg.base_mode)
             st.armed = bool(msg.base_mode & MAV.MAV_MODE_FLAG_SAFETY_ARMED)
         elif mtype == "LOCAL_POSITION_NED":
+            boot_s = msg.time_boot_ms * 1e-3
+            self.autopilot_clock.observe_boot(boot_s, now)
             if not math.isfinite(msg.x + msg.y + msg.z + msg.vx + msg.vy + msg.vz):
                 self._count("non_finite_telemetry")
                 return
@@ -258,7 +264,9 @@ class AutopilotLink:
                 return
             pos, vel = frames.ned_to_enu([[msg.x, msg.y, msg.z], [msg.vx, msg.vy, msg.vz]])
             st.position_m = pos + self.origin_offset_enu_m
-            st.velocity_mps, st.position_time_s = vel, now
+            st.velocity_mps, st.position_time_s, st.position_boot_s = vel, now, boot_s
+        elif mtype == "SYSTEM_TIME":
+            self.autopilot_clock.observe_unix(msg.time_unix_usec * 1e-6, msg.time_boot_ms * 1e-3)
         elif mtype == "GPS_GLOBAL_ORIGIN" and self.swarm_origin is not None:
             lla = (msg.latitude * 1e-7, msg.longitude * 1e-7, msg.altitude * 1e-3)
             offset = self.swarm_origin.geodetic_to_enu(*lla)

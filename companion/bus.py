@@ -243,7 +243,7 @@ def open_sessions_count() -> int:
 @dataclass
 class _Entry:
     state: VehicleState
-    received_mono_s: float
+    received_s: float  # on the bus's clock
 
 
 StateCallback = Callable[[VehicleState], None]
@@ -258,9 +258,11 @@ class SwarmBus:
         config: the network configuration.
         vehicle_id: this companion's vehicle id (0..65534); None for an observer such as the
             simulator bridge (publishes detections for any vehicle, has no own state).
-        max_age_s: states older than this (send-time age on the caller's clock, or receive age
-            on the local monotonic clock) are left out of :meth:`peers_snapshot`, s.
-        clock: wall clock used when ``peers_snapshot`` gets no ``now_s`` (``time.time``), s.
+        max_age_s: states older than this (send-time age, or receive age) on the bus's clock
+            are left out of :meth:`peers_snapshot`, s.
+        clock: the swarm's clock (default ``time.time``; a companion passes its autopilot's
+            clock, :mod:`companion.clock`), s: receive times are stamped with it, and
+            ``peers_snapshot`` uses it when it gets no ``now_s``.
 
     Delivery: by default (``pull=False``) states and detections are handled on zenoh's callback
     threads as they arrive. With ``pull=True`` they wait in a ring buffer per subscription
@@ -483,7 +485,7 @@ class SwarmBus:
         if state.vehicle_id == self.vehicle_id:
             self._reject("own_id", key)
             return
-        now = time.monotonic()
+        now = self._clock()
         with self._lock:
             old = self._latest.get(key_id)
             if (
@@ -499,17 +501,16 @@ class SwarmBus:
 
     def peers_snapshot(self, now_s: float | None = None) -> dict[int, VehicleState]:
         """Latest state of each peer that is fresh: ``now_s - send_time_s <= max_age_s`` (``now_s``
-        on the senders' clock, default ``clock()``) and received within ``max_age_s`` (local
-        monotonic clock; guards against a sender's clock running ahead). A peer whose
+        on the swarm's clock, default ``clock()``) and received within ``max_age_s`` (on the
+        bus's clock; guards against a sender's clock running ahead). A peer whose
         liveliness token went away is removed at once (with :meth:`subscribe_liveliness`)."""
         now = self._clock() if now_s is None else float(now_s)
-        mono = time.monotonic()
         age = self.max_age_s
         with self._lock:
             return {
                 vid: e.state
                 for vid, e in self._latest.items()
-                if now - e.state.send_time_s <= age and mono - e.received_mono_s <= age
+                if now - e.state.send_time_s <= age and now - e.received_s <= age
             }
 
     # ------------------------------------------------------------------ detections

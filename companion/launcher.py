@@ -12,7 +12,9 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
+import re
 import signal
 import socket
 import subprocess
@@ -72,6 +74,76 @@ def warm_up_kernel() -> float:
     return time.perf_counter() - t0
 
 
+#: Mission time 0 comes this many seconds of swarm time after the simulator's clock starts.
+CLOCK_MARGIN_S = 3.0
+#: The simulator waits at most this long (wall s) for every companion before it starts anyway.
+CLIENT_WAIT_S = 300.0
+
+#: The CPU a live run needs at real time, in cores, measured on the reference machine (2-core
+#: AMD EPYC VM, ``make bench``'s whole-stack rows): per companion, a fixed part (MAVLink, the
+#: law, records) and a part per peer whose states it takes; the simulator, a fixed part and a part
+#: per vehicle.
+COMPANION_CORES, COMPANION_CORES_PER_PEER = 0.12, 0.01
+SIM_CORES, SIM_CORES_PER_VEHICLE = 0.05, 0.02
+#: :func:`machine_factor`'s workload took this long on the reference machine, s.
+REFERENCE_WORKLOAD_S = 6.4e-3
+#: The automatic speed keeps the live run's estimated load within this share of the free cores.
+AUTO_SPEED_BUDGET = 0.5
+#: Speeds the automatic choice rounds down to.
+SPEED_STEPS = (1.0, 0.8, 0.6, 0.5, 0.4, 0.3, 0.25, 0.2, 0.15, 0.1, 0.05)
+
+
+def _workload() -> None:
+    a = np.zeros(3)
+    for _ in range(100):
+        a = np.cross(a + 1.0, np.ones(3)) * 0.5
+
+
+def machine_factor(samples: int = 25) -> float:
+    """How many times slower than the reference machine this one runs small numpy work after a
+    sleep (the way a companion's tick runs: a wake-up on cold caches); median of ``samples``."""
+    times = []
+    for _ in range(samples):
+        time.sleep(0.01)
+        t0 = time.perf_counter()
+        _workload()
+        times.append(time.perf_counter() - t0)
+    return float(np.median(times)) / REFERENCE_WORKLOAD_S
+
+
+def estimated_cores(n: int) -> float:
+    """Cores the live run of ``n`` vehicles needs at real time on the reference machine."""
+    return n * (COMPANION_CORES + COMPANION_CORES_PER_PEER * (n - 1)) + (
+        SIM_CORES + SIM_CORES_PER_VEHICLE * n
+    )
+
+
+@dataclass(frozen=True)
+class SpeedChoice:
+    speed: float
+    why: str
+
+
+def choose_speed(n: int) -> SpeedChoice:
+    """The speed factor that keeps a live run of ``n`` vehicles within :data:`AUTO_SPEED_BUDGET`
+    of this machine's free cores: the cores it needs at real time (:func:`estimated_cores`,
+    scaled by :func:`machine_factor`) against the cores this process may use less the present
+    load (1-minute load average), rounded down to :data:`SPEED_STEPS`."""
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
+    load = os.getloadavg()[0] if hasattr(os, "getloadavg") else 0.0
+    free = max(float(cores or 1) - load, 0.5)
+    factor = min(max(machine_factor(), 0.25), 4.0)
+    need = estimated_cores(n) * factor
+    ideal = AUTO_SPEED_BUDGET * free / need
+    speed = next((x for x in SPEED_STEPS if x <= ideal), SPEED_STEPS[-1])
+    why = (
+        f"{n} companions + simulator need about {need:.2f} cores at real time here "
+        f"(machine factor {factor:.2f}); {cores} cores, {free:.1f} free (load {load:.2f}); "
+        f"kept within {AUTO_SPEED_BUDGET:.0%} of the free cores"
+    )
+    return SpeedChoice(speed, why)
+
+
 @dataclass
 class Procs:
     sim: subprocess.Popen | None = None
@@ -106,6 +178,7 @@ class Launch:
         startup_margin_s: float | None = None,
         setpoint_modes: str | dict[int, str] | None = None,
         zenoh: str = "peer",
+        speed: float = 1.0,
     ):
         """``setpoint_modes``: one mode for every companion, or a mode per vehicle id (the
         others fly the scenario's ``setpoints.mode``); None: the scenario's.
@@ -115,6 +188,11 @@ class Launch:
         the simulator's Zenoh session is a router and every companion a client of it, one link
         each (fewer messages to wake up for; ``make bench``'s "zenoh network alone" rows, 8
         vehicles at 50 Hz: 45-56 % of a core as peers, 34-37 % through the router)."""
+        if not (math.isfinite(speed) and 0.0 < speed <= 10.0):
+            raise ValueError(f"speed must be in (0, 10], got {speed}")
+        #: simulated seconds per wall second (the simulator's --speed; the companions follow
+        #: it through the autopilots' clock)
+        self.speed = float(speed)
         if zenoh not in ("peer", "router"):
             raise ValueError(f"zenoh must be 'peer' or 'router', got {zenoh!r}")
         self.zenoh = zenoh
@@ -127,13 +205,12 @@ class Launch:
         self.base_port = base_port or free_udp_block(self.n)
         self.sim_zenoh = f"tcp/127.0.0.1:{free_tcp_port()}"
         self.timeline = MissionTimeline.from_dict(self.sc.raw.get("mission"), self.sc.duration_s)
-        # Mission time 0 is this far after the launch: every process must be up by then. A
-        # companion spends about 2 CPU-s starting (imports: scipy, filterpy, numba, zenoh), so
-        # with N of them on this 2-core machine the last one is ready after about N s. Late
-        # starts eat into the form-up (measured: companions up at tau = 4 s with 6 s of margin
-        # on a loaded machine left the delta 3 m low when Table 3's obstacles arrived).
-        auto_margin = max(6.0, 3.0 + self.n)
-        self.startup_margin_s = auto_margin if startup_margin_s is None else startup_margin_s
+        # The simulator holds its clock until every companion has said hello (a companion
+        # spends about 2 CPU-s starting: imports, kernels, Zenoh; N of them take N s or more
+        # on 2 busy cores), so however long that takes, mission time 0 is this many seconds of
+        # swarm time after the clock starts: enough to hear the autopilot, set the streams and
+        # fit the clock (SYSTEM_TIME comes at 1 Hz).
+        self.startup_margin_s = CLOCK_MARGIN_S if startup_margin_s is None else startup_margin_s
         if isinstance(setpoint_modes, str):
             setpoint_modes = dict.fromkeys(range(self.n), setpoint_modes)
         self.setpoint_modes: dict[int, str] = dict(setpoint_modes or {})
@@ -152,7 +229,11 @@ class Launch:
 
     def start(self) -> None:
         warm_up_kernel()
-        self.epoch = time.time() + self.startup_margin_s
+        # The epoch is on the swarm clock (the simulator's, started at about this instant and
+        # running at ``speed``): the margin is wall time for the processes to start.
+        self._t_launch = time.time()
+        self._clock_start_wall: float | None = None
+        self.epoch = self._t_launch + self.startup_margin_s
         sim_args = [
             "-m",
             "sim_bridge",
@@ -176,6 +257,12 @@ class Launch:
             self.zenoh,
             "--status-period",
             "5",
+            "--speed",
+            repr(self.speed),
+            "--clock-unix0",
+            repr(self._t_launch),
+            "--wait-for-clients",
+            repr(CLIENT_WAIT_S),
         ]
         self.procs.sim = self._spawn(sim_args, "sim.log")
         for k in range(self.n):
@@ -215,15 +302,38 @@ class Launch:
         p.send_signal(signal.SIGKILL)
         p.wait(5.0)
 
+    def clock_started(self) -> float | None:
+        """Wall time at which the simulator started its clock (it says so in its log), or None
+        while it waits for the companions."""
+        if self._clock_start_wall is None and self.procs.sim is not None:
+            try:
+                text = (self.out / "sim.log").read_text(errors="replace")
+            except OSError:
+                return None
+            m = re.search(r"\[sim\] clock started at wall ([0-9.]+)", text)
+            if m:
+                self._clock_start_wall = float(m.group(1))
+        return self._clock_start_wall
+
     def tau(self) -> float:
-        return time.time() - (self.epoch or time.time())
+        """Mission time now, from the simulator's clock start and the speed factor (within a
+        chunk of the companions' own when the simulator keeps pace; the results use the
+        simulator's recorded clock); -inf until the clock has started."""
+        start = self.clock_started()
+        if self.epoch is None or start is None:
+            return -math.inf
+        return self._t_launch - self.epoch + (time.time() - start) * self.speed
 
     def wait_done(self, progress: bool = True, extra_s: float = 40.0) -> bool:
-        """Wait until every companion has exited (landed), or ``land_at + extra_s``."""
+        """Wait until every companion has exited (landed), or ``land_at + extra_s`` of mission
+        time."""
         deadline_tau = self.timeline.land_at_s + extra_s
         last = -1.0
         while self.tau() < deadline_tau:
             alive = [k for k, p in self.procs.companions.items() if p.poll() is None]
+            if self.clock_started() is None and time.time() - self._t_launch > CLIENT_WAIT_S + 30:
+                sys.stderr.write("\nthe simulator's clock never started\n")
+                return False
             if self.procs.sim is not None and self.procs.sim.poll() is not None:
                 sys.stderr.write(f"\nsimulator exited early ({self.procs.sim.returncode})\n")
                 return False
@@ -235,9 +345,11 @@ class Launch:
                 last = time.monotonic()
                 tau = self.tau()
                 phase = self.timeline.phase(tau).value if tau >= 0 else "starting"
+                if not math.isfinite(tau):
+                    tau, phase = 0.0, "companions starting"
                 sys.stderr.write(
-                    f"\r  t = {tau:6.1f} s  phase: {phase:<10}  companions running: "
-                    f"{len(alive)}/{self.n}   "
+                    f"\r  t = {tau:6.1f} s ({self.speed:g}x)  phase: {phase:<10}  companions "
+                    f"running: {len(alive)}/{self.n}   "
                 )
                 sys.stderr.flush()
             time.sleep(0.2)
@@ -277,7 +389,12 @@ def evaluate_run(sc: Scenario, out: Path, epoch: float, timeline: MissionTimelin
     from sim_bridge.world import ObstacleWorld
 
     run = np.load(out / "sim_run.npz")
-    tau = run["wall_time_s"] - epoch
+    # mission time on the swarm clock (the simulator's SYSTEM_TIME, which the companions fly
+    # on); older run files without it: the wall clock
+    if "clock_unix0_s" in run:
+        tau = run["t_s"] + float(run["clock_unix0_s"]) - epoch
+    else:
+        tau = run["wall_time_s"] - epoch
     pos = run["position_enu_m"]
     world = ObstacleWorld(sc.obstacles)
     # The obstacles' own clock, as the simulator ran them: on sim time, which pauses when the
@@ -329,6 +446,7 @@ def evaluate_run(sc: Scenario, out: Path, epoch: float, timeline: MissionTimelin
     collisions = int(run["collision_t_s"].size)
     ticks = []
     loops = []
+    lates = []
     rates = []
     for k in range(n):
         path = out / f"vehicle_{k}.ticks.npz"
@@ -339,6 +457,8 @@ def evaluate_run(sc: Scenario, out: Path, epoch: float, timeline: MissionTimelin
             ticks.append(rec["compute_ms"])
         if "tick_ms" in rec:
             loops.append(rec["tick_ms"])
+        if "late_ms" in rec:
+            lates.append(rec["late_ms"])
         if "tau" in rec and rec["tau"].size > 10:
             span = rec["tau"][-1] - rec["tau"][0]
             rates.append(rec["tau"].size / span if span > 0 else 0.0)
@@ -353,6 +473,7 @@ def evaluate_run(sc: Scenario, out: Path, epoch: float, timeline: MissionTimelin
                     wall = max(wall, e["run_s"])  # the process's run time
     all_ticks = np.concatenate(ticks) if ticks else np.zeros(0)
     all_loops = np.concatenate(loops) if loops else np.zeros(0)
+    all_lates = np.concatenate(lates) if lates else np.zeros(0)
     results = {
         "scenario": sc.name,
         "vehicles": n,
@@ -385,6 +506,12 @@ def evaluate_run(sc: Scenario, out: Path, epoch: float, timeline: MissionTimelin
         "tick_p99_ms": round(float(np.percentile(all_ticks, 99)), 3) if all_ticks.size else None,
         "loop_tick_p99_ms": round(float(np.percentile(all_loops, 99)), 3)
         if all_loops.size
+        else None,
+        "tick_late_p50_ms": round(float(np.percentile(all_lates, 50)), 3)
+        if all_lates.size
+        else None,
+        "tick_late_p99_ms": round(float(np.percentile(all_lates, 99)), 3)
+        if all_lates.size
         else None,
         "companions_cpu_pct_of_one_core": round(100.0 * cpu / wall, 1) if wall else None,
         "setpoint_rate_hz": round(float(np.mean(rates)), 1) if rates else None,
@@ -437,10 +564,18 @@ def print_results(r: dict, out=sys.stdout) -> None:
         (f"time to re-form within {REFORM_THRESHOLD_M} m (s)", r["reform_time_s"]),
         ("guidance tick p50 / p99 (ms)", f"{r['tick_p50_ms']} / {r['tick_p99_ms']}"),
         ("whole loop tick incl. MAVLink and Zenoh, p99 (ms)", r["loop_tick_p99_ms"]),
-        ("setpoint stream rate achieved (Hz)", r["setpoint_rate_hz"]),
+        (
+            "tick lateness p50 / p99 (ms of mission time)",
+            f"{r.get('tick_late_p50_ms')} / {r.get('tick_late_p99_ms')}",
+        ),
+        ("setpoint stream rate achieved (Hz of mission time)", r["setpoint_rate_hz"]),
         ("all companions' CPU (% of one core)", r["companions_cpu_pct_of_one_core"]),
     ]
-    print(f"\n{r['scenario']}: {r['vehicles']} vehicles, {r['autopilot']} autopilot", file=out)
+    speed = f", speed factor {r['speed_factor']:g}" if r.get("speed_factor") else ""
+    print(
+        f"\n{r['scenario']}: {r['vehicles']} vehicles, {r['autopilot']} autopilot{speed}",
+        file=out,
+    )
     w = max(len(k) for k, _ in rows) + 2
     for k, v in rows:
         print(f"  {k:<{w}}{'-' if v is None else v}", file=out)
@@ -448,12 +583,19 @@ def print_results(r: dict, out=sys.stdout) -> None:
 
 def up(args: argparse.Namespace) -> int:
     out = Path(args.out)
+    sc = load_scenario(args.scenario)
+    if args.speed == "auto":
+        choice = choose_speed(sc.n_vehicles)
+        speed, how = choice.speed, f"auto: {choice.why}"
+    else:
+        speed, how = float(args.speed), "as given"
     launch = Launch(
         args.scenario,
         out,
         autopilot=args.autopilot,
         setpoint_modes=args.setpoint_mode,
         zenoh=args.zenoh,
+        speed=speed,
     )
     print(
         f"flowswarm up: {launch.sc.name}, {launch.n} vehicles ({args.autopilot}), MAVLink UDP "
@@ -462,6 +604,7 @@ def up(args: argparse.Namespace) -> int:
         f"logs in {out}/",
         file=sys.stderr,
     )
+    print(f"  speed factor {speed:g} ({how})", file=sys.stderr)
     tl = launch.timeline
     print(
         f"  mission: take-off at {tl.takeoff_at_s:.0f} s, form up at {tl.offboard_at_s:.0f} s, "
@@ -482,6 +625,7 @@ def up(args: argparse.Namespace) -> int:
         print(f"no results: {exc}", file=sys.stderr)
         return 2
     r["mission_completed"] = ok
+    r["speed_factor"] = speed
     (out / "results.json").write_text(json.dumps(r, indent=2) + "\n")
     print_results(r)
     print(f"\nresults.json and figures in {out}/", file=sys.stderr)
@@ -499,6 +643,13 @@ def main(argv: list[str] | None = None) -> int:
         "--setpoint-mode",
         choices=SETPOINT_MODES,
         help="every companion's setpoint mode (default: the scenario's setpoints.mode)",
+    )
+    p_up.add_argument(
+        "--speed",
+        default="auto",
+        help="simulated seconds per wall second, as PX4_SIM_SPEED_FACTOR: the simulator runs "
+        "at it and the companions follow its clock; 'auto' (default) picks what this machine's "
+        "free cores can fly with headroom (printed)",
     )
     p_up.add_argument(
         "--zenoh",

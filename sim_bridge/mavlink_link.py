@@ -88,6 +88,7 @@ GCS_BROADCAST = 0
 # --- message ids -------------------------------------------------------------------------
 ID_HEARTBEAT = MAV.MAVLINK_MSG_ID_HEARTBEAT  # 0
 ID_SYS_STATUS = MAV.MAVLINK_MSG_ID_SYS_STATUS  # 1
+ID_SYSTEM_TIME = MAV.MAVLINK_MSG_ID_SYSTEM_TIME  # 2
 ID_GPS_RAW_INT = MAV.MAVLINK_MSG_ID_GPS_RAW_INT  # 24
 ID_ATTITUDE = MAV.MAVLINK_MSG_ID_ATTITUDE  # 30
 ID_ATTITUDE_QUATERNION = MAV.MAVLINK_MSG_ID_ATTITUDE_QUATERNION  # 31
@@ -193,6 +194,7 @@ STREAM_RATES_HZ: dict[str, dict[int, float]] = {
     "onboard": {
         ID_HEARTBEAT: 1.0,
         ID_SYS_STATUS: 5.0,
+        ID_SYSTEM_TIME: 1.0,
         ID_ATTITUDE: 100.0,
         ID_ATTITUDE_QUATERNION: 50.0,
         ID_LOCAL_POSITION_NED: 30.0,
@@ -208,6 +210,7 @@ STREAM_RATES_HZ: dict[str, dict[int, float]] = {
     "normal": {
         ID_HEARTBEAT: 1.0,
         ID_SYS_STATUS: 1.0,
+        ID_SYSTEM_TIME: 1.0,
         ID_ATTITUDE: 15.0,
         ID_ATTITUDE_QUATERNION: 10.0,
         ID_LOCAL_POSITION_NED: 1.0,
@@ -226,6 +229,7 @@ STREAM_RATES_HZ: dict[str, dict[int, float]] = {
 STREAM_IDS: dict[str, int] = {
     "HEARTBEAT": ID_HEARTBEAT,
     "SYS_STATUS": ID_SYS_STATUS,
+    "SYSTEM_TIME": ID_SYSTEM_TIME,
     "ATTITUDE": ID_ATTITUDE,
     "ATTITUDE_QUATERNION": ID_ATTITUDE_QUATERNION,
     "LOCAL_POSITION_NED": ID_LOCAL_POSITION_NED,
@@ -426,7 +430,7 @@ class TelemetrySnapshot:
     ``f``: floats indexed by the ``F_*`` constants (angles rad NED/FRD, local NED position
     relative to the vehicle's local origin m, velocities m/s, altitudes m); ``i``: integers
     indexed by ``I_*`` (degE7, mm, cm/s, cdeg, %); plus the commander's status and the
-    simulated time (``time_boot_ms``, ``time_usec``).
+    simulated time (``time_boot_ms``, ``time_usec``, and ``time_unix_usec``: the swarm clock).
     """
 
     __slots__ = (
@@ -441,10 +445,17 @@ class TelemetrySnapshot:
         "battery_pct",
         "time_boot_ms",
         "time_usec",
+        "time_unix_usec",
     )
 
     def __init__(
-        self, f: list[float], i: list[int], commander: Commander, t_ms: int, t_us: int
+        self,
+        f: list[float],
+        i: list[int],
+        commander: Commander,
+        t_ms: int,
+        t_us: int,
+        t_unix_us: int = 0,
     ) -> None:
         self.f = f
         self.i = i
@@ -457,6 +468,7 @@ class TelemetrySnapshot:
         self.battery_pct = 100
         self.time_boot_ms = t_ms
         self.time_usec = t_us
+        self.time_unix_usec = t_unix_us
 
 
 def _frames_digest() -> str:
@@ -534,8 +546,11 @@ class SnapshotBuilder:
     equal).
     """
 
-    def __init__(self, projection: frames.MapProjection, origins_enu: np.ndarray) -> None:
+    def __init__(
+        self, projection: frames.MapProjection, origins_enu: np.ndarray, unix0_s: float = 0.0
+    ) -> None:
         self.projection = projection
+        self.unix0_s = float(unix0_s)  # SYSTEM_TIME's Unix time at sim time 0
         self.origins = np.ascontiguousarray(origins_enu, dtype=float)
         n = self.origins.shape[0]
         og = projection.enu_to_geodetic(self.origins)
@@ -590,8 +605,9 @@ class SnapshotBuilder:
         )
         t_ms = int(t_s * 1000.0)
         t_us = int(t_s * 1e6)
+        t_unix_us = int((self.unix0_s + t_s) * 1e6)
         return [
-            TelemetrySnapshot(f, i, c, t_ms, t_us)
+            TelemetrySnapshot(f, i, c, t_ms, t_us, t_unix_us)
             for f, i, c in zip(self._fout.tolist(), self._iout.tolist(), commanders, strict=True)
         ]
 
@@ -619,6 +635,10 @@ def _enc_sys_status(mav: MAV.MAVLink, s: TelemetrySnapshot) -> Any:
         0,
         0,
     )
+
+
+def _enc_system_time(mav: MAV.MAVLink, s: TelemetrySnapshot) -> Any:
+    return mav.system_time_encode(s.time_unix_usec, s.time_boot_ms)
 
 
 def _enc_attitude(mav: MAV.MAVLink, s: TelemetrySnapshot) -> Any:
@@ -736,6 +756,7 @@ def _enc_gps_global_origin(mav: MAV.MAVLink, s: TelemetrySnapshot) -> Any:
 ENCODERS: dict[int, Callable[[MAV.MAVLink, TelemetrySnapshot], Any]] = {
     ID_HEARTBEAT: _enc_heartbeat,
     ID_SYS_STATUS: _enc_sys_status,
+    ID_SYSTEM_TIME: _enc_system_time,
     ID_ATTITUDE: _enc_attitude,
     ID_ATTITUDE_QUATERNION: _enc_attitude_quaternion,
     ID_LOCAL_POSITION_NED: _enc_local_position_ned,

@@ -105,6 +105,7 @@ from sim_bridge.commander import Commander
 from sim_bridge.dynamics import IX_MOTOR, IX_OMEGA, IX_POS, IX_QUAT, IX_VEL, VehicleStateView
 from sim_bridge.flight_stack import Swarm, gains_from_params, step_many
 from sim_bridge.mavlink_link import (
+    ID_HEARTBEAT,
     STREAM_IDS,
     SnapshotBuilder,
     TelemetrySnapshot,
@@ -190,8 +191,15 @@ class ServerConfig:
     record_hz: float = 50.0
     status_period_s: float = 5.0
     obstacle_t0_s: float = 0.0
-    # Mission epoch (wall clock, time.time() s) shared with the companions: with it, the
-    # obstacles' clock starts at epoch + the scenario's mission.trajectory_at_s (speed 1).
+    # The autopilots' Unix time (SYSTEM_TIME, the swarm clock the companions fly on) at sim
+    # time 0; None: this computer's clock when the simulator starts, as PX4 SITL reports.
+    clock_unix0_s: float | None = None
+    # > 0: hold sim time at its start until a client's message has arrived on every vehicle's
+    # API link, or this many wall seconds have passed (the launcher's companions: a flight that
+    # does not depend on how long their start-up took).
+    wait_for_clients_s: float = 0.0
+    # Mission epoch (swarm time, s) shared with the companions: with it, the obstacles' clock
+    # starts at epoch + the scenario's mission.trajectory_at_s, at any speed.
     epoch_s: float | None = None
     seed: int = 0
     params: dict[str, float] = field(default_factory=dict)
@@ -251,7 +259,14 @@ class SimServer:
         self.projection = frames.MapProjection(*cfg.home)
         self.origins = np.zeros((n, 3)) if cfg.shared_origin else self.start_enu.copy()
         self.homes = self.start_enu.copy()
-        self._snap_builder = SnapshotBuilder(self.projection, self.origins)
+        #: the swarm clock: sim time t is Unix time clock_unix0_s + t for every autopilot
+        self.clock_unix0_s = time.time() if cfg.clock_unix0_s is None else cfg.clock_unix0_s
+        if cfg.epoch_s is not None and sc is not None:
+            from companion.mission import MissionTimeline
+
+            tl = MissionTimeline.from_dict(sc.raw.get("mission"), sc.duration_s)
+            cfg.obstacle_t0_s = cfg.epoch_s + tl.trajectory_at_s - self.clock_unix0_s
+        self._snap_builder = SnapshotBuilder(self.projection, self.origins, self.clock_unix0_s)
         self.world = ObstacleWorld(sc.obstacles if sc is not None else ())
         self.publisher = publisher
         self.rng = np.random.default_rng(cfg.seed)
@@ -397,13 +412,9 @@ class SimServer:
         if self.recorder.due(t):
             self._record(t)
 
-    def wall_time(self, t: float) -> float:
-        """Wall-clock time (``time.time()``, s) of sim time ``t`` (real-time runs)."""
-        wall0 = getattr(self, "_clock_wall0", None)
-        if wall0 is None:
-            return time.time()
-        speed = float(self.config.speed) if self.config.speed > 0 else 1.0
-        return wall0 + (t - self._clock_sim0) / speed
+    def swarm_time(self, t: float) -> float:
+        """Swarm time (the autopilots' Unix time, s) of sim time ``t``."""
+        return self.clock_unix0_s + t
 
     def _obstacle_time(self, t: float) -> float:
         return max(t - self.config.obstacle_t0_s, 0.0)
@@ -424,9 +435,9 @@ class SimServer:
         for i, d in enumerate(dets):
             if d.ids.size == 0:  # nothing in this sensor's cylinder: nothing to send
                 continue
-            # Detections carry the companions' ids (0-based vehicle index) and the wall-clock
-            # time of the measurement, the clock the companions' mission time runs on.
-            d = dataclasses.replace(d, t_s=self.wall_time(t))
+            # Detections carry the companions' ids (0-based vehicle index) and the swarm time
+            # of the measurement, the clock the companions' mission time runs on.
+            d = dataclasses.replace(d, t_s=self.swarm_time(t))
             self.publisher.publish(i, i, d)
             self.detections_published += 1
 
@@ -470,22 +481,45 @@ class SimServer:
         self._active_contacts = now
 
     # --- real-time loop ------------------------------------------------------------------
+    def clients_heard(self) -> int:
+        """How many vehicles have heard a client (any MAVLink message) on their API link."""
+        return sum(1 for ep in self.endpoints if ep.links and ep.links[0].stats["rx_messages"])
+
+    def wait_for_clients(self, stop: threading.Event, timeout_s: float) -> int:
+        """Hold the clock (nothing moves, only a HEARTBEAT a second goes out, so that a client
+        listening with ``udpin`` learns where to answer) until every vehicle's API link has
+        heard a client, ``timeout_s`` wall seconds pass or ``stop``; returns the count heard."""
+        deadline = time.monotonic() + timeout_s
+        next_hb = 0.0
+        while not stop.is_set() and time.monotonic() < deadline:
+            if time.monotonic() >= next_hb:
+                next_hb = time.monotonic() + 1.0
+                for ep in self.endpoints:
+                    for lk in ep.links:
+                        ep.send_message(lk, ID_HEARTBEAT)
+                        lk.flush()
+            self.poll()
+            if self.clients_heard() == self.n:
+                break
+            stop.wait(0.05)
+        return self.clients_heard()
+
     def run(self, stop: threading.Event | None = None, duration_s: float | None = None) -> None:
         """Run chunks until ``stop`` is set or ``duration_s`` of simulated time has passed,
-        paced to ``speed`` x wall time (``speed <= 0``: unpaced)."""
+        paced to ``speed`` x wall time (``speed <= 0``: unpaced); first, with
+        ``wait_for_clients_s``, hold the clock until the clients are there."""
         speed = float(self.config.speed)
         stop = stop or threading.Event()
+        if self.config.wait_for_clients_s > 0:
+            heard = self.wait_for_clients(stop, self.config.wait_for_clients_s)
+            print(
+                f"[sim] clock started at wall {time.time():.3f} (clients {heard}/{self.n})",
+                file=sys.stderr,
+                flush=True,
+            )
         t_end = None if duration_s is None else self.now_s() + duration_s
         wall0 = time.monotonic()
         sim0 = self.now_s()
-        self._clock_wall0, self._clock_sim0 = time.time(), sim0
-        if self.config.epoch_s is not None and self.config.scenario is not None:
-            from companion.mission import MissionTimeline
-
-            sc = self.config.scenario
-            traj_at = MissionTimeline.from_dict(sc.raw.get("mission"), sc.duration_s)
-            start = self.config.epoch_s + traj_at.trajectory_at_s
-            self.config.obstacle_t0_s = sim0 + (start - self._clock_wall0) * max(speed, 1e-9)
         cpu0 = time.process_time()
         status_wall = wall0
         status_sim = sim0
@@ -501,8 +535,8 @@ class SimServer:
                 self._wait_until(target, stop)
                 lag = time.monotonic() - target
                 if lag > 0.25:  # far behind (CPU): re-anchor instead of racing to catch up
+                    # (the swarm clock is sim time: the companions see the pause, not a jump)
                     wall0 += lag
-                    self._clock_wall0 += lag  # keep wall_time() on the wall clock
                     self.overruns += 1
             if period > 0:
                 now = time.monotonic()
@@ -624,6 +658,8 @@ class SimServer:
             # the obstacles' clock is t_s - obstacle_t0_s (sim time: it pauses with the physics
             # when the loop stalls and re-anchors, while wall_time_s runs on)
             obstacle_t0_s=np.array(self.config.obstacle_t0_s),
+            # the swarm clock (SYSTEM_TIME, the companions' mission time): clock_unix0_s + t_s
+            clock_unix0_s=np.array(self.clock_unix0_s),
             link_stats_json=np.array(
                 json.dumps(getattr(self, "_final_link_stats", None) or self.link_stats())
             ),
@@ -874,8 +910,23 @@ def build_arg_parser() -> argparse.ArgumentParser:
         "--epoch",
         type=float,
         default=None,
-        help="mission epoch (wall clock, s) shared with the companions: the "
+        help="mission epoch (swarm time, s) shared with the companions: the "
         "obstacles' clock starts at epoch + the scenario's mission.trajectory_at_s",
+    )
+    ap.add_argument(
+        "--wait-for-clients",
+        type=float,
+        default=0.0,
+        metavar="SECONDS",
+        help="hold sim time at 0 until a client's message has arrived on every vehicle's API "
+        "link (at most SECONDS of wall time)",
+    )
+    ap.add_argument(
+        "--clock-unix0",
+        type=float,
+        default=None,
+        help="the autopilots' Unix time (SYSTEM_TIME) at sim time 0 (default: this "
+        "computer's clock at start)",
     )
     ap.add_argument("--seed", type=int, default=0, help="sensing-noise seed")
     ap.add_argument(
@@ -919,6 +970,8 @@ def config_from_args(args: argparse.Namespace) -> ServerConfig:
         status_period_s=args.status_period,
         obstacle_t0_s=args.obstacle_t0,
         epoch_s=args.epoch,
+        clock_unix0_s=args.clock_unix0,
+        wait_for_clients_s=args.wait_for_clients,
         seed=args.seed,
         params=dict(args.param),
         stream_rates=dict(args.stream),

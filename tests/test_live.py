@@ -2,8 +2,13 @@
 MAVLink (UDP on 127.0.0.1, ports chosen free) and real Zenoh sessions (peer mode, explicit
 endpoints, no multicast), started and stopped by the launcher (`flowswarm up`).
 
-Each flight runs in real time (about 60-80 s). The scenarios are the configs' own, with the
-mission timeline shortened (written to a temporary copy) so the suite stays short.
+The scenarios are the configs' own, with the mission timeline shortened (written to a temporary
+copy) so the suite stays short. The simulator holds its clock until every companion is up, and the
+companions fly on the simulator's clock, so a flight does not depend on how fast the machine
+starts them. The 8-vehicle flights run at half speed (``LIVE_SPEED``): at real time the whole
+stack needs about 1.7 of the 2 cores of the CI machine, at half speed about 0.9, which leaves
+headroom for the test runner and whatever else the machine does; the single-vehicle flights
+(about a quarter of a core) run in real time and at half speed.
 """
 
 from __future__ import annotations
@@ -23,6 +28,9 @@ from companion.launcher import REFORM_THRESHOLD_M, Launch
 
 pytestmark = pytest.mark.live
 
+#: The speed factor of the 8-vehicle flights (simulated s per wall s).
+LIVE_SPEED = 0.5
+
 
 def _scenario(tmp: Path, name: str, **changes) -> Path:
     d = yaml.safe_load((CONFIG_DIR / f"{name}.yaml").read_text())
@@ -41,9 +49,10 @@ def _fly(
     during=None,
     setpoint_modes=None,
     zenoh: str = "peer",
+    speed: float = LIVE_SPEED,
 ) -> tuple[dict, Launch]:
     with Launch(
-        path, out, autopilot=autopilot, setpoint_modes=setpoint_modes, zenoh=zenoh
+        path, out, autopilot=autopilot, setpoint_modes=setpoint_modes, zenoh=zenoh, speed=speed
     ) as launch:
         launch.start()
         if during is not None:
@@ -67,10 +76,15 @@ SETPOINT_MESSAGES = ["SET_ATTITUDE_TARGET", "SET_POSITION_TARGET_LOCAL_NED"]
 FAST = {"takeoff_at_s": 1.0, "offboard_at_s": 5.0, "trajectory_at_s": 18.0}
 
 
-@pytest.mark.parametrize("autopilot", ["px4", "ardupilot"])
-def test_single_vehicle_figure_eight(tmp_path, autopilot):
+@pytest.mark.parametrize(
+    ("autopilot", "speed"), [("px4", 1.0), ("px4", 0.5), ("ardupilot", 1.0)]
+)
+def test_single_vehicle_figure_eight(tmp_path, autopilot, speed):
+    """The paper's single quadcopter live. PX4 flies it in real time and at half speed: both
+    agree with the batch run of the same file (and so with each other), since the companion
+    flies on the simulator's clock whatever its speed."""
     path = _scenario(tmp_path, "single_figure_eight", duration_s=42.0, mission=FAST)
-    res, _ = _fly(path, tmp_path / "run", autopilot)
+    res, _ = _fly(path, tmp_path / "run", autopilot, speed=speed)
     assert res["mission_completed"], res
     assert res["collisions"] == 0, res["collision_events"]
     # both obstacles met (the moving one at t ~ 37.5 s of the trajectory), both cleared;
@@ -198,11 +212,12 @@ def test_kill_one_companion_then_restart_it(tmp_path):
     # the vehicle went to the offboard-loss failsafe in the simulator
     run = np.load(out / "sim_run.npz")
     names = [str(x) for x in run["mode_names"]]
-    after = (run["wall_time_s"] > marks["kill_wall"] + 1.5) & (
+    # PX4's offboard loss after COM_OF_LOSS_T = 1 s of sim time (2 s of wall at half speed)
+    after = (run["wall_time_s"] > marks["kill_wall"] + 1.5 / LIVE_SPEED) & (
         run["wall_time_s"] < marks["restart_wall"]
     )
     modes = {names[i] for i in run["mode_index"][after, victim]}
     assert modes and "OFFBOARD" not in modes, modes
     # restarted: it flew offboard again before the landing
-    back = run["wall_time_s"] > marks["restart_wall"] + 3.0
+    back = run["wall_time_s"] > marks["restart_wall"] + 3.0 / LIVE_SPEED
     assert "OFFBOARD" in {names[i] for i in run["mode_index"][back, victim]}

@@ -1017,7 +1017,7 @@ def test_detections_published_on_the_bus(rigs):
         seen = by_vehicle[0]
         assert all(len(b) for b in seen)
         assert np.allclose(seen[-1].position_enu_m[0], [5.0, 0.0, 1.0])
-        assert abs(seen[-1].t_s - r.server.wall_time(r.t)) < 1.0  # stamped on the wall clock
+        assert seen[-1].t_s == pytest.approx(r.server.swarm_time(r.t), abs=0.2)  # the swarm clock
     finally:
         if sub is not None:
             sub.close()
