@@ -18,7 +18,8 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from companion.guidance.flow import ObstacleSet
-from companion.guidance.law import Formation, formation_command
+from companion.guidance.law import Formation, LawState, formation_command
+from companion.guidance.peers import extrapolate_peers
 from companion.guidance.reference import trajectory_from_dict
 from companion.guidance.setpoints import SetpointShaper
 from companion.guidance.vrb import formation_rms_error
@@ -184,15 +185,100 @@ def _tracks_to_obstacles(tracks) -> ObstacleSet:
     )
 
 
+#: What a peer's shared snapshot carries as its acceleration (``run_batch(peer_acceleration=)``):
+#: "commanded" ``(f_cmd - f_g) / m`` of its own row at the publication tick (f_h + f_s + f_c over
+#: m: the acceleration it asks for), "applied" ``(f_h + f_s) / m`` (the wire's force_enu_n over m),
+#: "measured" its true velocity change over the last tick (what an autopilot estimate would give).
+PEER_ACCELERATIONS = ("commanded", "applied", "measured")
+
+
+class _PeerShare:
+    """Peer states shared at a lower rate than the law ticks (``run_batch(peer_period_s=)``).
+
+    Vehicle j publishes a snapshot (its true position and velocity, and the acceleration
+    ``acceleration`` names) every ``period_s``, staggered: at the first tick at or after
+    ``j period / N + k period`` (and every vehicle at t = 0). Delivery is immediate (no latency, no
+    loss). Each vehicle runs the law over its own true state and the other vehicles' last
+    snapshots flown to the present by :func:`extrapolate_peers` (``horizon_s``; 0 holds them),
+    with its own LawState, and applies its own row of the result.
+    """
+
+    def __init__(self, n: int, period_s: float, acceleration: str | None, horizon_s: float) -> None:
+        self.period_s, self.acceleration, self.horizon_s = period_s, acceleration, horizon_s
+        self.phase_s = np.arange(n) * (period_s / n)
+        self.slot = np.full(n, np.iinfo(np.int64).min)
+        self.p, self.v, self.a = np.zeros((n, 3)), np.zeros((n, 3)), np.zeros((n, 3))
+        self.stamp_s = np.zeros(n)
+        self.states: list[LawState | None] = [None] * n
+        self.last_velocity: np.ndarray | None = None
+
+    def command(self, t, ref, pos, vel, masses, formation, obstacles, gains, g, dt):
+        """``(f_cmd, r_d, f_h)`` (N, 3) of this tick, row i from vehicle i's own view."""
+        slot = np.floor((t - self.phase_s) / self.period_s + 1e-9).astype(np.int64)
+        pub = slot != self.slot
+        self.slot = slot
+        self.p[pub], self.v[pub], self.stamp_s[pub] = pos[pub], vel[pub], t
+        if self.acceleration == "measured":
+            if self.last_velocity is not None:
+                self.a[pub] = (vel[pub] - self.last_velocity[pub]) / dt
+            self.last_velocity = vel.copy()
+        view_p, view_v = extrapolate_peers(
+            self.p,
+            self.v,
+            self.a if self.acceleration else None,
+            t - self.stamp_s,
+            self.horizon_s,
+        )
+        f_cmd, f_h = np.empty_like(pos), np.empty_like(pos)
+        out = None
+        for i in range(pos.shape[0]):
+            own_p, own_v = view_p[i].copy(), view_v[i].copy()
+            view_p[i], view_v[i] = pos[i], vel[i]
+            out = formation_command(
+                ref, view_p, view_v, masses, formation, obstacles, gains, g, self.states[i], dt
+            )
+            view_p[i], view_v[i] = own_p, own_v
+            self.states[i] = out.state
+            f_cmd[i], f_h[i] = out.f_cmd[i], out.f_h[i]
+            if pub[i] and self.acceleration == "commanded":
+                self.a[i] = (out.f_cmd[i] - out.f_g[i]) / masses[i]
+            elif pub[i] and self.acceleration == "applied":
+                self.a[i] = (out.f_h[i] + out.f_s[i]) / masses[i]
+        assert out is not None
+        return f_cmd, out.r_d, f_h
+
+
 def run_batch(
     sc: Scenario,
     model: str | None = None,
     seed: int = 0,
     progress: bool = False,
     record_period_s: float = 0.05,
+    peer_period_s: float | None = None,
+    peer_acceleration: str | None = None,
+    peer_horizon_s: float = 1.0,
 ) -> RunRecord:
     """Fly ``sc`` in-process with ``model`` ("point_mass" | "quadcopter"; default: the
-    scenario's) and return the time histories (sampled every ``record_period_s``)."""
+    scenario's) and return the time histories (sampled every ``record_period_s``).
+
+    ``peer_period_s``: None (default) evaluates the law once per tick over every vehicle's true
+    state. A period (s) shares peer states only every ``peer_period_s`` (staggered over the
+    vehicles) and evaluates the law once per vehicle over its own true state and its peers' last
+    snapshots, extrapolated with ``peer_acceleration`` (None: constant velocity; one of
+    :data:`PEER_ACCELERATIONS`) for at most ``peer_horizon_s`` (0: held); see :class:`_PeerShare`.
+    """
+    share = None
+    if peer_period_s is not None:
+        if not (np.isfinite(peer_period_s) and peer_period_s > 0.0):
+            raise ValueError(f"peer_period_s must be finite and > 0, got {peer_period_s}")
+        if peer_acceleration is not None and peer_acceleration not in PEER_ACCELERATIONS:
+            raise ValueError(
+                f"peer_acceleration must be None or one of {PEER_ACCELERATIONS}, "
+                f"got {peer_acceleration!r}"
+            )
+        if not (np.isfinite(peer_horizon_s) and peer_horizon_s >= 0.0):
+            raise ValueError(f"peer_horizon_s must be finite and >= 0, got {peer_horizon_s}")
+        share = _PeerShare(sc.n_vehicles, float(peer_period_s), peer_acceleration, peer_horizon_s)
     model = sc.model if model is None else model
     rng = np.random.default_rng(seed)
     world = ObstacleWorld(sc.obstacles)
@@ -270,26 +356,36 @@ def run_batch(
             obstacles = _tracks_to_obstacles(tracker.tracks_at(t))
         else:
             obstacles = _obstacle_set(truth)
-        out = formation_command(
-            ref, pos, vel, masses, formation, obstacles, gains, vp.gravity_mps2, law_state, tick
-        )
-        law_state = out.state
+        if share is None:
+            out = formation_command(
+                ref, pos, vel, masses, formation, obstacles, gains, vp.gravity_mps2, law_state, tick
+            )
+            law_state = out.state
+            f_cmd, r_d, f_h = out.f_cmd, out.r_d, out.f_h
+        else:
+            f_cmd, r_d, f_h = share.command(
+                t, ref, pos, vel, masses, formation, obstacles, gains, vp.gravity_mps2, tick
+            )
         if k % record_every == 0:
             rec["t"][k_rec] = t
             rec["p"][k_rec] = pos
             rec["v"][k_rec] = vel
             rec["q"][k_rec] = vehicles.attitudes
-            rec["rd"][k_rec] = out.r_d
+            rec["rd"][k_rec] = r_d
             rec["op"][k_rec] = truth.position_m
             rec["cl"][k_rec] = world.surface_distance(pos, t)
             rec["sep"][k_rec] = _pairwise_min_distance(pos)
-            rec["ed"][k_rec] = out.c + formation.lengths
+            if share is None:
+                rec["ed"][k_rec] = out.c + formation.lengths
+            else:  # the true distances (each vehicle's law saw its own)
+                e = formation.edges
+                rec["ed"][k_rec] = np.linalg.norm(pos[e[:, 0]] - pos[e[:, 1]], axis=1)
             rec["rms"][k_rec] = formation_rms_error(pos, formation.edges, formation.lengths)
-            rec["fh"][k_rec] = np.linalg.norm(out.f_h, axis=1)
+            rec["fh"][k_rec] = np.linalg.norm(f_h, axis=1)
             k_rec += 1
         if k == steps:
             break
-        vehicles.apply(out.f_cmd, float(ref.yaw))
+        vehicles.apply(f_cmd, float(ref.yaw))
         if progress and time.perf_counter() - last_print > 0.5:
             last_print = time.perf_counter()
             sys.stderr.write(f"\r  {sc.name} ({model}): t = {t:6.1f} / {sc.duration_s:.0f} s")
@@ -323,3 +419,39 @@ def run_batch(
 def run_point_mass(sc: Scenario, seed: int = 0, progress: bool = False) -> RunRecord:
     """:func:`run_batch` with the paper's point masses."""
     return run_batch(sc, "point_mass", seed, progress)
+
+
+def encounter_metrics(rec: RunRecord, buffer_m: float) -> dict:
+    """The live evaluation's encounter results (:func:`companion.launcher.evaluate_run`) from a
+    batch run (time zero = trajectory start, the end = landing): collisions, min clearance per
+    obstacle, min separation, the max formation RMS before / during / after (the last 5 s) the
+    encounter (any vehicle within ``2 (buffer_m + 1)`` of an obstacle surface), and the time from
+    the encounter's end until the RMS stays below the re-form threshold (None: never)."""
+    from companion.launcher import REFORM_THRESHOLD_M
+
+    t, rms = rec.t_s, rec.formation_rms_m
+    near = (rec.clearance_m < 2.0 * (buffer_m + 1.0)).any(axis=(1, 2))
+    out = {
+        "collisions": rec.collisions,
+        "min_clearance_m": [round(float(c), 3) for c in rec.min_clearance_m],
+        "min_separation_m": round(float(rec.separation_m.min()), 3),
+        "rms_before_m": None,
+        "rms_during_m": None,
+        "rms_after_m": None,
+        "reform_time_s": None,
+    }
+    if not near.any():
+        return out
+    idx = np.flatnonzero(near)
+    t0, t1 = t[idx[0]], t[idx[-1]]
+    before, after = t < t0, t > t1
+    out["rms_before_m"] = round(float(rms[before].max()), 4) if before.any() else None
+    out["rms_during_m"] = round(float(rms[~before & ~after].max()), 4)
+    if after.any():
+        tail = after & (t >= t[-1] - 5.0)
+        out["rms_after_m"] = round(float(rms[tail if tail.any() else after].max()), 4)
+        bad = np.flatnonzero(after & (rms >= REFORM_THRESHOLD_M))
+        ok = np.flatnonzero(after & (np.arange(t.size) > (bad[-1] if bad.size else -1)))
+        if ok.size:
+            out["reform_time_s"] = round(float(t[ok[0]] - t1), 2)
+    return out
