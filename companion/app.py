@@ -51,6 +51,7 @@ from companion.frames import MapProjection
 from companion.guidance import law as guidance_law
 from companion.guidance.flow import ObstacleSet
 from companion.guidance.law import formation_command
+from companion.guidance.peers import extrapolate_peers
 from companion.guidance.reference import trajectory_from_dict
 from companion.guidance.rotations import quat_to_dcm
 from companion.guidance.setpoints import SETPOINT_MODES, SetpointShaper
@@ -91,6 +92,29 @@ _PHASE_MODE = {
 #: A departed peer is assumed to hold its last position (PX4's offboard-loss failsafe) and is
 #: kept as a stationary sphere obstacle of this many vehicle radii for ``ghost_timeout_s``.
 GHOST_RADIUS_FACTOR = 2.0
+#: How often a companion publishes its state to its peers (Hz of swarm time) unless the scenario
+#: (``swarm: {state_rate_hz: X}``) or ``--state-rate`` says otherwise; between messages each peer
+#: is flown forward from its published velocity and commanded acceleration
+#: (:mod:`companion.guidance.peers`). Measured in batch on Table 3 (point mass and quadcopter,
+#: sensing seeds 0-4): with the acceleration term every result of 2-20 Hz sharing is within the
+#: seed-to-seed spread of sharing every tick; 5 Hz keeps the paths within 2 cm of it over 12 s.
+#: Without it 10 Hz is the lowest rate that does (at 2 Hz separation drops by 6 cm).
+STATE_RATE_HZ = 5.0
+#: A peer's state is flown forward at most this many of its publishing periods (and is dropped
+#: as stale after as many, or ``max_peer_age_s``, whichever is longer).
+EXTRAPOLATION_PERIODS = 3.0
+
+
+def state_rate_hz(sc: Scenario, override: float | None = None) -> float:
+    """The state publishing rate: ``override``, else the scenario's ``swarm.state_rate_hz``,
+    else :data:`STATE_RATE_HZ`; at most the tick rate."""
+    rate = override
+    if rate is None:
+        rate = float((sc.raw.get("swarm") or {}).get("state_rate_hz", STATE_RATE_HZ))
+    tick_hz = 1.0 / sc.setpoints.period_s
+    if not (math.isfinite(rate) and 0.0 < rate <= tick_hz + 1e-9):
+        raise ValueError(f"swarm.state_rate_hz must be in (0, {tick_hz:g}] Hz, got {rate}")
+    return rate
 
 
 @dataclass
@@ -103,6 +127,8 @@ class CompanionConfig:
     out_dir: Path
     baud: int = 57600
     max_peer_age_s: float = 0.5
+    #: state publishing rate (Hz of swarm time); None: the scenario's (:func:`state_rate_hz`)
+    state_rate_hz: float | None = None
     ghost_timeout_s: float = 120.0
     detection_margin_m: float = 3.0  # slack on the sensing cylinder when validating detections
     stop_when_landed: bool = True
@@ -143,6 +169,13 @@ class Companion:
         self.trajectory = trajectory_from_dict(sc.trajectory)
         self.membership = Membership(sc.slots_local_m)
         self.tick_s = sc.setpoints.period_s
+        #: the state goes out on every ``share_every``-th tick of the mission's grid, the same
+        #: ticks on every companion (Zenoh batches what leaves at one instant)
+        self.share_every = max(1, round(1.0 / (state_rate_hz(sc, cfg.state_rate_hz) * self.tick_s)))
+        self.share_period_s = self.share_every * self.tick_s
+        max_age = max(cfg.max_peer_age_s, EXTRAPOLATION_PERIODS * self.share_period_s)
+        self._tick_k = 0
+        self._published_health = -1
         self.counters = _Counters()
         self.tracker = ObstacleTracker(
             TrackerConfig(measurement_std_m=max(sc.sensing.noise_std_m, 1e-3))
@@ -158,7 +191,9 @@ class Companion:
         self._requested: dict[str, float] = {}
         self.done = False
         self._t_start = time.monotonic()
-        self._applied = np.zeros(3)  # own f_h + f_s of the last tick, N (published for peers)
+        # own f_cmd - f_g = f_h + f_s + f_c of the last tick, N: published, so that peers fly
+        # this vehicle forward with its commanded acceleration between its messages
+        self._applied = np.zeros(3)
         self._activity = 0.0
         self._members_logged: tuple[int, ...] | None = None
         self._hold_position: np.ndarray | None = None  # guidance off: where the vehicle holds
@@ -184,7 +219,7 @@ class Companion:
             # pull mode: peer states and detections are handled here, once per tick (_peers),
             # on the swarm clock (the bus is polled only once the clock is synchronised)
             self.bus = SwarmBus(
-                cfg.bus, self.vid, max_age_s=cfg.max_peer_age_s, pull=True, clock=self.swarm_now
+                cfg.bus, self.vid, max_age_s=max_age, pull=True, clock=self.swarm_now
             )
             self.bus.subscribe_states()
             self.bus.subscribe_liveliness(on_join=self._on_join, on_leave=self._on_leave)
@@ -317,6 +352,7 @@ class Companion:
                     self.counters.late_ticks += 1
                     k = self._grid_k() - 1  # skip the backlog
                 t0 = time.perf_counter()
+                self._tick_k = k
                 try:
                     self.tick()
                 except LinkError:
@@ -429,6 +465,7 @@ class Companion:
 
     # --- guidance ----------------------------------------------------------------------------
     def _peers(self) -> dict[int, wire.VehicleState]:
+        """The peers that are members: fresh, alive, known, in the air (as published)."""
         if self.bus is None:
             return {}
         snap = self.bus.peers_snapshot()  # swarm time (bus.poll() ran at the top of the tick)
@@ -445,6 +482,20 @@ class Companion:
             peers[vid] = s
         self._last_peers.update(peers)
         return peers
+
+    def _peers_now(self, peers: dict[int, wire.VehicleState]) -> dict[int, tuple]:
+        """Each peer's (position, velocity) flown forward from its state to now."""
+        if not peers:
+            return {}
+        states = list(peers.values())
+        pos, vel = extrapolate_peers(
+            np.array([s.position for s in states]),
+            np.array([s.velocity for s in states]),
+            np.array([s.force for s in states]) / self.vp.mass_kg,
+            self.swarm_now() - np.array([s.send_time_s for s in states]),
+            EXTRAPOLATION_PERIODS * self.share_period_s,
+        )
+        return {vid: (pos[j], vel[j]) for j, vid in enumerate(peers)}
 
     def _drain_detections(self, positions: dict[int, np.ndarray]) -> None:
         with self._lock:
@@ -543,13 +594,14 @@ class Companion:
             self._members_logged = members
             self.event("formation", members=list(members))
         idx = {vid: k for k, vid in enumerate(members)}
+        now_peers = self._peers_now(peers)
         pos = np.empty((len(members), 3))
         vel = np.empty((len(members), 3))
         for vid, k in idx.items():
             if vid == self.vid:
                 pos[k], vel[k] = st.position_m, st.velocity_mps
             else:
-                pos[k], vel[k] = peers[vid].position, peers[vid].velocity
+                pos[k], vel[k] = now_peers[vid]
         self._drain_detections({vid: pos[k] for vid, k in idx.items()})
         ref = formation_reference(self.trajectory, self.timeline, tau)
         masses = np.full(len(members), self.vp.mass_kg)
@@ -588,7 +640,7 @@ class Companion:
             self.counters.reject("non_finite_setpoint")
         if not self.link.in_offboard and self._once("offboard", 1.0):
             self.link.set_offboard(on_done=lambda r: self.event("offboard_ack", result=r))
-        self._applied = out.f_h[k] + out.f_s[k]
+        self._applied = out.f_h[k] + out.f_s[k] + out.f_c[k]
         self._activity = float(out.state.activity[k])
         r = self._records
         r["tau"].append(tau)
@@ -635,6 +687,9 @@ class Companion:
             health |= _AVOIDING
         if link.in_offboard:
             health |= _IN_FORMATION
+        if self._tick_k % self.share_every and health == self._published_health:
+            return  # not a sharing tick, and nothing a peer must hear at once
+        self._published_health = health
         self._seq = (self._seq + 1) & 0xFFFFFFFF
         qw, qx, qy, qz = st.quaternion_wxyz.tolist()
         qn = math.sqrt(qw * qw + qx * qx + qy * qy + qz * qz)
@@ -682,6 +737,13 @@ def build_parser() -> argparse.ArgumentParser:
         "--zenoh-tls-mutual", action="store_true", help="mutual TLS: present and require certs"
     )
     ap.add_argument("--no-zenoh", action="store_true", help="fly alone, without the swarm bus")
+    ap.add_argument(
+        "--state-rate",
+        type=float,
+        metavar="HZ",
+        help=f"how often the state goes to the peers (default: the scenario's swarm."
+        f"state_rate_hz, else {STATE_RATE_HZ:g}); peers are extrapolated in between",
+    )
     ap.add_argument(
         "--no-guidance",
         action="store_true",
@@ -739,6 +801,7 @@ def main(argv: list[str] | None = None) -> int:
         out_dir=Path(args.out),
         baud=args.baud,
         guidance=not args.no_guidance,
+        state_rate_hz=args.state_rate,
         home=tuple(float(x) for x in args.home.split(",")),
     )
     comp = Companion(cfg)

@@ -43,6 +43,7 @@ REPO_ROOT = Path(__file__).resolve().parent.parent
 UNIT_S = "s"  # seconds per call (or per sample)
 UNIT_RT = "x real time"  # simulated seconds per wall second
 UNIT_CORE = "% core"
+UNIT_RATIO = "x"  # one measured value over another
 
 
 @dataclass(frozen=True)
@@ -731,11 +732,12 @@ def _cpu_ticks(pid: int) -> int:
     return int(fields[11]) + int(fields[12])
 
 
-def stack_cpu_rows(cfg: BenchConfig, zenoh: str = "peer") -> list[Row]:
-    """The whole live stack on Table 3: the simulator and 8 companion processes (MAVLink over
-    UDP, Zenoh peers or clients of the simulator's router (``zenoh``), setpoints at 50 Hz), CPU
-    of every process over ``stack_cpu_s`` of the trajectory phase (after start-up, before
-    landing), from /proc. Every process is stopped."""
+def _stack_shares(
+    cfg: BenchConfig, zenoh: str, companion_args: tuple[str, ...] = ()
+) -> tuple[dict[str, float], list[np.ndarray]]:
+    """One live Table 3 flight (speed 1, the trajectory phase): CPU share (% of a core) of the
+    simulator and of the companions together over ``stack_cpu_s`` (from /proc), and each
+    companion's tick lateness records (ms of mission time) after they stopped."""
     import tempfile
 
     import yaml
@@ -743,7 +745,6 @@ def stack_cpu_rows(cfg: BenchConfig, zenoh: str = "peer") -> list[Row]:
     from companion.config import CONFIG_DIR
     from companion.launcher import Launch
 
-    group = "whole stack, live" + ("" if zenoh == "peer" else f" (zenoh {zenoh})")
     d = yaml.safe_load((CONFIG_DIR / "paper_delta_obstacles.yaml").read_text())
     d["vehicle"] = str(CONFIG_DIR / d.get("vehicle", "vehicles/quad_table2.yaml"))
     d["mission"] = {"takeoff_at_s": 1.0, "offboard_at_s": 5.0, "trajectory_at_s": 18.0}
@@ -752,9 +753,12 @@ def stack_cpu_rows(cfg: BenchConfig, zenoh: str = "peer") -> list[Row]:
     with tempfile.TemporaryDirectory(prefix="flowswarm-bench-") as tmp:
         path = Path(tmp) / "stack.yaml"
         path.write_text(yaml.safe_dump(d))
-        with Launch(path, Path(tmp) / "run", zenoh=zenoh) as launch:
+        out = Path(tmp) / "run"
+        with Launch(path, out, zenoh=zenoh, companion_args=companion_args) as launch:
             launch.start()
             while launch.tau() < 20.0:  # trajectory phase, 2 s in
+                if launch.procs.sim.poll() is not None:
+                    raise RuntimeError("the simulator exited")
                 time.sleep(0.1)
             procs = {"sim": [launch.procs.sim]} | {
                 "companions": list(launch.procs.companions.values())
@@ -765,24 +769,40 @@ def stack_cpu_rows(cfg: BenchConfig, zenoh: str = "peer") -> list[Row]:
             time.sleep(cfg.stack_cpu_s)
             b = {k: sum(_cpu_ticks(p) for p in v) for k, v in pids.items()}
             span = time.monotonic() - t0
-    share = {k: 100.0 * (b[k] - a[k]) / hz / span for k in a}
-    n = len(pids["companions"])
+        lates = []
+        for f in sorted(out.glob("vehicle_*.ticks.npz")):
+            rec = np.load(f)
+            if "late_ms" in rec:
+                lates.append(rec["late_ms"])
+    return {k: 100.0 * (b[k] - a[k]) / hz / span for k in a}, lates
+
+
+def stack_cpu_rows(cfg: BenchConfig, zenoh: str = "peer") -> list[Row]:
+    """The whole live stack on Table 3 at speed 1: the simulator and 8 companion processes
+    (MAVLink over UDP, Zenoh peers or clients of the simulator's router (``zenoh``), setpoints
+    at 50 Hz), CPU of every process over ``stack_cpu_s`` of the trajectory phase, from /proc.
+    In the same run, the floor under a companion: the same flight with every companion's
+    guidance off (``--no-guidance``: the same MAVLink streams in and setpoints out, the same
+    Zenoh traffic, a position hold instead of the law). Every process is stopped."""
+    group = "whole stack, live" + ("" if zenoh == "peer" else f" (zenoh {zenoh})")
+    floor, _ = _stack_shares(cfg, zenoh, ("--no-guidance",))
+    share, lates = _stack_shares(cfg, zenoh)
+    n = 8
+    each, floor_each = share["companions"] / n, floor["companions"] / n
+    late = np.concatenate(lates) if lates else np.full(1, np.nan)
     return [
+        Row(group, "simulator (8 vehicles, 1 kHz physics)", "50 Hz", share["sim"], UNIT_CORE),
+        Row(group, "companion floor, each (I/O only)", "1 + 7 peers", floor_each, UNIT_CORE),
+        Row(group, "companion, each (mean)", "1 + 7 peers", each, UNIT_CORE),
         Row(
             group,
-            "simulator (8 vehicles, 1 kHz physics)",
-            "50 Hz setpoints",
-            share["sim"],
-            UNIT_CORE,
+            "companion / its floor",
+            "ratio",
+            each / floor_each if floor_each > 0 else float("nan"),
+            UNIT_RATIO,
+            "<= 1.5",
         ),
         Row(group, "companions, sum", f"{n} processes", share["companions"], UNIT_CORE),
-        Row(
-            group,
-            "companions, each (mean)",
-            "1 + 7 peers",
-            share["companions"] / max(n, 1),
-            UNIT_CORE,
-        ),
         Row(
             group,
             "whole stack",
@@ -791,6 +811,8 @@ def stack_cpu_rows(cfg: BenchConfig, zenoh: str = "peer") -> list[Row]:
             UNIT_CORE,
             "< 100 % (one core)",
         ),
+        Row(group, "tick lateness p50", "mission time", np.percentile(late, 50) * 1e-3, UNIT_S),
+        Row(group, "tick lateness p99", "mission time", np.percentile(late, 99) * 1e-3, UNIT_S),
     ]
 
 

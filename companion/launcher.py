@@ -111,6 +111,27 @@ def machine_factor(samples: int = 25) -> float:
     return float(np.median(times)) / REFERENCE_WORKLOAD_S
 
 
+def _cpu_times() -> tuple[float, float]:
+    """(busy, total) jiffies of the whole machine (Linux /proc/stat)."""
+    with open("/proc/stat") as f:
+        vals = [float(x) for x in f.readline().split()[1:]]
+    idle = vals[3] + (vals[4] if len(vals) > 4 else 0.0)  # idle + iowait
+    return sum(vals) - idle, sum(vals)
+
+
+def busy_cores(window_s: float = 0.5) -> float:
+    """How many cores other work keeps busy now: /proc/stat over ``window_s`` (elsewhere the
+    1-minute load average)."""
+    try:
+        b0, t0 = _cpu_times()
+        time.sleep(window_s)
+        b1, t1 = _cpu_times()
+    except (OSError, ValueError, IndexError):
+        return os.getloadavg()[0] if hasattr(os, "getloadavg") else 0.0
+    cores = os.cpu_count() or 1
+    return cores * (b1 - b0) / max(t1 - t0, 1e-9)
+
+
 def estimated_cores(n: int) -> float:
     """Cores the live run of ``n`` vehicles needs at real time on the reference machine."""
     return n * (COMPANION_CORES + COMPANION_CORES_PER_PEER * (n - 1)) + (
@@ -127,10 +148,10 @@ class SpeedChoice:
 def choose_speed(n: int) -> SpeedChoice:
     """The speed factor that keeps a live run of ``n`` vehicles within :data:`AUTO_SPEED_BUDGET`
     of this machine's free cores: the cores it needs at real time (:func:`estimated_cores`,
-    scaled by :func:`machine_factor`) against the cores this process may use less the present
-    load (1-minute load average), rounded down to :data:`SPEED_STEPS`."""
+    scaled by :func:`machine_factor`) against the cores this process may use less those busy
+    now (:func:`busy_cores`), rounded down to :data:`SPEED_STEPS`."""
     cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
-    load = os.getloadavg()[0] if hasattr(os, "getloadavg") else 0.0
+    load = busy_cores()
     free = max(float(cores or 1) - load, 0.5)
     factor = min(max(machine_factor(), 0.25), 4.0)
     need = estimated_cores(n) * factor
@@ -138,7 +159,7 @@ def choose_speed(n: int) -> SpeedChoice:
     speed = next((x for x in SPEED_STEPS if x <= ideal), SPEED_STEPS[-1])
     why = (
         f"{n} companions + simulator need about {need:.2f} cores at real time here "
-        f"(machine factor {factor:.2f}); {cores} cores, {free:.1f} free (load {load:.2f}); "
+        f"(machine factor {factor:.2f}); {cores} cores, {free:.1f} free ({load:.2f} busy); "
         f"kept within {AUTO_SPEED_BUDGET:.0%} of the free cores"
     )
     return SpeedChoice(speed, why)
@@ -179,6 +200,7 @@ class Launch:
         setpoint_modes: str | dict[int, str] | None = None,
         zenoh: str = "peer",
         speed: float = 1.0,
+        companion_args: tuple[str, ...] = (),
     ):
         """``setpoint_modes``: one mode for every companion, or a mode per vehicle id (the
         others fly the scenario's ``setpoints.mode``); None: the scenario's.
@@ -193,6 +215,7 @@ class Launch:
         #: simulated seconds per wall second (the simulator's --speed; the companions follow
         #: it through the autopilots' clock)
         self.speed = float(speed)
+        self.extra_companion_args = tuple(companion_args)  # appended to every companion's
         if zenoh not in ("peer", "router"):
             raise ValueError(f"zenoh must be 'peer' or 'router', got {zenoh!r}")
         self.zenoh = zenoh
@@ -269,28 +292,32 @@ class Launch:
             self.start_companion(k)
 
     def companion_args(self, k: int) -> list[str]:
-        return [
-            "-m",
-            "companion",
-            "--config",
-            self.scenario_path,
-            "--id",
-            str(k),
-            "--fc",
-            f"udpin:127.0.0.1:{self.base_port + k}",
-            "--epoch",
-            repr(self.epoch),
-            *(
-                ["--zenoh-mode", "client"]
-                if self.zenoh == "router"
-                else ["--zenoh-listen", f"tcp/127.0.0.1:{free_tcp_port()}"]
-            ),
-            "--zenoh-connect",
-            self.sim_zenoh,
-            "--out",
-            str(self.out),
-            "-v",
-        ] + (["--setpoint-mode", self.setpoint_modes[k]] if k in self.setpoint_modes else [])
+        return (
+            [
+                "-m",
+                "companion",
+                "--config",
+                self.scenario_path,
+                "--id",
+                str(k),
+                "--fc",
+                f"udpin:127.0.0.1:{self.base_port + k}",
+                "--epoch",
+                repr(self.epoch),
+                *(
+                    ["--zenoh-mode", "client"]
+                    if self.zenoh == "router"
+                    else ["--zenoh-listen", f"tcp/127.0.0.1:{free_tcp_port()}"]
+                ),
+                "--zenoh-connect",
+                self.sim_zenoh,
+                "--out",
+                str(self.out),
+                "-v",
+            ]
+            + (["--setpoint-mode", self.setpoint_modes[k]] if k in self.setpoint_modes else [])
+            + list(self.extra_companion_args)
+        )
 
     def start_companion(self, k: int) -> subprocess.Popen:
         p = self._spawn(self.companion_args(k), f"companion_{k}.log")

@@ -16,11 +16,11 @@ Messages (sizes in bytes):
       1   1  u8       version 1
       2   2  u16      vehicle_id (0..65534; 65535 reserved)
       4   4  u32      seq (sender's counter, wraps)
-      8   8  f64      send_time_s (sender's wall clock, time.time(), s)
+      8   8  f64      send_time_s (when the state was measured, swarm time, s)
      16  24  3 x f64  position_enu_m
      40  24  3 x f64  velocity_enu_mps
      64  16  4 x f32  attitude_wxyz (body FLU -> ENU, unit norm)
-     80  12  3 x f32  force_enu_n (applied guidance force f_e, N)
+     80  12  3 x f32  force_enu_n (commanded force beyond gravity, f_h + f_s + f_c, N)
      92   4  f32      avoidance (avoidance activity, 0..1)
      96   2  u16      health (:class:`Health` bits; unknown bits rejected)
      98   1  u8       mode (:class:`Mode`)
@@ -267,7 +267,9 @@ class VehicleState:
         attitude_wxyz: attitude quaternion (body FLU -> ENU), scalar first, unit norm (float32).
         mode: :class:`Mode`.
         health: :class:`Health` bits.
-        force_enu_n: the applied guidance force f_e, ENU, N (float32; for the VRB solve).
+        force_enu_n: the force the sender's law commands beyond gravity compensation,
+            ``f_cmd - f_g = f_h + f_s + f_c``, ENU, N (float32): its commanded acceleration times
+            its mass, which peers fly it forward with between messages.
         avoidance: obstacle avoidance activity, 0 (none) .. 1 (full) (float32).
     """
 
@@ -323,7 +325,7 @@ class VehicleState:
 
     @property
     def force(self) -> NDArray[np.float64]:
-        """Applied guidance force f_e, ENU, N, as a (3,) array."""
+        """Commanded force beyond gravity (f_h + f_s + f_c), ENU, N, as a (3,) array."""
         return np.array(self.force_enu_n)
 
 

@@ -76,13 +76,12 @@ SETPOINT_MESSAGES = ["SET_ATTITUDE_TARGET", "SET_POSITION_TARGET_LOCAL_NED"]
 FAST = {"takeoff_at_s": 1.0, "offboard_at_s": 5.0, "trajectory_at_s": 18.0}
 
 
-@pytest.mark.parametrize(
-    ("autopilot", "speed"), [("px4", 1.0), ("px4", 0.5), ("ardupilot", 1.0)]
-)
+@pytest.mark.parametrize(("autopilot", "speed"), [("px4", 1.0), ("ardupilot", 0.5)])
 def test_single_vehicle_figure_eight(tmp_path, autopilot, speed):
-    """The paper's single quadcopter live. PX4 flies it in real time and at half speed: both
-    agree with the batch run of the same file (and so with each other), since the companion
-    flies on the simulator's clock whatever its speed."""
+    """The paper's single quadcopter live: behind PX4 in real time, behind ArduPilot at half
+    speed. Both agree with the batch run of the same file (the trajectory phase, where the
+    obstacles are met, does not depend on the flavour), so with each other: the companion flies
+    on the simulator's clock whatever its speed."""
     path = _scenario(tmp_path, "single_figure_eight", duration_s=42.0, mission=FAST)
     res, _ = _fly(path, tmp_path / "run", autopilot, speed=speed)
     assert res["mission_completed"], res
@@ -106,8 +105,7 @@ def test_single_vehicle_figure_eight(tmp_path, autopilot, speed):
     ticks = np.load(run / "vehicle_0.ticks.npz")
     assert ticks["position"].shape[1] == 3 and np.isfinite(ticks["compute_ms"]).all()
     assert (run / "trajectories.png").stat().st_size > 10_000
-    if autopilot == "px4":
-        _batch_agrees_with_live(path, res)
+    _batch_agrees_with_live(path, res)
 
 
 #: How far a live run's minimum clearance may be from the batch run's of the same scenario file
@@ -173,7 +171,7 @@ def test_kill_one_companion_then_restart_it(tmp_path):
         tmp_path,
         "paper_delta_obstacles",
         obstacles=[],
-        duration_s=36.0,
+        duration_s=26.0,
         mission=FAST,
         trajectory={"kind": "line", "start_m": [0.0, 0.0, 12.0], "velocity_mps": [0.0, 1.0, 0.0]},
     )
@@ -181,11 +179,11 @@ def test_kill_one_companion_then_restart_it(tmp_path):
     marks: dict[str, float] = {}
 
     def during(launch: Launch) -> None:
-        while launch.tau() < FAST["trajectory_at_s"] + 4.0:
+        while launch.tau() < FAST["trajectory_at_s"] + 3.0:
             time.sleep(0.1)
         launch.kill_companion(victim)
         marks["kill_wall"] = time.time()
-        while launch.tau() < FAST["trajectory_at_s"] + 16.0:
+        while launch.tau() < FAST["trajectory_at_s"] + 11.0:
             time.sleep(0.1)
         launch.start_companion(victim)
         marks["restart_wall"] = time.time()
