@@ -286,17 +286,22 @@ class Companion:
 
     def _sync_clock(self) -> None:
         """Wait for the autopilot's clock: its telemetry stamps and SYSTEM_TIME. Without a
-        Unix time from the autopilot after ``clock_unix_timeout_s``, this computer's clock gives
-        the offset (and every companion's computer must then be synchronised)."""
+        Unix time from the autopilot within ``clock_unix_timeout_s`` of the autopilot's own time
+        (a simulator at speed 0.1 sends SYSTEM_TIME every 10 s of wall time), this computer's
+        clock gives the offset (and every companion's computer must then be synchronised)."""
         t0 = last_hb = time.monotonic()
+        first_boot = None
         while not self.clock.synced and not self._stop.is_set():
             self.link.poll(0.05)
             waited = time.monotonic() - t0
             if time.monotonic() - last_hb >= 1.0:
                 self.link.send_heartbeat()
                 last_hb = time.monotonic()
-            if self.clock.has_samples and waited > self.cfg.clock_unix_timeout_s:
-                self.clock.use_local_unix()
+            if self.clock.has_samples:
+                boot = self.clock.latest_boot_s  # as stamped: no extrapolation at a guessed rate
+                first_boot = boot if first_boot is None else first_boot
+                if boot - first_boot > self.cfg.clock_unix_timeout_s:
+                    self.clock.use_local_unix()
             if waited > 60.0 and not self.link.link_ok:
                 raise LinkError("the autopilot went silent before its clock was known")
         self.event(

@@ -186,7 +186,10 @@ class AutopilotLink:
 
     @property
     def link_ok(self) -> bool:
-        return self.clock() - self.state.heartbeat_time_s < self.link_timeout_s
+        """A HEARTBEAT within ``link_timeout_s`` of the autopilot's time (at the autopilot's
+        clock rate: a simulator at speed 0.1 sends one every 10 s of wall time)."""
+        age = self.clock() - self.state.heartbeat_time_s
+        return age * self.autopilot_clock.rate < self.link_timeout_s
 
     def _count(self, reason: str) -> None:
         self.rejected[reason] = self.rejected.get(reason, 0) + 1

@@ -142,6 +142,11 @@ class AutopilotClock:
     def has_samples(self) -> bool:
         return self._anchor is not None
 
+    @property
+    def latest_boot_s(self) -> float:
+        """The newest telemetry stamp observed (the autopilot's boot time, s; -inf before)."""
+        return self._last_boot
+
     def boot_now(self, mono_s: float | None = None) -> float:
         """The autopilot's boot time (s) at local monotonic ``mono_s`` (default now)."""
         if self._anchor is None:

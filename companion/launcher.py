@@ -80,11 +80,12 @@ CLOCK_MARGIN_S = 3.0
 CLIENT_WAIT_S = 300.0
 
 #: The CPU a live run needs at real time, in cores, measured on the reference machine (2-core
-#: AMD EPYC VM, ``make bench``'s whole-stack rows): per companion, a fixed part (MAVLink, the
-#: law, records) and a part per peer whose states it takes; the simulator, a fixed part and a part
+#: AMD EPYC VM, ``make bench``'s whole-stack rows: 13.7 % of a core per companion with 7 peers
+#: sharing at 5 Hz, 24 % for the simulator of 8): per companion, a fixed part (MAVLink, the law,
+#: records) and a part per peer whose states it takes; the simulator, a fixed part and a part
 #: per vehicle.
-COMPANION_CORES, COMPANION_CORES_PER_PEER = 0.12, 0.01
-SIM_CORES, SIM_CORES_PER_VEHICLE = 0.05, 0.02
+COMPANION_CORES, COMPANION_CORES_PER_PEER = 0.12, 0.0025
+SIM_CORES, SIM_CORES_PER_VEHICLE = 0.05, 0.024
 #: :func:`machine_factor`'s workload took this long on the reference machine, s.
 REFERENCE_WORKLOAD_S = 6.4e-3
 #: The automatic speed keeps the live run's estimated load within this share of the free cores.

@@ -1,15 +1,15 @@
-# 32 vehicles: a 4 x 4 x 2 lattice (3 m spacing, 9 x 9 x 3 m) flying north through two moving
-# spheres, the scale of swarm that one 2-core machine can only fly live below real time
-# (`flowswarm up swarm32_obstacles --zenoh router`; `--speed auto` picks the factor). Not from
-# the paper: a load case for the live system, with Table 3's gains and sensing.
+# 32 vehicles: a flat 4 x 8 grid (3 m spacing, 9 x 21 m) flying north through two moving
+# spheres, a swarm that one 2-core machine can fly live only below real time (`flowswarm up
+# swarm32_obstacles --zenoh router`; `--speed auto` picks the factor). Not from the paper: a load
+# case for the live system, with Table 3's gains and sensing.
 name: swarm32_obstacles
-description: 32-vehicle 3-D lattice through two moving obstacles (a load case for the live system).
+description: 32-vehicle grid through two moving obstacles (a load case for the live system).
 vehicle: vehicles/quad_table2.yaml
 model: point_mass
 duration_s: 30.0
 dt_s: 0.01
 formation:
-  shape: lattice32
+  shape: grid32
 vehicles:
   count: 32
   start: formed
@@ -38,10 +38,10 @@ obstacles:
   - name: obstacle 1
     shape: sphere
     radius_m: 1.0
-    position_m: [21.0, 40.0, 21.0]
+    position_m: [21.0, 40.0, 20.0]
     velocity_mps: [0.0, -0.75, 0.0]
   - name: obstacle 2
     shape: sphere
     radius_m: 1.0
-    position_m: [30.0, 20.0, 20.0]
+    position_m: [40.0, 20.0, 20.0]
     velocity_mps: [-0.75, 0.0, 0.0]

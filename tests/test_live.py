@@ -24,12 +24,15 @@ import yaml
 
 from companion.config import CONFIG_DIR
 from companion.guidance.setpoints import SETPOINT_MODES
-from companion.launcher import REFORM_THRESHOLD_M, Launch
+from companion.launcher import Launch
 
 pytestmark = pytest.mark.live
 
 #: The speed factor of the 8-vehicle flights (simulated s per wall s).
 LIVE_SPEED = 0.5
+# The spread of repeated runs (2-core AMD EPYC VM, speed 0.5, the machine also busy with other
+# work): Table 3 in the default mode, clearance 0.574 / 0.692-0.695 m, separation 1.19-1.20 m,
+# RMS after 0.005 m, re-formed in 7.6-7.7 s; the assertions keep margins below these.
 
 
 def _scenario(tmp: Path, name: str, **changes) -> Path:
@@ -89,7 +92,9 @@ def test_single_vehicle_figure_eight(tmp_path, autopilot, speed):
     # both obstacles met (the moving one at t ~ 37.5 s of the trajectory), both cleared;
     # measured 1.0 / 0.85 m (PX4), close to the batch run's 1.01 / 0.84 m
     assert len(res["min_clearance_m"]) == 2 and min(res["min_clearance_m"]) > 0.3, res
-    assert res["setpoint_rate_hz"] > 40.0
+    # ticks on the mission's grid of the simulator's clock: 50 Hz of mission time whatever the
+    # machine's load (a tick more than one period late is skipped)
+    assert res["setpoint_rate_hz"] > 48.0, res
     run = tmp_path / "run"
     # the MAVLink log reads back with pymavlink, as mavlogdump.py and MAVExplorer read it
     from pymavlink import mavutil
@@ -157,11 +162,13 @@ def test_table_3_delta_live_every_setpoint_mode(tmp_path):
         assert sent == {want}, (k, mode, sent)
     assert res["mission_completed"], res
     assert res["collisions"] == 0, res["collision_events"]
-    assert all(c > 0.2 for c in res["min_clearance_m"]), res  # measured 0.69-1.1 m (mixed modes)
-    assert res["min_separation_m"] > 0.5  # measured 1.4-2.0 m
-    assert res["formation_rms_during_m"] > 0.1  # the formation gave way ...
-    assert res["formation_rms_m"] < REFORM_THRESHOLD_M, res  # ... and re-formed
-    assert res["reform_time_s"] is not None
+    # Margins from repeated runs on the 2-core CI machine (the spread at the top); the batch
+    # run of the same scenario (quadcopters, default mode) clears 0.59 / 0.71 m.
+    assert all(c > 0.4 for c in res["min_clearance_m"]), res
+    assert res["min_separation_m"] > 0.7, res
+    assert res["formation_rms_during_m"] > 0.1, res  # the formation gave way ...
+    assert res["formation_rms_m"] < 0.05, res  # ... and re-formed, to the demo's target
+    assert res["reform_time_s"] is not None, res
 
 
 def test_kill_one_companion_then_restart_it(tmp_path):
