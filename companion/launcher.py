@@ -240,6 +240,8 @@ class Launch:
         self.setpoint_modes: dict[int, str] = dict(setpoint_modes or {})
         self.procs = Procs(companions={})
         self.epoch: float | None = None
+        self._t_launch: float | None = None
+        self._clock_start_wall: float | None = None
         self._logs: list = []
 
     # --- processes -----------------------------------------------------------------------------
@@ -256,7 +258,7 @@ class Launch:
         # The epoch is on the swarm clock (the simulator's, started at about this instant and
         # running at ``speed``): the margin is wall time for the processes to start.
         self._t_launch = time.time()
-        self._clock_start_wall: float | None = None
+        self._clock_start_wall = None
         self.epoch = self._t_launch + self.startup_margin_s
         sim_args = [
             "-m",
@@ -348,7 +350,7 @@ class Launch:
         chunk of the companions' own when the simulator keeps pace; the results use the
         simulator's recorded clock); -inf until the clock has started."""
         start = self.clock_started()
-        if self.epoch is None or start is None:
+        if self.epoch is None or start is None or self._t_launch is None:
             return -math.inf
         return self._t_launch - self.epoch + (time.time() - start) * self.speed
 

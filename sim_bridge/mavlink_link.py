@@ -603,9 +603,11 @@ class SnapshotBuilder:
             self._fout,
             self._iout,
         )
-        t_ms = int(t_s * 1000.0)
-        t_us = int(t_s * 1e6)
-        t_unix_us = int((self.unix0_s + t_s) * 1e6)
+        # rounded, not truncated: sim time is a running sum of chunk lengths (9 s of 8 ms chunks
+        # add up to 8.999999999999895), and every stamp of one instant must agree
+        t_us = round(t_s * 1e6)
+        t_ms = t_us // 1000
+        t_unix_us = round(self.unix0_s * 1e6) + t_us
         return [
             TelemetrySnapshot(f, i, c, t_ms, t_us, t_unix_us)
             for f, i, c in zip(self._fout.tolist(), self._iout.tolist(), commanders, strict=True)

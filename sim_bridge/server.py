@@ -73,9 +73,10 @@ link_stats_json             str           per vehicle, per link: traffic and rej
 Detections: with Zenoh on (default; ``--no-zenoh`` disables), each vehicle's simulated sensor
 (:func:`sim_bridge.world.sense`, the scenario's rate and noise) is published with
 :meth:`companion.bus.SwarmBus.publish_detections`: ``vehicle_id`` = the 0-based vehicle index
-(the companions' ids), ``t_s`` = the wall-clock time of the measurement
-(:meth:`SimServer.wall_time`). Any object with ``publish(vehicle_index, vehicle_id,
-detections)`` and ``close()`` can take its place (:class:`DetectionPublisher`).
+(the companions' ids), ``t_s`` = the swarm time of the measurement
+(:meth:`SimServer.swarm_time`: the autopilots' Unix time, which SYSTEM_TIME reports). Any
+object with ``publish(vehicle_index, vehicle_id, detections)`` and ``close()`` can take its
+place (:class:`DetectionPublisher`).
 """
 
 from __future__ import annotations

@@ -157,13 +157,6 @@ def test_system_time_is_the_swarm_clock_on_both_links(rigs):  # noqa: F811
             assert offset_s == pytest.approx(UNIX0_S, abs=1e-3 + 1e-6)
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="BUG: SnapshotBuilder.build truncates floats: time_unix_usec = int((unix0 + t) * 1e6)"
-    " is 1 us short at t = 8 ms for this unix0, and sim time is accumulated (t_s += 8 * 1e-3,"
-    " 8.999999999999895 after 9 s), so time_boot_ms = int(t * 1000) is 1 ms short from ~8 s on;"
-    " rounding t to the microsecond first would make both exact",
-)
 def test_system_time_exact_to_the_microsecond_and_its_boot_time_agrees(rigs):  # noqa: F811
     # given: a vehicle whose clock origin is UNIX0 (microsecond digits, like time.time())
     r = rigs(clock_unix0_s=UNIX0_S)

@@ -260,12 +260,6 @@ def test_the_clock_line_format_matches(launch):
     assert launch.clock_started() == 1712345678.901
 
 
-@pytest.mark.xfail(
-    strict=True,
-    raises=AttributeError,
-    reason="BUG: Launch.clock_started()/tau() before start() raise AttributeError "
-    "(_clock_start_wall and _t_launch are only set in start()) instead of None / -inf",
-)
 def test_before_start_the_clock_has_not_started(tmp_path):
     la = Launch(CONFIG_DIR / "single_figure_eight.yaml", tmp_path)
     assert la.clock_started() is None
