@@ -34,9 +34,11 @@ from collections.abc import Callable
 
 #: Samples are reduced to the least-delayed one per bin of this many local seconds.
 BIN_S = 0.1
-#: The rate is fitted over this much local time (s) of binned samples.
+#: The rate is fitted over this much autopilot time (s) of binned samples, at most MAX_BINS of
+#: them (at speed 0.05, 300 bins of 0.1 s hold 1.5 s of autopilot time).
 WINDOW_S = 5.0
-#: Below this span of autopilot time (s) the rate is taken as 1 (a real-time autopilot).
+MAX_BINS = 300
+#: The rate is fitted once this much autopilot time (s) has been observed; not synced before.
 MIN_FIT_SPAN_S = 0.5
 #: A boot time this far (s) behind the last one is an autopilot restart: the fit starts afresh.
 RESTART_JUMP_S = 1.0
@@ -56,6 +58,7 @@ class AutopilotClock:
         self.unix_offset_s: float | None = None  # Unix time - boot time, s
         self.unix_source = ""  # "autopilot" or "local" once known
         self.restarts = 0
+        self.fitted = False  # the rate has been fitted over MIN_FIT_SPAN_S at least once
         self._bins: collections.deque[tuple[float, float]] = collections.deque()
         self._bin: tuple[float, float] | None = None  # (mono, boot) best of the open bin
         self._bin_start = -math.inf
@@ -109,13 +112,16 @@ class AutopilotClock:
         self._bin, self._bin_start, self._anchor = None, -math.inf, None
         self._last_boot = -math.inf
         self.rate = 1.0
+        self.fitted = False
 
     def _delay(self, mono: float, boot: float) -> float:
         """How late a sample arrived, up to a constant: smaller is closer to the truth."""
         return mono - boot / self.rate
 
     def _refit(self, mono_now: float) -> None:
-        while self._bins and mono_now - self._bins[0][0] > WINDOW_S:
+        while self._bins and (
+            len(self._bins) > MAX_BINS or self._last_boot - self._bins[0][1] > WINDOW_S
+        ):
             self._bins.popleft()
         pts = list(self._bins)
         if self._bin is not None:
@@ -129,14 +135,17 @@ class AutopilotClock:
             if sxx > 0.0:
                 slope = sum((x - mx) * (y - my) for x, y in zip(xs, ys, strict=True)) / sxx
                 self.rate = min(max(slope, RATE_MIN), RATE_MAX)
+                self.fitted = True
         # the least-delayed sample of the window under the (new) rate
         self._anchor = min(pts, key=lambda p: self._delay(*p)) if pts else self._anchor
 
     # --- reading ----------------------------------------------------------------------------
     @property
     def synced(self) -> bool:
-        """True once both the boot-time fit and the Unix offset are known."""
-        return self._anchor is not None and self.unix_offset_s is not None
+        """True once the rate is fitted (over :data:`MIN_FIT_SPAN_S` of the autopilot's time: a
+        simulator at speed 0.05 would otherwise look 20 times fast until then) and the Unix
+        offset is known."""
+        return self.fitted and self._anchor is not None and self.unix_offset_s is not None
 
     @property
     def has_samples(self) -> bool:

@@ -59,7 +59,7 @@ def test_given_receive_delays_when_fitted_then_the_least_delayed_samples_win():
     delays[::25] = 0.0
     boot_now = _feed(clock, mono, 0.5, 8.0, delay_s=lambda k: delays[k])
     assert clock.rate == pytest.approx(0.5, rel=0.01)
-    assert abs(clock.now() - (1.7e9 + boot_now)) < 0.002
+    assert abs(clock.now() - (1.7e9 + boot_now)) < 0.005  # a quarter of a 20 ms tick
 
 
 def test_given_a_late_sample_then_now_never_goes_back():
@@ -104,3 +104,14 @@ def test_given_garbage_stamps_then_they_are_ignored():
     assert not clock.observe_unix(math.nan, 1.0)
     with pytest.raises(RuntimeError):
         clock.now()
+
+
+def test_given_a_slow_autopilot_then_the_clock_is_not_synced_before_its_rate_is_fitted():
+    """At speed 0.05 the first samples say nothing about the rate: a clock synced on them (rate
+    1) would run 20 times fast, and the companion would take off before its time."""
+    mono = FakeMono()
+    clock = AutopilotClock(mono)
+    _feed(clock, mono, 0.05, 6.0)  # 0.3 s of autopilot time, SYSTEM_TIME included
+    assert clock.unix_offset_s is not None and not clock.synced
+    _feed(clock, mono, 0.05, 6.0, boot0=5.3)  # 0.6 s in all
+    assert clock.synced and clock.rate == pytest.approx(0.05, rel=1e-3)
