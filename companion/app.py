@@ -49,6 +49,7 @@ from companion.autopilot import AutopilotLink, LinkError
 from companion.bus import BusConfig, SwarmBus
 from companion.frames import MapProjection
 from companion.guidance import law as guidance_law
+from companion.guidance.command import force_to_acceleration_setpoint
 from companion.guidance.flow import ObstacleSet
 from companion.guidance.law import formation_command
 from companion.guidance.peers import extrapolate_peers
@@ -103,6 +104,9 @@ STATE_RATE_HZ = 5.0
 #: A peer's state is flown forward at most this many of its publishing periods (and is dropped
 #: as stale after as many, or ``max_peer_age_s``, whichever is longer).
 EXTRAPOLATION_PERIODS = 3.0
+#: A peer is flown forward with at most this acceleration (m/s^2; PX4's tilt limit of 35 deg at
+#: 1 g is 6.9): no peer's claim is believed beyond what a quadcopter can do.
+MAX_PEER_ACCEL_MPS2 = 7.0
 
 
 def state_rate_hz(sc: Scenario, override: float | None = None) -> float:
@@ -191,8 +195,8 @@ class Companion:
         self._requested: dict[str, float] = {}
         self.done = False
         self._t_start = time.monotonic()
-        # own f_cmd - f_g = f_h + f_s + f_c of the last tick, N: published, so that peers fly
-        # this vehicle forward with its commanded acceleration between its messages
+        # own commanded acceleration times mass, (f_cmd - f_g) within the vehicle's limits, N:
+        # published, so that peers fly this vehicle forward with it between its messages
         self._applied = np.zeros(3)
         self._activity = 0.0
         self._members_logged: tuple[int, ...] | None = None
@@ -493,10 +497,13 @@ class Companion:
         if not peers:
             return {}
         states = list(peers.values())
+        acc = np.array([s.force for s in states]) / self.vp.mass_kg
+        norm = np.linalg.norm(acc, axis=1, keepdims=True)
+        acc *= np.minimum(1.0, MAX_PEER_ACCEL_MPS2 / np.maximum(norm, 1e-12))
         pos, vel = extrapolate_peers(
             np.array([s.position for s in states]),
             np.array([s.velocity for s in states]),
-            np.array([s.force for s in states]) / self.vp.mass_kg,
+            acc,
             self.swarm_now() - np.array([s.send_time_s for s in states]),
             EXTRAPOLATION_PERIODS * self.share_period_s,
         )
@@ -645,7 +652,13 @@ class Companion:
             self.counters.reject("non_finite_setpoint")
         if not self.link.in_offboard and self._once("offboard", 1.0):
             self.link.set_offboard(on_done=lambda r: self.event("offboard_ack", result=r))
-        self._applied = out.f_h[k] + out.f_s[k] + out.f_c[k]
+        # what the vehicle can realise, not the raw law output: the constraint forces of a large
+        # formation can ask for hundreds of newtons, and peers extrapolating with that (measured:
+        # 32 vehicles live) feed it back into the constraint error until the formation diverges
+        a_sp = force_to_acceleration_setpoint(
+            out.f_cmd[k : k + 1], masses[k : k + 1], self.vp.gravity_mps2, self.sc.setpoints.limits
+        )[0]
+        self._applied = a_sp * self.vp.mass_kg
         self._activity = float(out.state.activity[k])
         r = self._records
         r["tau"].append(tau)

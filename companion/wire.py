@@ -20,7 +20,7 @@ Messages (sizes in bytes):
      16  24  3 x f64  position_enu_m
      40  24  3 x f64  velocity_enu_mps
      64  16  4 x f32  attitude_wxyz (body FLU -> ENU, unit norm)
-     80  12  3 x f32  force_enu_n (commanded force beyond gravity, f_h + f_s + f_c, N)
+     80  12  3 x f32  force_enu_n (commanded acceleration x mass, within limits, N)
      92   4  f32      avoidance (avoidance activity, 0..1)
      96   2  u16      health (:class:`Health` bits; unknown bits rejected)
      98   1  u8       mode (:class:`Mode`)
@@ -267,9 +267,9 @@ class VehicleState:
         attitude_wxyz: attitude quaternion (body FLU -> ENU), scalar first, unit norm (float32).
         mode: :class:`Mode`.
         health: :class:`Health` bits.
-        force_enu_n: the force the sender's law commands beyond gravity compensation,
-            ``f_cmd - f_g = f_h + f_s + f_c``, ENU, N (float32): its commanded acceleration times
-            its mass, which peers fly it forward with between messages.
+        force_enu_n: the sender's commanded acceleration (``f_cmd - f_g`` over its mass, within
+            its acceleration and tilt limits) times its mass, ENU, N (float32): peers fly it
+            forward with it between messages.
         avoidance: obstacle avoidance activity, 0 (none) .. 1 (full) (float32).
     """
 
@@ -325,7 +325,7 @@ class VehicleState:
 
     @property
     def force(self) -> NDArray[np.float64]:
-        """Commanded force beyond gravity (f_h + f_s + f_c), ENU, N, as a (3,) array."""
+        """Commanded acceleration times mass (see ``force_enu_n``), ENU, N, as a (3,) array."""
         return np.array(self.force_enu_n)
 
 

@@ -92,9 +92,11 @@ def test_single_vehicle_figure_eight(tmp_path, autopilot, speed):
     # both obstacles met (the moving one at t ~ 37.5 s of the trajectory), both cleared;
     # measured 1.0 / 0.85 m (PX4), close to the batch run's 1.01 / 0.84 m
     assert len(res["min_clearance_m"]) == 2 and min(res["min_clearance_m"]) > 0.3, res
-    # ticks on the mission's grid of the simulator's clock: 50 Hz of mission time whatever the
-    # machine's load (a tick more than one period late is skipped)
-    assert res["setpoint_rate_hz"] > 48.0, res
+    # ticks on the mission's grid of the simulator's clock: 50 Hz of mission time while the
+    # machine keeps up, less when a tick is more than one period late and skipped (measured:
+    # 50.0 at half speed; 47.4 in real time on the 2-core machine while it also flew a
+    # 32-vehicle run, when the clearances still agreed with the batch run's within 0.03 m)
+    assert res["setpoint_rate_hz"] > 45.0, res
     run = tmp_path / "run"
     # the MAVLink log reads back with pymavlink, as mavlogdump.py and MAVExplorer read it
     from pymavlink import mavutil
@@ -114,8 +116,9 @@ def test_single_vehicle_figure_eight(tmp_path, autopilot, speed):
 
 
 #: How far a live run's minimum clearance may be from the batch run's of the same scenario file
-#: (measured: 0.01-0.02 m; the live loop adds MAVLink/Zenoh latency and a jittery 50 Hz tick).
-BATCH_LIVE_CLEARANCE_TOL_M = 0.2
+#: (measured: 0.03 m in real time on a loaded machine, 1.064 / 0.883 m against 1.031 / 0.908 m;
+#: the live loop adds MAVLink/Zenoh latency and telemetry up to a tick old).
+BATCH_LIVE_CLEARANCE_TOL_M = 0.15
 
 
 def _batch_agrees_with_live(path: Path, live: dict) -> None:
