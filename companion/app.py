@@ -497,15 +497,13 @@ class Companion:
         if not peers:
             return {}
         states = list(peers.values())
-        acc = np.array([s.force for s in states]) / self.vp.mass_kg
-        norm = np.linalg.norm(acc, axis=1, keepdims=True)
-        acc *= np.minimum(1.0, MAX_PEER_ACCEL_MPS2 / np.maximum(norm, 1e-12))
         pos, vel = extrapolate_peers(
             np.array([s.position for s in states]),
             np.array([s.velocity for s in states]),
-            acc,
+            np.array([s.force for s in states]) / self.vp.mass_kg,
             self.swarm_now() - np.array([s.send_time_s for s in states]),
             EXTRAPOLATION_PERIODS * self.share_period_s,
+            max_acceleration=MAX_PEER_ACCEL_MPS2,
         )
         return {vid: (pos[j], vel[j]) for j, vid in enumerate(peers)}
 

@@ -156,3 +156,17 @@ def test_extrapolation_beats_holding_at_a_low_rate():
     assert flown.formation_rms_m[late].max() < 0.01
     assert flown.formation_rms_m[-1] < 0.002
     assert accel.formation_rms_m.max() < 0.5 * flown.formation_rms_m.max()
+
+
+def test_an_acceleration_beyond_the_limit_is_shortened_along_its_direction():
+    """A peer claiming 2000 N of constraint force (a diverging 32-vehicle formation did) is
+    flown forward at most at the limit; a small one is untouched."""
+    p = np.zeros((2, 3))
+    v = np.zeros((2, 3))
+    a = np.array([[0.0, 0.0, 1000.0], [1.0, 2.0, 0.0]])
+    pos, vel = extrapolate_peers(p, v, a, 0.5, 1.0, max_acceleration=7.0)
+    np.testing.assert_allclose(vel[0], [0.0, 0.0, 3.5])
+    np.testing.assert_allclose(pos[0], [0.0, 0.0, 0.875])
+    np.testing.assert_allclose(vel[1], [0.5, 1.0, 0.0])  # within the limit: as given
+    with pytest.raises(ValueError):
+        extrapolate_peers(p, v, a, 0.5, 1.0, max_acceleration=float("nan"))

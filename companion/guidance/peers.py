@@ -44,6 +44,7 @@ def extrapolate_peers(
     acceleration: ArrayLike | None,
     age_s: ArrayLike,
     max_horizon_s: float,
+    max_acceleration: float = math.inf,
 ) -> tuple[Array, Array]:
     """Position and velocity of peers ``age_s`` after their last published state.
 
@@ -56,6 +57,8 @@ def extrapolate_peers(
             beyond the horizon (including +inf) as ``max_horizon_s``.
         max_horizon_s: the longest a state is flown forward, s; finite, >= 0 (0 holds the last
             state: no extrapolation).
+        max_acceleration: an acceleration longer than this (m/s^2) is shortened to it, along
+            its direction: no peer is flown forward faster than a vehicle can accelerate.
 
     Returns:
         ``(position, velocity)``, new float arrays of the shape of ``position``.
@@ -83,4 +86,9 @@ def extrapolate_peers(
     a = _finite_vectors("acceleration", acceleration)
     if a.shape != p.shape:
         raise ValueError(f"acceleration shape {a.shape} != position shape {p.shape}")
+    if not max_acceleration >= 0.0:
+        raise ValueError(f"max_acceleration must be >= 0, got {max_acceleration}")
+    if math.isfinite(max_acceleration):
+        norm = np.linalg.norm(a, axis=-1, keepdims=True)
+        a = a * np.minimum(1.0, max_acceleration / np.maximum(norm, 1e-300))
     return p + tau * (v + 0.5 * a * tau), v + a * tau
