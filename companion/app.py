@@ -139,8 +139,8 @@ class CompanionConfig:
     #: False: the companion's I/O only (the same streams, Zenoh traffic and setpoint stream, a
     #: position hold instead of the law): the floor ``make bench`` measures a companion against.
     guidance: bool = True
-    #: How long (s, local) to wait for the autopilot's SYSTEM_TIME before taking the Unix offset
-    #: from this computer's clock (an autopilot without a time source reports 0).
+    #: How long (s of the autopilot's time) to wait for its SYSTEM_TIME before taking the Unix
+    #: offset from this computer's clock (an autopilot without a time source reports 0).
     clock_unix_timeout_s: float = 5.0
     # Geodetic origin (lat deg, lon deg, alt m AMSL) of the swarm's shared ENU frame: the
     # scenario's frame. Default: PX4 SITL's home, which the built-in simulator also uses.
