@@ -188,6 +188,8 @@ class Companion:
         self._ghosts: dict[int, tuple[np.ndarray, float]] = {}  # id -> (position, since tau)
         self._last_peers: dict[int, wire.VehicleState] = {}
         self._tracker_updates = 0
+        self._near_sensors: frozenset[int] = frozenset()  # peers whose detections are decoded
+        self._sensing_cpu_s = 0.0  # fusing detections into the tracker (thread CPU time)
         self._lock = threading.Lock()
         self._stop = threading.Event()
         self._seq = 0
@@ -227,7 +229,9 @@ class Companion:
             )
             self.bus.subscribe_states()
             self.bus.subscribe_liveliness(on_join=self._on_join, on_leave=self._on_leave)
-            self.bus.subscribe_detections(self._on_detections, include_local=True)
+            self.bus.subscribe_detections(
+                self._on_detections, include_local=True, wanted=self._sensor_wanted
+            )
             self.bus.declare_alive(self.vid)
         self.event(
             "start", fc=cfg.fc, epoch=cfg.epoch_s, scenario=sc.name, setpoint_mode=sc.setpoints.mode
@@ -266,6 +270,27 @@ class Companion:
     def _on_detections(self, batch: wire.DetectionBatch) -> None:
         with self._lock:
             self._detections.append(batch)
+
+    def _sensor_wanted(self, vid: int) -> bool:
+        """Whether a sensor's detections are worth decoding: this vehicle's own, or a member
+        peer's that was near enough at the last tick (:meth:`_note_near_sensors`)."""
+        return vid == self.vid or vid in self._near_sensors
+
+    def _note_near_sensors(self, me: np.ndarray, peers: dict[int, np.ndarray]) -> None:
+        """The peers whose sensing cylinders come within ``detection_margin_m`` of this
+        vehicle's: an obstacle they see is in, or about to enter, this vehicle's own region.
+        The others' batches are skipped before decoding, so shared sensing costs a companion
+        its neighbours' sensors, not the whole swarm's."""
+        sens, margin = self.vp.sensing, self.cfg.detection_margin_m
+        near = set()
+        for vid, p in peers.items():
+            d = p - me
+            if (
+                math.hypot(d[0], d[1]) <= 2.0 * sens.radius_m + margin
+                and abs(d[2]) <= 2.0 * sens.half_height_m + margin
+            ):
+                near.add(vid)
+        self._near_sensors = frozenset(near)
 
     # --- time ------------------------------------------------------------------------------------
     def swarm_now(self) -> float:
@@ -395,6 +420,10 @@ class Companion:
             bus_received=None if self.bus is None else self.bus.received,
             bus_rejected=None if self.bus is None else self.bus.rejected,
             tracker_rejected=self.tracker.rejected,
+            # detections: decoding the batches (bus) and fusing them into the tracker
+            sensing_cpu_s=round(
+                self._sensing_cpu_s + (0.0 if self.bus is None else self.bus.detections_cpu_s), 3
+            ),
             tracker_updates=self._tracker_updates,
         )
         try:
@@ -612,7 +641,11 @@ class Companion:
                 pos[k], vel[k] = st.position_m, st.velocity_mps
             else:
                 pos[k], vel[k] = now_peers[vid]
-        self._drain_detections({vid: pos[k] for vid, k in idx.items()})
+        positions = {vid: pos[k] for vid, k in idx.items()}
+        self._note_near_sensors(st.position_m, positions)
+        t_sense = time.thread_time()
+        self._drain_detections(positions)
+        self._sensing_cpu_s += time.thread_time() - t_sense
         ref = formation_reference(self.trajectory, self.timeline, tau)
         masses = np.full(len(members), self.vp.mass_kg)
         out = formation_command(
@@ -673,7 +706,10 @@ class Companion:
     def _hold(self, st) -> None:
         """Guidance off (the I/O floor): take the peers and detections as a flying companion
         does, and stream a position hold where the vehicle was when guidance would have begun."""
-        self._peers()
+        peers = self._peers()
+        self._note_near_sensors(
+            st.position_m, {vid: np.asarray(s.position) for vid, s in peers.items()}
+        )
         with self._lock:
             self._detections.clear()
         if self._hold_position is None:

@@ -299,7 +299,15 @@ class SwarmBus:
         self._latest: dict[int, _Entry] = {}
         self._alive: set[int] = set()
         self._rejected = dict.fromkeys(BUS_REJECT_REASONS, 0)
-        self._received = {"state": 0, "detections": 0, "join": 0, "leave": 0}
+        self._received = {
+            "state": 0,
+            "detections": 0,
+            "detections_skipped": 0,
+            "join": 0,
+            "leave": 0,
+        }
+        #: CPU time (s, this thread's) spent taking detection batches: parse, check, callback.
+        self.detections_cpu_s = 0.0
         self._publishers: dict[str, zenoh.Publisher] = {}
         self._subscribers: list[Any] = []  # kept referenced: undeclared when collected
         self._tokens: dict[int, zenoh.LivelinessToken] = {}
@@ -351,7 +359,9 @@ class SwarmBus:
 
     @property
     def received(self) -> dict[str, int]:
-        """Accepted incoming messages: ``state``, ``detections``, ``join``, ``leave`` (a copy)."""
+        """Accepted incoming messages: ``state``, ``detections``, ``join``, ``leave`` (a copy),
+        and ``detections_skipped``: valid-keyed batches not decoded because the subscriber did
+        not want their sensor (:meth:`subscribe_detections`' ``wanted``)."""
         with self._lock:
             return dict(self._received)
 
@@ -520,10 +530,16 @@ class SwarmBus:
         vehicle_id: int | None = None,
         *,
         include_local: bool = False,
+        wanted: Callable[[int], bool] | None = None,
     ) -> None:
         """``callback(batch)`` (on a zenoh thread) for every valid detection batch: of one
         vehicle's sensor (``vehicle_id``, e.g. this vehicle's simulated sensor), or of all.
-        Own-session puts are skipped unless ``include_local``."""
+        Own-session puts are skipped unless ``include_local``.
+
+        ``wanted(sensor_id)``, asked before a batch is decoded (the sensor's id is in the key):
+        False skips it unparsed and counts it in ``received["detections_skipped"]``. With it a
+        companion pays only for the sensors whose detections can reach its own sensing region,
+        not for every vehicle of the swarm."""
         self._check_open()
         key = (
             wire.detections_key_all(self.swarm)
@@ -532,22 +548,33 @@ class SwarmBus:
         )
 
         def on_sample(sample: zenoh.Sample) -> None:
+            t0 = time.thread_time()
             try:
-                self._on_detections(sample, callback)
+                self._on_detections(sample, callback, wanted)
             except Exception:
                 self._reject("callback_error", "detections handler")
                 log.exception("bus detections handler")
+            self.detections_cpu_s += time.thread_time() - t0
 
         origin = zenoh.Locality.ANY if include_local else zenoh.Locality.REMOTE
         self._declare(key, on_sample, origin)
 
-    def _on_detections(self, sample: zenoh.Sample, callback: DetectionsCallback) -> None:
+    def _on_detections(
+        self,
+        sample: zenoh.Sample,
+        callback: DetectionsCallback,
+        wanted: Callable[[int], bool] | None = None,
+    ) -> None:
         key = str(sample.key_expr)
         if sample.kind != zenoh.SampleKind.PUT:
             self._reject("bad_kind", key)
             return
         try:
             key_id = wire.parse_detections_key(key, self.swarm)
+            if wanted is not None and not wanted(key_id):
+                with self._lock:
+                    self._received["detections_skipped"] += 1
+                return
             batch = wire.decode_detections(sample.payload.to_bytes())
         except WireError as exc:
             self._reject(exc.reason, key)

@@ -492,7 +492,7 @@ def evaluate_run(sc: Scenario, out: Path, epoch: float, timeline: MissionTimelin
         if "tau" in rec and rec["tau"].size > 10:
             span = rec["tau"][-1] - rec["tau"][0]
             rates.append(rec["tau"].size / span if span > 0 else 0.0)
-    cpu = wall = 0.0
+    cpu = wall = sensing = 0.0
     for k in range(n):
         ev = out / f"vehicle_{k}.events.jsonl"
         if ev.exists():
@@ -500,6 +500,7 @@ def evaluate_run(sc: Scenario, out: Path, epoch: float, timeline: MissionTimelin
                 e = json.loads(line)
                 if e.get("event") == "stop" and "cpu_s" in e:
                     cpu += e["cpu_s"]
+                    sensing += e.get("sensing_cpu_s", 0.0)
                     wall = max(wall, e["run_s"])  # the process's run time
     all_ticks = np.concatenate(ticks) if ticks else np.zeros(0)
     all_loops = np.concatenate(loops) if loops else np.zeros(0)
@@ -544,6 +545,8 @@ def evaluate_run(sc: Scenario, out: Path, epoch: float, timeline: MissionTimelin
         if all_lates.size
         else None,
         "companions_cpu_pct_of_one_core": round(100.0 * cpu / wall, 1) if wall else None,
+        # shared sensing: decoding the swarm's detection batches and fusing them, per companion
+        "sensing_cpu_pct_of_one_core_each": round(100.0 * sensing / wall / n, 2) if wall else None,
         "setpoint_rate_hz": round(float(np.mean(rates)), 1) if rates else None,
         "encounter_s": [enc0, enc1],
     }
@@ -600,6 +603,10 @@ def print_results(r: dict, out=sys.stdout) -> None:
         ),
         ("setpoint stream rate achieved (Hz of mission time)", r["setpoint_rate_hz"]),
         ("all companions' CPU (% of one core)", r["companions_cpu_pct_of_one_core"]),
+        (
+            "shared sensing, per companion (% of one core)",
+            r.get("sensing_cpu_pct_of_one_core_each"),
+        ),
     ]
     speed = f", speed factor {r['speed_factor']:g}" if r.get("speed_factor") else ""
     print(

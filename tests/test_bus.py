@@ -286,6 +286,30 @@ def test_detections_from_the_simulator_reach_the_vehicle(bus_factory):
     assert wait_until(lambda: vehicle.rejected["id_mismatch"] and vehicle.rejected["short"] >= 2)
 
 
+def test_unwanted_sensors_are_skipped_before_decoding(bus_factory):
+    """Given a subscriber that wants sensor 1 only, when sensors 1 and 2 publish (sensor 2's
+    payload is not even a valid batch), then only 1's batches arrive, 2's are counted as
+    skipped, none as rejected, and the decoding CPU is accounted."""
+    vehicle = bus_factory.bus(1)
+    sim = bus_factory.bus(None, connect=[vehicle.endpoint])
+    got: list[DetectionBatch] = []
+    vehicle.subscribe_detections(got.append, wanted=lambda vid: vid == 1)
+    batch = DetectionBatch(1, 3.5, [4], [[1.0, 2.0, 3.0]], [[1.0, 1.0, 1.0]], [[1.0, 0, 0, 0]])
+    raw = bus_factory.raw_session(connect=(vehicle.endpoint,))
+    assert wait_matching(raw, wire.detections_key(SWARM, 2))
+
+    def step():
+        sim.publish_detections(batch)
+        raw.put(wire.detections_key(SWARM, 2), b"not a batch")
+        return got and vehicle.received["detections_skipped"] >= 2
+
+    assert wait_until(step, 3.0, 0.02)
+    assert all(b == batch for b in got)
+    assert vehicle.received["detections"] == len(got)
+    assert sum(vehicle.rejected.values()) == 0
+    assert vehicle.detections_cpu_s > 0.0
+
+
 # ----------------------------------------------------------------------------- other processes
 def test_subprocess_peer_states_latency_and_sigkill(bus_factory):
     a = bus_factory.bus(1)
