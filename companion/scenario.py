@@ -7,6 +7,7 @@ point-mass demo, the batch runner, the simulator and the launcher. Vectors are E
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -68,6 +69,41 @@ class SensingSpec:
     noise_std_m: float = 0.0
     rate_hz: float = 20.0
     kalman_filter: bool = False
+    #: the largest obstacle a detection may claim (semi-axis, m): larger claims are rejected
+    max_obstacle_radius_m: float = 10.0
+
+
+#: What a companion does when its sensor goes quiet (``safety.on_sensor_loss``).
+SENSOR_LOSS_ACTIONS = ("hold", "land", "continue")
+
+
+@dataclass(frozen=True)
+class SafetySpec:
+    """The scenario's ``safety:`` section: the bounds under which a companion trusts its data
+    and what it does when they are broken (see the README's "what the companion does when")."""
+
+    #: own telemetry (LOCAL_POSITION_NED) older than this, in autopilot time, stops guidance
+    max_state_age_s: float = 0.2
+    #: peer states and detection batches stamped more than this ahead of swarm time: rejected
+    max_future_s: float = 0.5
+    #: no detection batch (empty ones included: the sensor's heartbeat) for this long: lost
+    sensor_timeout_s: float = 0.5
+    on_sensor_loss: str = "hold"
+    #: mode requests while engaging (one per ``engage_retry_s``) before the companion gives up
+    engage_attempts: int = 10
+    engage_retry_s: float = 1.0
+
+    def __post_init__(self) -> None:
+        for name in ("max_state_age_s", "max_future_s", "sensor_timeout_s", "engage_retry_s"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v > 0.0):
+                raise ValueError(f"{name} must be finite and > 0, got {v}")
+        if self.on_sensor_loss not in SENSOR_LOSS_ACTIONS:
+            raise ValueError(
+                f"on_sensor_loss must be one of {SENSOR_LOSS_ACTIONS}, got {self.on_sensor_loss!r}"
+            )
+        if self.engage_attempts < 1:
+            raise ValueError(f"engage_attempts must be >= 1, got {self.engage_attempts}")
 
 
 @dataclass(frozen=True)
@@ -87,6 +123,7 @@ class Scenario:
     sensing: SensingSpec
     obstacles: tuple[ObstacleSpec, ...] = field(default_factory=tuple)
     setpoints: SetpointMapping = field(default_factory=SetpointMapping)
+    safety: SafetySpec = field(default_factory=SafetySpec)
     raw: dict[str, Any] = field(default_factory=dict, repr=False)
 
     @property
@@ -227,7 +264,18 @@ def scenario_from_dict(d: dict[str, Any], path: Path | None = None) -> Scenario:
         noise_std_m=float(sd.get("noise_std_m", 0.0)),
         rate_hz=float(sd.get("rate_hz", 20.0)),
         kalman_filter=bool(sd.get("kalman_filter", False)),
+        max_obstacle_radius_m=float(sd.get("max_obstacle_radius_m", 10.0)),
     )
+    if not (math.isfinite(sensing.max_obstacle_radius_m) and sensing.max_obstacle_radius_m > 0):
+        raise ConfigError(f"{where}: sensing.max_obstacle_radius_m must be > 0")
+    safety_d = dict(d.get("safety") or {})
+    unknown = set(safety_d) - set(SafetySpec.__dataclass_fields__)
+    if unknown:
+        raise ConfigError(f"{where}: unknown safety keys {sorted(unknown)}")
+    try:
+        safety = SafetySpec(**safety_d)
+    except (TypeError, ValueError) as exc:
+        raise ConfigError(f"{where}: safety: {exc}") from exc
     obstacles = tuple(_obstacle_from(o, k) for k, o in enumerate(d.get("obstacles") or []))
     spd = dict(d.get("setpoints") or {})
     limits = CommandLimits.from_vehicle(
@@ -253,6 +301,7 @@ def scenario_from_dict(d: dict[str, Any], path: Path | None = None) -> Scenario:
         sensing=sensing,
         obstacles=obstacles,
         setpoints=setpoints,
+        safety=safety,
         raw=d,
     )
 
