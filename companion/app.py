@@ -39,13 +39,23 @@ import signal
 import sys
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
 from companion import wire
-from companion.autopilot import AutopilotLink, LinkError
+from companion.authority import Authority, ModeKind, Observation, Transition, VehicleAuthority
+from companion.autopilot import (
+    ARDU_LAND,
+    GUID_OPTIONS_THRUST_IS_THRUST,
+    PX4_MAIN_AUTO,
+    PX4_SUB_LAND,
+    PX4_SUB_TAKEOFF,
+    AutopilotLink,
+    LinkError,
+)
 from companion.bus import BusConfig, SwarmBus
 from companion.frames import MapProjection
 from companion.guidance import law as guidance_law
@@ -54,7 +64,7 @@ from companion.guidance.flow import ObstacleSet
 from companion.guidance.law import formation_command
 from companion.guidance.peers import extrapolate_peers
 from companion.guidance.reference import trajectory_from_dict
-from companion.guidance.rotations import quat_to_dcm
+from companion.guidance.rotations import quat_to_dcm, yaw_from_quat
 from companion.guidance.setpoints import SETPOINT_MODES, SetpointShaper
 from companion.guidance.tracking import ObstacleTracker, TrackerConfig
 from companion.mission import Membership, MissionTimeline, Phase, formation_reference
@@ -63,12 +73,14 @@ from companion.scenario import Scenario, load_scenario
 log = logging.getLogger("flowswarm.companion")
 
 MAV_LANDED_ON_GROUND = 1
+MAV_CMD_NAV_TAKEOFF, MAV_CMD_DO_SET_MODE, MAV_CMD_COMPONENT_ARM_DISARM = 22, 176, 400
 #: What the companion asks its autopilot to stream on its link (message id -> Hz, 0 = off):
 #: state at the tick rate, the rest of PX4's onboard set off (it only costs parsing time).
 STREAMS_HZ = {
     32: 50.0,  # LOCAL_POSITION_NED (its time_boot_ms also paces the swarm clock)
     2: 1.0,  # SYSTEM_TIME (the autopilot's Unix time: the swarm clock's offset)
     31: 10.0,  # ATTITUDE_QUATERNION (only published to peers; no control loop uses it)
+    245: 5.0,  # EXTENDED_SYS_STATE (landed state: in the air or on the ground)
     30: 0.0,  # ATTITUDE (100 Hz by default)
     33: 0.0,  # GLOBAL_POSITION_INT
     74: 0.0,  # VFR_HUD
@@ -83,13 +95,21 @@ _LINK_OK, _ARMED, _IN_AIR = (
 )
 _POSITION_OK, _TRACKING = int(wire.Health.POSITION_OK), int(wire.Health.TRACKING)
 _AVOIDING, _IN_FORMATION = int(wire.Health.AVOIDING), int(wire.Health.IN_FORMATION)
-_PHASE_MODE = {
-    Phase.WAIT: int(wire.Mode.STANDBY),
-    Phase.TAKEOFF: int(wire.Mode.TAKEOFF),
-    Phase.FORM_UP: int(wire.Mode.OFFBOARD),
-    Phase.TRAJECTORY: int(wire.Mode.OFFBOARD),
-    Phase.LAND: int(wire.Mode.LAND),
+_YIELDED, _FAILSAFE = int(wire.Health.YIELDED), int(wire.Health.FAILSAFE)
+_SENSOR_LOST = int(wire.Health.SENSOR_LOST)
+#: A peer with any of these bits is no formation member: it is avoided as a moving obstacle.
+_OUTSIDER = _YIELDED | _FAILSAFE
+#: The mode published to the peers: the autopilot's, as the companion tells them apart.
+_WIRE_MODE = {
+    ModeKind.OURS: int(wire.Mode.OFFBOARD),
+    ModeKind.TAKEOFF: int(wire.Mode.TAKEOFF),
+    ModeKind.LAND: int(wire.Mode.LAND),
+    ModeKind.OTHER: int(wire.Mode.HOLD),
 }
+#: Detection batches kept between two ticks (the oldest are dropped beyond it).
+DETECTION_QUEUE = 64
+#: MAV_STATE (HEARTBEAT system_status) values with which PX4 reports an active failsafe.
+MAV_STATE_CRITICAL, MAV_STATE_EMERGENCY = 5, 6
 #: A departed peer is assumed to hold its last position (PX4's offboard-loss failsafe) and is
 #: kept as a stationary sphere obstacle of this many vehicle radii for ``ghost_timeout_s``.
 GHOST_RADIUS_FACTOR = 2.0
@@ -142,6 +162,11 @@ class CompanionConfig:
     #: How long (s of the autopilot's time) to wait for its SYSTEM_TIME before taking the Unix
     #: offset from this computer's clock (an autopilot without a time source reports 0).
     clock_unix_timeout_s: float = 5.0
+    #: Watch the obstacle sensor's heartbeat (``safety.on_sensor_loss``); None: when the
+    #: scenario has a ``sensing`` section and the swarm bus is on.
+    sensor_watch: bool | None = None
+    #: The computer's monotonic clock (s); tests inject a manual one and call :meth:`tick`.
+    clock: Callable[[], float] = time.monotonic
     # Geodetic origin (lat deg, lon deg, alt m AMSL) of the swarm's shared ENU frame: the
     # scenario's frame. Default: PX4 SITL's home, which the built-in simulator also uses.
     home: tuple[float, float, float] = (47.397742, 8.545594, 488.0)
@@ -181,10 +206,18 @@ class Companion:
         self._tick_k = 0
         self._published_health = -1
         self.counters = _Counters()
+        sens = self.vp.sensing
         self.tracker = ObstacleTracker(
-            TrackerConfig(measurement_std_m=max(sc.sensing.noise_std_m, 1e-3))
+            TrackerConfig(
+                measurement_std_m=max(sc.sensing.noise_std_m, 1e-3),
+                max_future_s=sc.safety.max_future_s,
+                max_obstacle_radius_m=sc.sensing.max_obstacle_radius_m,
+                max_gate_m=2.0 * min(sens.radius_m, sens.half_height_m),
+            )
         )
-        self._detections: collections.deque = collections.deque(maxlen=1000)
+        # the batches of one tick (normally one per sensor in range); beyond the bound the
+        # oldest go, counted: the tick's cost stays bounded whatever arrives
+        self._detections: collections.deque = collections.deque(maxlen=DETECTION_QUEUE)
         self._ghosts: dict[int, tuple[np.ndarray, float]] = {}  # id -> (position, since tau)
         self._last_peers: dict[int, wire.VehicleState] = {}
         self._tracker_updates = 0
@@ -208,8 +241,31 @@ class Companion:
         self._shaper = SetpointShaper(sc.setpoints)
         self._last_guide_tau: float | None = None
         self._was_offboard = False
+        self._state_stale = False
+        self._thrust_ok = True  # ArduCopter attitude_thrust: GUID_OPTIONS bit 3 confirmed
+        #: the scenario has a sensor, so its silence means something (``safety.on_sensor_loss``)
+        self._sensing_on = (
+            ("sensing" in sc.raw and cfg.bus is not None)
+            if cfg.sensor_watch is None
+            else cfg.sensor_watch
+        )
+        self._own_batch_s = -math.inf  # swarm time of the newest own sensor batch
+        self._sensor_lost = False
+        self._hold_here: np.ndarray | None = None  # on sensor loss ("hold"): where it stops
+        self._land_pending = False
+        self._outsiders: dict[int, tuple[np.ndarray, np.ndarray]] = {}  # non-member peers
         cfg.out_dir.mkdir(parents=True, exist_ok=True)
         stem = cfg.out_dir / f"vehicle_{self.vid}"
+        # who has the vehicle; a latch (yielded, gave up, grounded) set by a predecessor process
+        # in the same mission holds (the engage phase is set once the autopilot is known)
+        self._authority_path = Path(f"{stem}.authority.json")
+        latched, flown = VehicleAuthority.load(self._authority_path, cfg.epoch_s)
+        self.authority = VehicleAuthority(
+            attempts=sc.safety.engage_attempts,
+            retry_s=sc.safety.engage_retry_s,
+            state=latched,
+            flown=flown,
+        )
         self._events = open(f"{stem}.events.jsonl", "w", encoding="utf-8")  # noqa: SIM115
         self._ticks_path = Path(f"{stem}.ticks.npz")
         self.link = AutopilotLink(
@@ -218,6 +274,7 @@ class Companion:
             baud=cfg.baud,
             tlog_path=f"{stem}.tlog",
             swarm_origin=MapProjection(*cfg.home),
+            clock=cfg.clock,
         )
         self.clock = self.link.autopilot_clock
         self.bus: SwarmBus | None = None
@@ -225,12 +282,20 @@ class Companion:
             # pull mode: peer states and detections are handled here, once per tick (_peers),
             # on the swarm clock (the bus is polled only once the clock is synchronised)
             self.bus = SwarmBus(
-                cfg.bus, self.vid, max_age_s=max_age, pull=True, clock=self.swarm_now
+                cfg.bus,
+                self.vid,
+                max_age_s=max_age,
+                max_future_s=sc.safety.max_future_s,
+                pull=True,
+                clock=self.swarm_now,
             )
             self.bus.subscribe_states()
             self.bus.subscribe_liveliness(on_join=self._on_join, on_leave=self._on_leave)
             self.bus.subscribe_detections(
-                self._on_detections, include_local=True, wanted=self._sensor_wanted
+                self._on_detections,
+                include_local=True,
+                wanted=self._sensor_wanted,
+                check_time=True,  # no batch from the future, none stale
             )
             self.bus.declare_alive(self.vid)
         self.event(
@@ -269,7 +334,11 @@ class Companion:
 
     def _on_detections(self, batch: wire.DetectionBatch) -> None:
         with self._lock:
+            if len(self._detections) == DETECTION_QUEUE:
+                self.counters.reject("detections_queue_full")
             self._detections.append(batch)
+            if batch.vehicle_id == self.vid:  # the own sensor's heartbeat (empty batches too)
+                self._own_batch_s = max(self._own_batch_s, batch.t_s)
 
     def _sensor_wanted(self, vid: int) -> bool:
         """Whether a sensor's detections are worth decoding: this vehicle's own, or a member
@@ -340,6 +409,35 @@ class Companion:
             offset_to_local_s=round(self.swarm_now() - time.time(), 4),
         )
 
+    def prepare(self) -> None:
+        """Once the autopilot's HEARTBEAT is in: what the companion needs of it (its streams,
+        and on ArduCopter flying ``attitude_thrust``, GUID_OPTIONS bit 3: thrust is thrust)."""
+        link = self.link
+        self.event("autopilot", flavour=link.flavour, system=self.vid + 1)
+        # ArduCopter takes off in GUIDED: it engages in the take-off window
+        if link.flavour == "ardupilot":
+            self.authority.engage_phase = Phase.TAKEOFF
+        if self.authority.state is not Authority.STANDBY:
+            self.event("latched", state=self.authority.state.value)
+        for msg_id, hz in STREAMS_HZ.items():
+            link.set_message_interval(msg_id, hz)
+        self._thrust_ok = not (
+            link.flavour == "ardupilot" and self.sc.setpoints.mode == "attitude_thrust"
+        )
+        if not self._thrust_ok:
+            # without the bit ArduCopter reads SET_ATTITUDE_TARGET's thrust as a climb rate
+            link.set_param_bits(
+                "GUID_OPTIONS", GUID_OPTIONS_THRUST_IS_THRUST, on_done=self._on_thrust_option
+            )
+
+    def _on_thrust_option(self, ok: bool) -> None:
+        self._thrust_ok = ok
+        self.event("guid_options", thrust_is_thrust=ok)
+        if not ok:
+            self.link.send_statustext(
+                "flowswarm: cannot set GUID_OPTIONS bit 3: no attitude setpoints", 3
+            )
+
     # --- the loop --------------------------------------------------------------------------------
     def run(self) -> int:
         try:
@@ -354,9 +452,7 @@ class Companion:
             if self._stop.is_set():
                 return 0
             self.link.send_heartbeat()  # a udpin link now knows where to answer
-            self.event("autopilot", flavour=self.link.flavour, system=self.vid + 1)
-            for msg_id, hz in STREAMS_HZ.items():
-                self.link.set_message_interval(msg_id, hz)
+            self.prepare()
             self._sync_clock()
             # Everything made so far (modules, compiled kernels, the scenario) lives as long as
             # the process: keep it out of the collector's full passes, which would otherwise
@@ -446,7 +542,7 @@ class Companion:
     # --- one tick ----------------------------------------------------------------------------
     def _once(self, key: str, period_s: float = 2.0) -> bool:
         """True at most once per ``period_s`` for ``key`` (command pacing)."""
-        now = time.monotonic()
+        now = self.link.clock()
         if now - self._requested.get(key, -math.inf) < period_s:
             return False
         self._requested[key] = now
@@ -465,50 +561,139 @@ class Companion:
         if not self.link.link_ok:
             if self._once("link_lost_event", 5.0):
                 self.event("link_lost")
-            self._publish(phase)
-            return
-        if phase is Phase.WAIT:
-            self._publish(phase)
-            return
+            return  # nothing to fly on, nothing true to publish
+        auth = self.authority
+        for t in auth.update(tau, self._observe(phase)):
+            self._announce(t)
+        self._check_sensor()
         if phase is Phase.TAKEOFF:
-            self._takeoff()
+            if auth.may_take_off(phase):
+                self._takeoff()
         elif phase in (Phase.FORM_UP, Phase.TRAJECTORY):
-            if not st.armed and not st.in_air:
-                self._takeoff()  # a late start or a failed take-off: try again
-            else:
+            if st.in_air and auth.state is not Authority.GROUNDED:
                 self._guide(tau)
         elif phase is Phase.LAND:
-            if st.armed and self._once("land", 3.0):
-                self.link.land()
-                self.event("land")
-            if not st.armed and st.landed_state in (0, MAV_LANDED_ON_GROUND):
-                if self.cfg.stop_when_landed:
-                    self.event("landed")
-                    self.done = True
+            self._land()
+        if not self.link.busy(MAV_CMD_DO_SET_MODE) and auth.mode_request_due(tau):
+            self.link.set_offboard(on_done=lambda r: self.event("offboard_ack", result=r))
+        if phase is Phase.LAND and not st.armed and st.landed_state in (0, MAV_LANDED_ON_GROUND):
+            if self.cfg.stop_when_landed:
+                self.event("landed")
+                self.done = True
         self._publish(phase)
 
+    def _observe(self, phase: Phase) -> Observation:
+        st = self.link.state
+        return Observation(
+            phase=phase,
+            armed=st.armed,
+            in_air=st.in_air,
+            mode=self._mode_kind(),
+            mode_name=mode_name(self.link.flavour, st.custom_mode),
+            request_pending=self.link.busy(MAV_CMD_DO_SET_MODE),
+        )
+
+    def _mode_kind(self) -> ModeKind:
+        link, st = self.link, self.link.state
+        if link.in_offboard:
+            return ModeKind.OURS
+        if link.flavour == "ardupilot":
+            return ModeKind.LAND if st.custom_mode == ARDU_LAND else ModeKind.OTHER
+        if st.px4_main_mode == PX4_MAIN_AUTO and st.px4_sub_mode == PX4_SUB_LAND:
+            return ModeKind.LAND
+        if st.px4_main_mode == PX4_MAIN_AUTO and st.px4_sub_mode == PX4_SUB_TAKEOFF:
+            return ModeKind.TAKEOFF
+        return ModeKind.OTHER
+
+    def _announce(self, t: Transition) -> None:
+        """A decision: an event, a STATUSTEXT for the pilot's ground station, and the state
+        saved so that a restarted process keeps it."""
+        self.event(f"authority_{t.kind}", text=t.text, **t.fields)
+        self.link.send_statustext(t.text, t.severity)
+        try:
+            self.authority.save(self._authority_path, self.cfg.epoch_s)
+        except OSError as exc:
+            self.counters.reject("authority_save")
+            log.warning("cannot save the authority state: %s", exc)
+
+    def _check_sensor(self) -> None:
+        """Sensor health: no batch from the own sensor (the simulator or the perception source
+        sends one every sensing period, empty or not) for ``safety.sensor_timeout_s`` of swarm
+        time raises SENSOR_LOST and applies ``safety.on_sensor_loss``."""
+        if not self._sensing_on:
+            return
+        now = self.swarm_now()
+        if not math.isfinite(self._own_batch_s):
+            self._own_batch_s = now  # the timeout runs from the first tick
+        age = now - self._own_batch_s
+        lost = age > self.sc.safety.sensor_timeout_s
+        if lost == self._sensor_lost:
+            return
+        self._sensor_lost = lost
+        action = self.sc.safety.on_sensor_loss
+        self._hold_here = None
+        if lost:
+            self.event("sensor_lost", age_s=round(age, 3), action=action)
+            self.link.send_statustext(f"flowswarm: obstacle sensor lost: {action}", 4)
+        else:
+            self.event("sensor_back")
+            self.link.send_statustext("flowswarm: obstacle sensor back", 6)
+
+    def _on_sensor_loss(self, st) -> bool:
+        """True when the sensor-loss action replaces guidance this tick."""
+        action = self.sc.safety.on_sensor_loss
+        if not self._sensor_lost or action == "continue":
+            return False
+        if action == "land":
+            self._land()
+            return True
+        if self._hold_here is None:  # "hold": stop where the vehicle is
+            self._hold_here = st.position_m.copy()
+        self.link.send_position_hold(self._hold_here, yaw_from_quat(st.quaternion_wxyz))
+        return True
+
+    def _land(self) -> None:
+        """The land phase: LAND until the autopilot acknowledges one; never when hands off."""
+        auth = self.authority
+        if not auth.may_land() or self._land_pending or not self.link.state.armed:
+            return
+
+        def done(result: int) -> None:
+            self._land_pending = False
+            auth.on_land_ack(result == 0)  # MAV_RESULT_ACCEPTED
+            self.event("land_ack", result=result)
+
+        self._land_pending = True
+        auth.on_land_sent()
+        self.link.land(on_done=done)
+        self.event("land")
+
     def _takeoff(self) -> None:
+        """Arm, then take off (the take-off window only: :meth:`VehicleAuthority.may_take_off`).
+        ArduCopter must be in GUIDED first: the engagement requests it."""
         st, link = self.link.state, self.link
         if link.flavour == "ardupilot" and not link.in_offboard:
-            if self._once("guided"):
-                link.set_offboard()
             return
+        arm, takeoff = MAV_CMD_COMPONENT_ARM_DISARM, MAV_CMD_NAV_TAKEOFF
         if not st.armed:
-            if self._once("arm"):
+            if not link.busy(arm) and self._once("arm"):
                 link.arm(on_done=lambda r: self.event("arm_ack", result=r))
             return
-        if not st.in_air and self._once("takeoff", 3.0):
-            link.takeoff(self.timeline.takeoff_altitude_m)
-            self.event("takeoff")
+        if not st.in_air and not link.busy(takeoff) and self._once("takeoff", 3.0):
+            alt = self.timeline.takeoff_altitude_m
+            link.takeoff(alt, on_done=lambda r: self.event("takeoff_ack", result=r))
+            self.event("takeoff", altitude_m=alt)
 
     # --- guidance ----------------------------------------------------------------------------
     def _peers(self) -> dict[int, wire.VehicleState]:
-        """The peers that are members: fresh, alive, known, in the air (as published)."""
+        """The peers that are members: fresh, alive, known, in the air and neither yielded nor
+        in a failsafe (as published). The others in the air are kept in ``_outsiders`` (their
+        position and velocity now), to be avoided as moving obstacles."""
         if self.bus is None:
             return {}
         snap = self.bus.peers_snapshot()  # swarm time (bus.poll() ran at the top of the tick)
         alive = self.bus.alive_peers()
-        peers = {}
+        peers, outsiders = {}, {}
         for vid, s in snap.items():
             if vid >= self.sc.n_vehicles:
                 self.counters.reject("unknown_id")
@@ -517,8 +702,12 @@ class Companion:
                 continue
             if not s.health & wire.Health.IN_AIR:
                 continue
+            if s.health & _OUTSIDER:
+                outsiders[vid] = s
+                continue
             peers[vid] = s
         self._last_peers.update(peers)
+        self._outsiders = self._peers_now(outsiders)
         return peers
 
     def _peers_now(self, peers: dict[int, wire.VehicleState]) -> dict[int, tuple]:
@@ -557,14 +746,21 @@ class Companion:
         axes = np.concatenate([b.semi_axes_m for b, _ in keep]).astype(float)
         quat = np.concatenate([b.quat_wxyz for b, _ in keep]).astype(float)
         d = pos - seers
-        reach = axes.max(axis=1) + self.cfg.detection_margin_m
-        ok = (np.hypot(d[:, 0], d[:, 1]) <= sens.radius_m + reach) & (
+        size = axes.max(axis=1)
+        small = size <= self.sc.sensing.max_obstacle_radius_m  # a 1 km claim is no obstacle
+        reach = np.minimum(size, self.sc.sensing.max_obstacle_radius_m)
+        reach += self.cfg.detection_margin_m
+        inside = (np.hypot(d[:, 0], d[:, 1]) <= sens.radius_m + reach) & (
             np.abs(d[:, 2]) <= sens.half_height_m + reach
         )
+        ok = small & inside
         if not np.all(ok):
-            self.counters.rejected["detection_outside_sensing"] = self.counters.rejected.get(
-                "detection_outside_sensing", 0
-            ) + int(np.sum(~ok))
+            for reason, bad in (
+                ("detection_oversized", ~small),
+                ("detection_outside_sensing", small & ~inside),
+            ):
+                if n_bad := int(np.sum(bad)):
+                    self.counters.rejected[reason] = self.counters.rejected.get(reason, 0) + n_bad
             pos, ids, axes, quat = pos[ok], ids[ok], axes[ok], quat[ok]
         if ids.size == 0:
             return
@@ -585,6 +781,7 @@ class Companion:
             semi_axes=np.concatenate([axes[known][first], axes[~known]]),
             rotations=quat_to_dcm(np.concatenate([quat[known][first], quat[~known]])),
             return_tracks=False,  # _obstacles predicts them to the tick's time
+            now=self.tau(),  # nothing from the future (the bus has checked it too)
         )
 
     def _obstacles(self, tau: float) -> ObstacleSet:
@@ -605,6 +802,17 @@ class Companion:
             ghosts = {
                 k: v for k, v in self._ghosts.items() if tau - v[1] < self.cfg.ghost_timeout_s
             }
+        if self._outsiders:
+            pos = np.array([p for p, _ in self._outsiders.values()])
+            vel = np.array([v for _, v in self._outsiders.values()])
+            sets.append(
+                ObstacleSet.spheres(
+                    pos,
+                    vel,
+                    GHOST_RADIUS_FACTOR * self.vp.radius_m,
+                    ids=[20_000 + k for k in self._outsiders],
+                )
+            )
         if ghosts:
             pos = np.array([g[0] for g in ghosts.values()])
             sets.append(
@@ -617,11 +825,37 @@ class Companion:
             )
         return ObstacleSet.concat(*sets) if sets else ObstacleSet.empty()
 
+    def _state_age_s(self) -> float:
+        """Age of the own telemetry (LOCAL_POSITION_NED), in the autopilot's time."""
+        return (self.link.clock() - self.link.state.position_time_s) * self.clock.rate
+
+    def _check_state_fresh(self) -> bool:
+        """Own telemetry within ``safety.max_state_age_s``. Stale: no setpoint goes out, so the
+        autopilot's offboard-loss failsafe (PX4 ``COM_OF_LOSS_T``, ArduPilot ``GUID_TIMEOUT``)
+        takes over; guidance resumes by itself only if the vehicle is still in OFFBOARD/GUIDED
+        for the companion (a failsafe's mode change has latched ``yielded`` meanwhile)."""
+        stale = self._state_age_s() > self.sc.safety.max_state_age_s
+        if stale != self._state_stale:
+            self._state_stale = stale
+            age = self._state_age_s()
+            text = (
+                f"flowswarm: own position {age:.1f} s old: setpoints stopped"
+                if stale
+                else "flowswarm: own position fresh again"
+            )
+            self.event("state_stale" if stale else "state_fresh", age_s=round(age, 3))
+            self.link.send_statustext(text, 4 if stale else 6)
+        return not stale
+
     def _guide(self, tau: float) -> None:
         t_start = time.perf_counter()
         st = self.link.state
         if not st.valid:
             self.counters.reject("own_state_invalid")
+            return
+        if not self._check_state_fresh():
+            return
+        if self._on_sensor_loss(st):
             return
         if not self.cfg.guidance:
             self._hold(st)
@@ -679,10 +913,10 @@ class Companion:
             dt_s=None if last is None else tau - last,
         )
         self._records["compute_ms"].append((time.perf_counter() - t_start) * 1e3)
-        if not self.link.send_setpoint(sp, 0):
+        if not self._thrust_ok:
+            self.counters.reject("thrust_option_unset")  # ArduCopter would read a climb rate
+        elif not self.link.send_setpoint(sp, 0):
             self.counters.reject("non_finite_setpoint")
-        if not self.link.in_offboard and self._once("offboard", 1.0):
-            self.link.set_offboard(on_done=lambda r: self.event("offboard_ack", result=r))
         # what the vehicle can realise, not the raw law output: the constraint forces of a large
         # formation can ask for hundreds of newtons, and peers extrapolating with that (measured:
         # 32 vehicles live) feed it back into the constraint error until the formation diverges
@@ -715,19 +949,22 @@ class Companion:
         if self._hold_position is None:
             self._hold_position = st.position_m.copy()
         self.link.send_position_hold(self._hold_position, 0.0)
-        if not self.link.in_offboard and self._once("offboard", 1.0):
-            self.link.set_offboard(on_done=lambda r: self.event("offboard_ack", result=r))
         self._records["tau"].append(self.tau())
 
     def _publish(self, phase: Phase) -> None:
         if self.bus is None:
             return
-        st, link = self.link.state, self.link
-        if not st.valid:
-            return
-        health = 0
-        if link.link_ok:
-            health |= _LINK_OK
+        st = self.link.state
+        if not st.valid or self._state_age_s() > self.sc.safety.max_state_age_s:
+            return  # nothing is published as true that is not (the peers' copy goes stale)
+        health = _LINK_OK  # (the tick publishes only while the link is up)
+        failsafe = st.system_status in (MAV_STATE_CRITICAL, MAV_STATE_EMERGENCY)
+        if failsafe:
+            health |= _FAILSAFE
+        if self.authority.hands_off:
+            health |= _YIELDED
+        if self._sensor_lost:
+            health |= _SENSOR_LOST
         if st.armed:
             health |= _ARMED
         if st.in_air:
@@ -737,7 +974,7 @@ class Companion:
             health |= _TRACKING
         if self._activity > 0.0:
             health |= _AVOIDING
-        if link.in_offboard:
+        if self.authority.guiding:
             health |= _IN_FORMATION
         if self._tick_k % self.share_every and health == self._published_health:
             return  # not a sharing tick, and nothing a peer must hear at once
@@ -753,13 +990,69 @@ class Companion:
                 position_enu_m=st.position_m.tolist(),
                 velocity_enu_mps=st.velocity_mps.tolist(),
                 attitude_wxyz=(qw / qn, qx / qn, qy / qn, qz / qn) if qn > 0 else (qw, qx, qy, qz),
-                mode=_PHASE_MODE[phase],
+                mode=self._wire_mode(failsafe),
                 health=health,
                 force_enu_n=self._applied.tolist(),
                 avoidance=min(max(self._activity, 0.0), 1.0),
             )
         except wire.WireError as exc:
             self.counters.reject(f"publish_{exc.reason}")
+
+    def _wire_mode(self, failsafe: bool) -> int:
+        st = self.link.state
+        if failsafe:
+            return int(wire.Mode.FAILSAFE)
+        if not st.armed and not st.in_air:
+            return int(wire.Mode.STANDBY)
+        return _WIRE_MODE[self._mode_kind()]
+
+
+def mode_name(flavour: str, custom_mode: int) -> str:
+    """The autopilot's mode by the name its ground station shows (``AUTO.LOITER``, ``GUIDED``)."""
+    if flavour == "ardupilot":
+        return ARDUCOPTER_MODES.get(custom_mode, f"mode {custom_mode}")
+    main, sub = (custom_mode >> 16) & 0xFF, (custom_mode >> 24) & 0xFF
+    name = PX4_MAIN_MODES.get(main, f"main {main}")
+    if main == PX4_MAIN_AUTO:
+        name += "." + PX4_AUTO_SUB_MODES.get(sub, str(sub))
+    return name
+
+
+#: PX4's main modes and AUTO sub-modes (px4_custom_mode.h), ArduCopter's mode numbers.
+PX4_MAIN_MODES = {
+    1: "MANUAL",
+    2: "ALTCTL",
+    3: "POSCTL",
+    4: "AUTO",
+    5: "ACRO",
+    6: "OFFBOARD",
+    7: "STABILIZED",
+    8: "RATTITUDE",
+}
+PX4_AUTO_SUB_MODES = {
+    1: "READY",
+    2: "TAKEOFF",
+    3: "LOITER",
+    4: "MISSION",
+    5: "RTL",
+    6: "LAND",
+    8: "FOLLOW_TARGET",
+    9: "PRECLAND",
+}
+ARDUCOPTER_MODES = {
+    0: "STABILIZE",
+    1: "ACRO",
+    2: "ALT_HOLD",
+    3: "AUTO",
+    4: "GUIDED",
+    5: "LOITER",
+    6: "RTL",
+    7: "CIRCLE",
+    9: "LAND",
+    16: "POSHOLD",
+    17: "BRAKE",
+    21: "SMART_RTL",
+}
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -5,11 +5,23 @@ the built-in simulator send there), ``udpout:HOST:PORT``, ``tcp:HOST:PORT``, ``t
 or a serial device (``/dev/ttyACM0`` with ``baud``). NED/FRD <-> ENU/FLU happens here, through
 :mod:`companion.frames`, and nowhere else in the companion.
 
-Non-blocking: :meth:`AutopilotLink.poll` drains what has arrived and advances the pending
-commands (each retried every ``ack_timeout_s`` up to ``retries`` times until its COMMAND_ACK);
-the caller's tick loop calls it, reads :attr:`state`, and sends one setpoint per tick.
-Everything received is recorded in a MAVLink ``.tlog`` when ``tlog_path`` is given (both
-directions: what pymavlink's ``mavlogdump.py`` and MAVExplorer read).
+Non-blocking: :meth:`AutopilotLink.poll` drains what has arrived and advances the command and
+parameter transactions; the caller's tick loop calls it, reads :attr:`AutopilotLink.state`, and
+sends one setpoint per tick. Both protocols survive a lossy radio:
+
+- commands (MAVLink command protocol, https://mavlink.io/en/services/command.html): one
+  COMMAND_LONG outstanding per command id (a COMMAND_ACK names only the id), later ones with
+  that id wait in a FIFO queue; each is resent every ``ack_timeout_s``, up to ``retries`` times,
+  with ``confirmation`` 1, 2, ...; MAV_RESULT_IN_PROGRESS stops the resending and waits up to
+  ``progress_timeout_s`` for the next ACK; every ``on_done`` fires exactly once;
+- parameters (https://mavlink.io/en/services/parameter.html): PARAM_REQUEST_READ / PARAM_SET
+  retried the same way until the PARAM_VALUE answer (for a set: the echo of the value), one
+  transaction per parameter name at a time; integers encoded as the autopilot expects
+  (:func:`encode_param_value`).
+
+Everything sent and received is recorded in a MAVLink ``.tlog`` when ``tlog_path`` is given
+(what pymavlink's ``mavlogdump.py`` and MAVExplorer read): appended to, never truncated, flushed
+at least once a second by :meth:`AutopilotLink.poll`, closed by :meth:`AutopilotLink.close`.
 """
 
 from __future__ import annotations
@@ -18,6 +30,7 @@ import math
 import os
 import struct
 import time
+from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -35,6 +48,12 @@ MAV = mavutil.mavlink
 PX4_MAIN_AUTO, PX4_MAIN_OFFBOARD = 4, 6
 PX4_SUB_TAKEOFF, PX4_SUB_LOITER, PX4_SUB_LAND = 2, 3, 6
 ARDU_GUIDED, ARDU_LAND = 4, 9
+#: on_done result of a command whose last try went unanswered (not a MAV_RESULT)
+NO_ACK = -1
+#: the tlog is flushed when this long (s, link clock) has passed since the last flush
+TLOG_FLUSH_S = 0.5
+#: ArduPilot GUID_OPTIONS bit 3: SET_ATTITUDE_TARGET's thrust field is thrust, not climb rate
+GUID_OPTIONS_THRUST_IS_THRUST = 1 << 3
 
 # SET_POSITION_TARGET_LOCAL_NED type_mask (a set bit means "ignore"), as PX4 and MAVSDK use them.
 _IGNORE_POS = 0b111
@@ -55,6 +74,59 @@ class LinkError(RuntimeError):
     """The flight controller could not be reached or identified."""
 
 
+# --- parameter values ---------------------------------------------------------------------------
+#: struct formats of the integer MAV_PARAM_TYPEs (UINT8 1 ... INT32 6); REAL32 is 9
+_INT_FORMATS = {1: "<B", 2: "<b", 3: "<H", 4: "<h", 5: "<I", 6: "<i"}
+PARAM_REAL32 = MAV.MAV_PARAM_TYPE_REAL32
+
+
+def _f32(x: float) -> float:
+    return struct.unpack("<f", struct.pack("<f", x))[0]
+
+
+def encode_param_value(value: float, ptype: int, bytewise: bool) -> float:
+    """The float that goes into PARAM_SET / PARAM_VALUE ``param_value`` for ``value``.
+
+    REAL32: the value rounded to float32. Integer types: ``bytewise`` (PX4,
+    MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_BYTEWISE) puts the integer's bytes, zero-padded to four,
+    into the float32; otherwise (ArduPilot, PARAM_ENCODE_C_CAST) the integer converted to float.
+    Raises ValueError for an unknown type, a non-integral or out-of-range value of an integer
+    type, or an integer whose bytes are a signalling NaN (a Python float cannot carry it).
+    """
+    if ptype == PARAM_REAL32:
+        return _f32(float(value))
+    fmt = _INT_FORMATS.get(ptype)
+    if fmt is None:
+        raise ValueError(f"unsupported MAV_PARAM_TYPE {ptype}")
+    if not float(value).is_integer():
+        raise ValueError(f"{value!r} is not an integer")
+    try:
+        raw = struct.pack(fmt, int(value)).ljust(4, b"\x00")  # also the range check
+    except struct.error as exc:
+        raise ValueError(f"{value!r} does not fit MAV_PARAM_TYPE {ptype}: {exc}") from exc
+    if not bytewise:
+        return _f32(float(int(value)))
+    encoded = struct.unpack("<f", raw)[0]
+    if struct.pack("<f", encoded) != raw:
+        raise ValueError(f"{value!r} encodes to a signalling NaN")
+    return encoded
+
+
+def decode_param_value(field_value: float, ptype: int, bytewise: bool) -> float | int:
+    """Inverse of :func:`encode_param_value`: a float for REAL32, an int for integer types."""
+    if ptype == PARAM_REAL32 or ptype not in _INT_FORMATS:
+        return _f32(field_value)
+    if not bytewise:
+        return int(round(field_value)) if math.isfinite(field_value) else 0
+    fmt = _INT_FORMATS[ptype]
+    return struct.unpack(fmt, struct.pack("<f", field_value)[: struct.calcsize(fmt)])[0]
+
+
+def same_float32(a: float, b: float) -> bool:
+    """Bit-for-bit float32 equality (how a PARAM_VALUE echo is compared with what was set)."""
+    return struct.pack("<f", a) == struct.pack("<f", b)
+
+
 @dataclass
 class OwnState:
     """The vehicle as its autopilot reports it, converted to ENU/FLU (SI)."""
@@ -70,6 +142,8 @@ class OwnState:
     landed_state: int = 0  # MAV_LANDED_STATE: 1 on ground, 2 in air, 3 takeoff, 4 landing
     heartbeat_time_s: float = -math.inf
     autopilot: int = 0  # MAV_AUTOPILOT: 12 PX4, 3 ArduPilot
+    #: MAV_STATE of the HEARTBEAT: 4 active, 5 critical and 6 emergency (PX4: a failsafe)
+    system_status: int = 0
 
     @property
     def valid(self) -> bool:
@@ -90,12 +164,30 @@ class OwnState:
 
 
 @dataclass
-class _Pending:
+class _Command:
+    """One COMMAND_LONG: queued behind others with its id, then outstanding until it completes."""
+
     command: int
     params: tuple[float, ...]
-    sent_at_s: float
-    tries: int
     on_done: Callable[[int], None] | None
+    sent: int = 0  # transmissions so far: the next one's ``confirmation``
+    sent_at_s: float = -math.inf  # the last transmission, or the last IN_PROGRESS ACK
+    in_progress: bool = False  # an IN_PROGRESS ACK came: wait for the next ACK, do not resend
+
+
+@dataclass
+class _ParamOp:
+    """A read (``value`` None) or a set of one parameter. A set whose MAV_PARAM_TYPE is not
+    known yet reads the parameter first (``writing`` False), then writes ``encoded``."""
+
+    name: str
+    value: float | None
+    on_done: Callable | None
+    writing: bool = False
+    ptype: int = 0
+    encoded: float = math.nan
+    sent: int = 0
+    sent_at_s: float = -math.inf
 
 
 class AutopilotLink:
@@ -104,6 +196,13 @@ class AutopilotLink:
     ``target_system`` is the vehicle's system id; messages from any other system are counted in
     :attr:`rejected` and ignored. Our own ids: ``source_system`` (default 245 + nothing shared
     with a GCS at 255) and component 191 (MAV_COMP_ID_ONBOARD_COMPUTER).
+
+    Commands and parameter transactions are tried ``1 + retries`` times, ``ack_timeout_s``
+    apart (on ``clock``, injectable for tests); a command acknowledged IN_PROGRESS then waits up
+    to ``progress_timeout_s`` for each further ACK. Every ``on_done`` fires exactly once (also
+    at :meth:`close`, with the failure value); one that raises is counted in
+    :attr:`callback_errors` (the last exception in :attr:`last_callback_error`) and the link
+    goes on.
     """
 
     def __init__(
@@ -118,6 +217,7 @@ class AutopilotLink:
         link_timeout_s: float = 3.0,
         clock: Callable[[], float] = time.monotonic,
         swarm_origin: frames.MapProjection | None = None,
+        progress_timeout_s: float = 3.0,
     ):
         self.connection = connection
         # The swarm's shared ENU frame. PX4 (and the built-in simulator, as PX4 SITL does) puts
@@ -127,25 +227,37 @@ class AutopilotLink:
         self.swarm_origin = swarm_origin
         self.origin_offset_enu_m: np.ndarray | None = None if swarm_origin else np.zeros(3)
         self.target_system = int(target_system)
+        self.source_system = int(source_system)
+        self.source_component = MAV.MAV_COMP_ID_ONBOARD_COMPUTER
         self.clock = clock
         self.ack_timeout_s = ack_timeout_s
         self.retries = retries
+        self.progress_timeout_s = progress_timeout_s
         self.link_timeout_s = link_timeout_s
         self.state = OwnState()
         #: the autopilot's clock (swarm time), fitted from telemetry stamps and SYSTEM_TIME
         self.autopilot_clock = AutopilotClock(clock)
         self.rejected: dict[str, int] = {}
-        self.acks: dict[int, int] = {}  # command id -> last MAV_RESULT
+        self.acks: dict[int, int] = {}  # command id -> last MAV_RESULT (ACKs addressed to us)
+        self.param_types: dict[str, int] = {}  # name -> MAV_PARAM_TYPE, from PARAM_VALUE
+        self.params: dict[str, float | int] = {}  # name -> last value received (decoded)
+        self.callback_errors = 0
+        self.last_callback_error: Exception | None = None
         self.lost_links = 0
         self.sent_setpoints = 0
-        self._pending: dict[int, _Pending] = {}
+        self._commands: dict[int, deque[_Command]] = {}  # id -> [outstanding, queued...]
+        self._param_ops: dict[str, deque[_ParamOp]] = {}  # name -> [outstanding, queued...]
+        self._preparing: dict[int, int] = {}  # command id -> take-offs still setting a param
+        self._closed = False
+        self._statustext_id = 0
         self._t0 = clock()
-        self._tlog = open(tlog_path, "wb") if tlog_path else None  # noqa: SIM115
+        self._tlog = open(tlog_path, "ab") if tlog_path else None  # noqa: SIM115
+        self._tlog_flushed_s = self._t0
         self.master = mavutil.mavlink_connection(
             connection,
             baud=baud,
             source_system=source_system,
-            source_component=MAV.MAV_COMP_ID_ONBOARD_COMPUTER,
+            source_component=self.source_component,
             autoreconnect=True,
             dialect="common",
         )
@@ -154,7 +266,20 @@ class AutopilotLink:
 
     # --- lifecycle ----------------------------------------------------------------------------
     def close(self) -> None:
+        """Fail what is still pending (``on_done`` -1, None or False), close the connection and
+        the tlog. Commands asked for afterwards fail at once."""
+        if self._closed:
+            return
+        self._closed = True
         try:
+            for queue in list(self._commands.values()):
+                for c in queue:
+                    self._fire(c.on_done, NO_ACK)
+            for queue in list(self._param_ops.values()):
+                for op in queue:
+                    self._fire(op.on_done, None if op.value is None else False)
+            self._commands.clear()
+            self._param_ops.clear()
             self.master.close()
         finally:
             if self._tlog is not None:
@@ -185,6 +310,12 @@ class AutopilotLink:
         return {12: "px4", 3: "ardupilot"}.get(self.state.autopilot, "unknown")
 
     @property
+    def param_bytewise(self) -> bool:
+        """Integer parameters travel bytewise (PX4, and the MAVLink default) unless the
+        autopilot is ArduPilot (C-cast)."""
+        return self.flavour != "ardupilot"
+
+    @property
     def link_ok(self) -> bool:
         """A HEARTBEAT within ``link_timeout_s`` of the autopilot's time (at the autopilot's
         clock rate: a simulator at speed 0.1 sends one every 10 s of wall time)."""
@@ -193,6 +324,16 @@ class AutopilotLink:
 
     def _count(self, reason: str) -> None:
         self.rejected[reason] = self.rejected.get(reason, 0) + 1
+
+    def _fire(self, callback: Callable | None, result: object) -> None:
+        """Call a user callback; one that raises is counted, never propagated."""
+        if callback is None:
+            return
+        try:
+            callback(result)
+        except Exception as exc:  # noqa: BLE001 - a caller's bug must not stop the link
+            self.callback_errors += 1
+            self.last_callback_error = exc
 
     def wait_heartbeat(self, timeout_s: float = 30.0) -> None:
         """Block until the vehicle's HEARTBEAT arrives (sending ours, so that udpout and tcp
@@ -208,7 +349,8 @@ class AutopilotLink:
     # --- receiving ------------------------------------------------------------------------------
     def poll(self, timeout_s: float = 0.0) -> int:
         """Handle every message that has arrived (waiting up to ``timeout_s`` for the first);
-        retry or drop pending commands; returns the number of messages handled."""
+        resend or give up pending commands and parameter transactions; flush the tlog at least
+        every :data:`TLOG_FLUSH_S`. Returns the number of messages handled."""
         n = 0
         deadline = self.clock() + timeout_s
         while True:
@@ -229,6 +371,11 @@ class AutopilotLink:
             self._handle(msg)
         n = max(n, 0)
         self._service_commands()
+        self._service_params()
+        now = self.clock()
+        if self._tlog is not None and now - self._tlog_flushed_s >= TLOG_FLUSH_S:
+            self._tlog.flush()
+            self._tlog_flushed_s = now
         was_ok = getattr(self, "_was_ok", False)
         ok = self.link_ok
         if was_ok and not ok:
@@ -256,6 +403,7 @@ class AutopilotLink:
             st.autopilot = int(msg.autopilot)
             st.custom_mode = int(msg.custom_mode)
             st.base_mode = int(msg.base_mode)
+            st.system_status = int(msg.system_status)
             st.armed = bool(msg.base_mode & MAV.MAV_MODE_FLAG_SAFETY_ARMED)
         elif mtype == "LOCAL_POSITION_NED":
             boot_s = msg.time_boot_ms * 1e-3
@@ -285,18 +433,33 @@ class AutopilotLink:
         elif mtype == "EXTENDED_SYS_STATE":
             st.landed_state = int(msg.landed_state)
         elif mtype == "COMMAND_ACK":
-            self.acks[int(msg.command)] = int(msg.result)
-            pending = self._pending.get(int(msg.command))
-            if pending is not None and msg.result != MAV.MAV_RESULT_IN_PROGRESS:
-                del self._pending[int(msg.command)]
-                if pending.on_done is not None:
-                    pending.on_done(int(msg.result))
+            if msg.get_srcComponent() != MAV.MAV_COMP_ID_AUTOPILOT1:
+                self._count("ack_other_component")  # commands go to the autopilot only
+                return
+            self._on_command_ack(msg)
+        elif mtype == "PARAM_VALUE" and msg.get_srcComponent() == MAV.MAV_COMP_ID_AUTOPILOT1:
+            self._on_param_value(msg)
 
-    # --- commands -------------------------------------------------------------------------------
+    # --- command protocol -----------------------------------------------------------------------
     def send_heartbeat(self) -> None:
         self.master.mav.heartbeat_send(
             MAV.MAV_TYPE_ONBOARD_CONTROLLER, MAV.MAV_AUTOPILOT_INVALID, 0, 0, MAV.MAV_STATE_ACTIVE
         )
+
+    def send_statustext(self, text: str, severity: int = MAV.MAV_SEVERITY_INFO) -> None:
+        """STATUSTEXT to the autopilot (and the GCS it forwards to): MAV_SEVERITY ``severity``
+        (4 warning, 6 info). A text over 50 bytes goes in 50-byte chunks sharing an ``id``
+        (MAVLink 2), the last one shorter (an empty one if need be)."""
+        raw = text.encode()
+        if len(raw) <= 50:
+            self.master.mav.statustext_send(severity, raw)
+            return
+        self._statustext_id = self._statustext_id % 0xFFFF + 1
+        chunks = [raw[i : i + 50] for i in range(0, len(raw), 50)]
+        if len(chunks[-1]) == 50:
+            chunks.append(b"")
+        for seq, chunk in enumerate(chunks):
+            self.master.mav.statustext_send(severity, chunk, self._statustext_id, seq)
 
     def command(
         self,
@@ -304,39 +467,200 @@ class AutopilotLink:
         *params: float,
         on_done: Callable[[int], None] | None = None,
     ) -> None:
-        """Send COMMAND_LONG (params padded to 7) and keep retrying until its ACK arrives;
-        ``on_done(result)`` gets the MAV_RESULT (or -1 after the last retry went unanswered)."""
-        p = tuple(float(x) for x in params) + (0.0,) * (7 - len(params))
-        self._pending[command] = _Pending(command, p, self.clock(), 1, on_done)
-        self._send_command(command, p, 0)
+        """Send COMMAND_LONG ``command`` (params padded with 0 to 7) reliably.
 
-    def _send_command(self, command: int, p: tuple[float, ...], confirmation: int) -> None:
+        Sent now if no command with this id is outstanding, else when the ones before it have
+        completed (FIFO). Resent every ``ack_timeout_s`` with ``confirmation`` 1, 2, ... up to
+        ``retries`` times; an IN_PROGRESS ACK stops the resending and waits
+        ``progress_timeout_s`` for the next ACK. ``on_done(result)`` fires once: the final
+        MAV_RESULT, or -1 (:data:`NO_ACK`) when the last try or the progress wait went
+        unanswered (or the link was closed).
+        """
+        if len(params) > 7:
+            raise ValueError(f"COMMAND_LONG has 7 params, got {len(params)}")
+        if self._closed:
+            self._fire(on_done, NO_ACK)
+            return
+        p = tuple(float(x) for x in params) + (0.0,) * (7 - len(params))
+        queue = self._commands.setdefault(int(command), deque())
+        queue.append(_Command(int(command), p, on_done))
+        if len(queue) == 1:
+            self._transmit(queue[0])
+
+    def busy(self, command: int) -> bool:
+        """A command with this id is outstanding or queued (or, for NAV_TAKEOFF on PX4, its
+        take-off altitude is still being set)."""
+        return bool(self._commands.get(command)) or self._preparing.get(command, 0) > 0
+
+    def _transmit(self, c: _Command) -> None:
         self.master.mav.command_long_send(
-            self.target_system, MAV.MAV_COMP_ID_AUTOPILOT1, command, confirmation, *p
+            self.target_system, MAV.MAV_COMP_ID_AUTOPILOT1, c.command, c.sent & 0xFF, *c.params
         )
+        c.sent += 1
+        c.sent_at_s = self.clock()
+
+    def _finish_command(self, command: int, result: int) -> None:
+        """Complete the outstanding ``command``: send the next one with its id, then call back."""
+        queue = self._commands[command]
+        done = queue.popleft()
+        if queue:
+            self._transmit(queue[0])
+        else:
+            del self._commands[command]
+        self._fire(done.on_done, result)
+
+    def _for_us(self, msg) -> bool:
+        """COMMAND_ACK's target fields (0 in MAVLink 1 and from old stacks: anyone) are ours."""
+        ts, tc = int(msg.target_system), int(msg.target_component)
+        return ts in (0, self.source_system) and tc in (0, self.source_component)
+
+    def _on_command_ack(self, msg) -> None:
+        if not self._for_us(msg):
+            self._count("ack_other_target")  # another GCS's command
+            return
+        command, result = int(msg.command), int(msg.result)
+        self.acks[command] = result
+        queue = self._commands.get(command)
+        if not queue:
+            self._count("ack_unmatched")  # e.g. the answer to a retransmission after the first
+            return
+        if result == MAV.MAV_RESULT_IN_PROGRESS:
+            queue[0].in_progress = True
+            queue[0].sent_at_s = self.clock()
+            return
+        self._finish_command(command, result)
 
     def _service_commands(self) -> None:
         now = self.clock()
-        for cmd, pending in list(self._pending.items()):
-            if now - pending.sent_at_s < self.ack_timeout_s:
+        for command, queue in list(self._commands.items()):
+            head = queue[0]
+            wait = self.progress_timeout_s if head.in_progress else self.ack_timeout_s
+            if now - head.sent_at_s < wait:
                 continue
-            if pending.tries >= self.retries:
-                del self._pending[cmd]
+            if head.in_progress or head.sent > self.retries:
                 self._count("command_timeout")
-                if pending.on_done is not None:
-                    pending.on_done(-1)
+                self._finish_command(command, NO_ACK)
+            else:
+                self._transmit(head)
+
+    # --- parameter protocol ---------------------------------------------------------------------
+    def get_param(self, name: str, on_done: Callable[[float | int | None], None]) -> None:
+        """Read parameter ``name`` (PARAM_REQUEST_READ, retried like a command): ``on_done`` gets
+        the decoded value (an int for integer types), or None if no PARAM_VALUE came."""
+        self._param_enqueue(_ParamOp(name, None, on_done))
+
+    def set_param(
+        self, name: str, value: float, on_done: Callable[[bool], None] | None = None
+    ) -> None:
+        """Set parameter ``name`` to ``value``: read it first (unless its MAV_PARAM_TYPE is
+        already known) to learn its type, then PARAM_SET with that type's encoding
+        (:func:`encode_param_value`: PX4 bytewise, ArduPilot C-cast), resent until a PARAM_VALUE
+        echoes the value (float32 equality); ``on_done(True)``, or ``on_done(False)`` after the
+        retries of either step, for an unknown parameter, or for a value the type cannot hold."""
+        self._param_enqueue(_ParamOp(name, float(value), on_done))
+
+    def set_param_bits(
+        self, name: str, bits: int, on_done: Callable[[bool], None] | None = None
+    ) -> None:
+        """Set ``bits`` in integer parameter ``name``, keeping its other bits (e.g. ArduPilot
+        GUID_OPTIONS :data:`GUID_OPTIONS_THRUST_IS_THRUST`): read, then :meth:`set_param` the
+        union unless the bits are set already. ``on_done(True)`` once they are set."""
+
+        def got(value: float | int | None) -> None:
+            if not isinstance(value, int):  # unanswered, or not an integer parameter
+                self._fire(on_done, False)
+            elif value | bits == value:
+                self._fire(on_done, True)
+            else:
+                self.set_param(name, value | bits, on_done)
+
+        self.get_param(name, got)
+
+    def _param_enqueue(self, op: _ParamOp) -> None:
+        if len(op.name.encode()) > 16:
+            raise ValueError(f"parameter names have at most 16 characters: {op.name!r}")
+        if self._closed:
+            self._fire(op.on_done, None if op.value is None else False)
+            return
+        queue = self._param_ops.setdefault(op.name, deque())
+        queue.append(op)
+        if len(queue) == 1:
+            self._param_begin(op)
+
+    def _param_begin(self, op: _ParamOp) -> None:
+        ptype = self.param_types.get(op.name)
+        if op.value is not None and ptype is not None:
+            self._param_write(op, ptype)
+        else:
+            self._param_transmit(op)
+
+    def _param_write(self, op: _ParamOp, ptype: int) -> None:
+        try:
+            op.encoded = encode_param_value(op.value, ptype, self.param_bytewise)
+        except ValueError:
+            self._count("param_unencodable")
+            self._finish_param(op.name, False)
+            return
+        op.writing, op.ptype, op.sent = True, ptype, 0
+        self._param_transmit(op)
+
+    def _param_transmit(self, op: _ParamOp) -> None:
+        name = op.name.encode()
+        if op.writing:
+            self.master.mav.param_set_send(
+                self.target_system, MAV.MAV_COMP_ID_AUTOPILOT1, name, op.encoded, op.ptype
+            )
+        else:
+            self.master.mav.param_request_read_send(
+                self.target_system, MAV.MAV_COMP_ID_AUTOPILOT1, name, -1
+            )
+        op.sent += 1
+        op.sent_at_s = self.clock()
+
+    def _finish_param(self, name: str, result: object) -> None:
+        queue = self._param_ops[name]
+        done = queue.popleft()
+        if queue:
+            self._param_begin(queue[0])
+        else:
+            del self._param_ops[name]
+        self._fire(done.on_done, result)
+
+    def _on_param_value(self, msg) -> None:
+        name, ptype, field_value = msg.param_id, int(msg.param_type), float(msg.param_value)
+        value = decode_param_value(field_value, ptype, self.param_bytewise)
+        self.param_types[name], self.params[name] = ptype, value
+        queue = self._param_ops.get(name)
+        if not queue:
+            return
+        op = queue[0]
+        if op.value is None:
+            self._finish_param(name, value)
+        elif not op.writing:
+            self._param_write(op, ptype)
+        elif same_float32(field_value, op.encoded):
+            self._finish_param(name, True)
+        # else: an older value (a stale answer, or the set was refused): the retries go on
+
+    def _service_params(self) -> None:
+        now = self.clock()
+        for name, queue in list(self._param_ops.items()):
+            op = queue[0]
+            if now - op.sent_at_s < self.ack_timeout_s:
                 continue
-            pending.tries += 1
-            pending.sent_at_s = now
-            self._send_command(cmd, pending.params, pending.tries - 1)
+            if op.sent > self.retries:
+                self._count("param_timeout")
+                self._finish_param(name, None if op.value is None else False)
+            else:
+                self._param_transmit(op)
 
-    def busy(self, command: int) -> bool:
-        return command in self._pending
-
-    def set_message_interval(self, message_id: int, rate_hz: float) -> None:
+    # --- commands -------------------------------------------------------------------------------
+    def set_message_interval(
+        self, message_id: int, rate_hz: float, on_done: Callable[[int], None] | None = None
+    ) -> None:
         """Stream ``message_id`` at ``rate_hz`` (0: stop it, as interval -1 asks)."""
         interval = -1.0 if rate_hz <= 0 else 1e6 / rate_hz
-        self.command(MAV.MAV_CMD_SET_MESSAGE_INTERVAL, message_id, interval)
+        self.command(MAV.MAV_CMD_SET_MESSAGE_INTERVAL, message_id, interval, on_done=on_done)
 
     def arm(self, on_done: Callable[[int], None] | None = None) -> None:
         self.command(MAV.MAV_CMD_COMPONENT_ARM_DISARM, 1, on_done=on_done)
@@ -345,22 +669,43 @@ class AutopilotLink:
         self.command(MAV.MAV_CMD_COMPONENT_ARM_DISARM, 0, 21196 if force else 0, on_done=on_done)
 
     def takeoff(self, altitude_m: float, on_done: Callable[[int], None] | None = None) -> None:
-        """PX4: AUTO.TAKEOFF to ``altitude_m`` above home (param7 is AMSL on PX4, so PX4 gets NaN
-        and the altitude via MIS_TAKEOFF_ALT); ArduPilot: param7 = relative altitude."""
-        if self.flavour == "ardupilot":
-            self.command(MAV.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, altitude_m, on_done=on_done)
-        else:
-            nan = math.nan
-            self.command(MAV.MAV_CMD_NAV_TAKEOFF, nan, 0, 0, nan, nan, nan, nan, on_done=on_done)
+        """Take off to ``altitude_m`` above the vehicle; ``on_done`` gets NAV_TAKEOFF's
+        MAV_RESULT once (-1 if the parameter or the command never confirmed).
 
-    def set_param(self, name: str, value: float) -> None:
-        self.master.mav.param_set_send(
-            self.target_system,
-            MAV.MAV_COMP_ID_AUTOPILOT1,
-            name.encode(),
-            float(value),
-            MAV.MAV_PARAM_TYPE_REAL32,
-        )
+        ArduPilot: MAV_CMD_NAV_TAKEOFF with param7 = the altitude relative to home (GUIDED,
+        armed).
+
+        PX4 reads a finite param7 as an *AMSL* altitude and a NaN one as "MIS_TAKEOFF_ALT above
+        the current altitude": ``Navigator::run()`` copies param7 into the take-off triplet's
+        ``alt`` (src/modules/navigator/navigator_main.cpp, VEHICLE_CMD_NAV_TAKEOFF) and
+        ``Takeoff::set_takeoff_position()`` (src/modules/navigator/takeoff.cpp) uses it if finite,
+        else ``global_position.alt + MIS_TAKEOFF_ALT`` ("Using default takeoff altitude");
+        ``FlightTaskTakeoff::applyCommandParameters`` treats param7 the same way. The
+        companion knows no AMSL altitude it could trust (GPS_GLOBAL_ORIGIN is the EKF origin,
+        not the ground under the vehicle), so on PX4 MIS_TAKEOFF_ALT is set to ``altitude_m``
+        through the parameter protocol and NAV_TAKEOFF (param7 NaN) is sent once PX4 has echoed
+        it. The parameter keeps the value afterwards (PX4 saves it). :meth:`busy` of
+        MAV_CMD_NAV_TAKEOFF is true from the start.
+        """
+        if not math.isfinite(altitude_m):
+            raise ValueError(f"take-off altitude must be finite, got {altitude_m!r}")
+        cmd = MAV.MAV_CMD_NAV_TAKEOFF
+        if self.flavour == "ardupilot":
+            self.command(cmd, 0, 0, 0, 0, 0, 0, altitude_m, on_done=on_done)
+            return
+        self._preparing[cmd] = self._preparing.get(cmd, 0) + 1
+
+        def altitude_set(ok: bool) -> None:
+            self._preparing[cmd] -= 1
+            if not self._preparing[cmd]:
+                del self._preparing[cmd]
+            if not ok:
+                self._fire(on_done, NO_ACK)
+                return
+            nan = math.nan
+            self.command(cmd, nan, 0, 0, nan, nan, nan, nan, on_done=on_done)
+
+        self.set_param("MIS_TAKEOFF_ALT", altitude_m, altitude_set)
 
     def land(self, on_done: Callable[[int], None] | None = None) -> None:
         if self.flavour == "ardupilot":

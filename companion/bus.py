@@ -52,13 +52,18 @@ log = logging.getLogger(__name__)
 #: Keys of :attr:`SwarmBus.rejected`: every :data:`companion.wire.REASONS` plus ``id_mismatch``
 #: (the payload's vehicle id differs from the key's), ``own_id`` (another session publishes
 #: states under this bus's vehicle id: a configuration conflict), ``out_of_order`` (a state
-#: neither newer in seq nor in send time than the stored one), ``callback_error`` (a user
-#: callback raised), ``bad_kind`` (a DELETE sample on a data key) and ``ring_overflow`` (pull
-#: mode: a ring buffer was found full, so samples may have been dropped unseen).
+#: neither newer in seq nor in send time than the peer's stored state while that one is fresh),
+#: ``future`` (a state's ``send_time_s``, or a time-checked detection batch's ``t_s``, more than
+#: ``max_future_s`` ahead of the bus's clock), ``stale`` (a time-checked detection batch older
+#: than ``max_age_s`` by the bus's clock), ``callback_error`` (a user callback raised),
+#: ``bad_kind`` (a DELETE sample on a data key) and ``ring_overflow`` (pull mode: a ring buffer
+#: was found full, so samples may have been dropped unseen).
 BUS_REJECT_REASONS = wire.REASONS + (
     "id_mismatch",
     "own_id",
     "out_of_order",
+    "future",
+    "stale",
     "callback_error",
     "bad_kind",
     "ring_overflow",
@@ -246,6 +251,11 @@ class _Entry:
     received_s: float  # on the bus's clock
 
 
+def _newer(state: VehicleState, old: VehicleState) -> bool:
+    """Whether ``state`` is newer than ``old`` in ``seq`` or in ``send_time_s``."""
+    return state.seq > old.seq or state.send_time_s > old.send_time_s
+
+
 StateCallback = Callable[[VehicleState], None]
 DetectionsCallback = Callable[[DetectionBatch], None]
 IdCallback = Callable[[int], None]
@@ -259,10 +269,36 @@ class SwarmBus:
         vehicle_id: this companion's vehicle id (0..65534); None for an observer such as the
             simulator bridge (publishes detections for any vehicle, has no own state).
         max_age_s: states older than this (send-time age, or receive age) on the bus's clock
-            are left out of :meth:`peers_snapshot`, s.
+            are left out of :meth:`peers_snapshot`, s; time-checked detection batches older
+            than this are rejected (``stale``).
+        max_future_s: states (and time-checked detection batches) stamped more than this ahead
+            of the bus's clock are rejected (``future``), s (default 0.5: the scenario's
+            ``safety.max_future_s``).
         clock: the swarm's clock (default ``time.time``; a companion passes its autopilot's
             clock, :mod:`companion.clock`), s: receive times are stamped with it, and
             ``peers_snapshot`` uses it when it gets no ``now_s``.
+
+    Ordering of a peer's states (what :meth:`subscribe_states` keeps, one entry per peer), with
+    ``now`` the bus's clock at arrival:
+
+    1. a state stamped ``send_time_s > now + max_future_s`` is rejected (``future``) before it
+       is compared or stored, so a far-future stamp can never become the reference;
+    2. while the peer's stored state is *fresh* (what :meth:`peers_snapshot` would return: send
+       age and receive age within ``max_age_s``), a new state must be newer than it in ``seq``
+       or in ``send_time_s``, else it is rejected (``out_of_order``): a duplicate, or a replay
+       of an older genuine state (older in both). A restarted peer (seq reset) is newer in time;
+    3. once the stored state is stale, the next state is accepted whatever its ``seq`` and send
+       time: ordering never outlives freshness.
+
+    So a forged state (any ``seq``, a send time that passes rule 1) holds off a peer's genuine
+    states for at most ``max_age_s`` after it arrived (less once their send times overtake its
+    stamp, i.e. within ``max_future_s``): a peer's newest genuine state is used again within the
+    staleness bound of the forgery stopping. A replay accepted under rule 3 is older than the
+    stale state it replaces, so it is stale too and never reaches :meth:`peers_snapshot` (up to
+    the sender's clock lead, itself bounded by rule 1). A clock reading NaN (not synchronised)
+    judges nothing: states are stored but never fresh (poll, or subscribe, once it is synced).
+    The bus cannot tell a forgery from a plausible genuine state: that needs authentication
+    (TLS, :class:`BusConfig`).
 
     Delivery: by default (``pull=False``) states and detections are handled on zenoh's callback
     threads as they arrive. With ``pull=True`` they wait in a ring buffer per subscription
@@ -282,6 +318,7 @@ class SwarmBus:
         vehicle_id: int | None = None,
         *,
         max_age_s: float = 0.5,
+        max_future_s: float = 0.5,
         clock: Callable[[], float] = time.time,
         pull: bool = False,
         pull_capacity: int = 256,
@@ -290,10 +327,13 @@ class SwarmBus:
             raise ValueError(f"vehicle_id {vehicle_id} not in 0..{wire.VEHICLE_ID_MAX}")
         if not (math.isfinite(max_age_s) and max_age_s > 0.0):
             raise ValueError(f"max_age_s must be finite and > 0, got {max_age_s}")
+        if not (math.isfinite(max_future_s) and max_future_s >= 0.0):
+            raise ValueError(f"max_future_s must be finite and >= 0, got {max_future_s}")
         self.config = config
         self.swarm = config.swarm
         self.vehicle_id = None if vehicle_id is None else int(vehicle_id)
         self.max_age_s = float(max_age_s)
+        self.max_future_s = float(max_future_s)
         self._clock = clock
         self._lock = threading.Lock()
         self._latest: dict[int, _Entry] = {}
@@ -464,8 +504,7 @@ class SwarmBus:
         ``callback(state)`` (optional, on a zenoh thread) is called for each accepted state.
 
         Own-session puts are not delivered; a state from elsewhere carrying this bus's id is
-        rejected as ``own_id``. A state that is neither newer in ``seq`` nor in ``send_time_s``
-        than the stored one is ``out_of_order`` (a restarted peer, seq reset, is accepted).
+        rejected as ``own_id``. Ordering (``future``, ``out_of_order``): see the class docstring.
         """
         self._check_open()
 
@@ -496,18 +535,23 @@ class SwarmBus:
             self._reject("own_id", key)
             return
         now = self._clock()
+        if state.send_time_s > now + self.max_future_s:
+            self._reject("future", key)
+            return
         with self._lock:
             old = self._latest.get(key_id)
-            if (
-                old is not None
-                and state.seq <= old.state.seq
-                and state.send_time_s <= old.state.send_time_s
-            ):
+            if old is not None and self._fresh(old, now) and not _newer(state, old.state):
                 self._rejected["out_of_order"] += 1
                 return
             self._latest[key_id] = _Entry(state, now)
             self._received["state"] += 1
         self._run_user(callback, state)
+
+    def _fresh(self, entry: _Entry, now: float) -> bool:
+        """Whether a stored state is fresh at ``now``: sent and received within ``max_age_s``
+        (False for a NaN ``now``). :meth:`peers_snapshot` returns exactly the fresh ones."""
+        age = self.max_age_s
+        return now - entry.state.send_time_s <= age and now - entry.received_s <= age
 
     def peers_snapshot(self, now_s: float | None = None) -> dict[int, VehicleState]:
         """Latest state of each peer that is fresh: ``now_s - send_time_s <= max_age_s`` (``now_s``
@@ -515,13 +559,8 @@ class SwarmBus:
         bus's clock; guards against a sender's clock running ahead). A peer whose
         liveliness token went away is removed at once (with :meth:`subscribe_liveliness`)."""
         now = self._clock() if now_s is None else float(now_s)
-        age = self.max_age_s
         with self._lock:
-            return {
-                vid: e.state
-                for vid, e in self._latest.items()
-                if now - e.state.send_time_s <= age and now - e.received_s <= age
-            }
+            return {vid: e.state for vid, e in self._latest.items() if self._fresh(e, now)}
 
     # ------------------------------------------------------------------ detections
     def subscribe_detections(
@@ -531,10 +570,18 @@ class SwarmBus:
         *,
         include_local: bool = False,
         wanted: Callable[[int], bool] | None = None,
+        check_time: bool = False,
     ) -> None:
         """``callback(batch)`` (on a zenoh thread) for every valid detection batch: of one
         vehicle's sensor (``vehicle_id``, e.g. this vehicle's simulated sensor), or of all.
-        Own-session puts are skipped unless ``include_local``.
+        Own-session puts are skipped unless ``include_local``. Empty batches (a sensor's
+        heartbeat) are valid and delivered like any other.
+
+        ``check_time``: the batches' ``t_s`` is swarm time on the bus's clock; a batch stamped
+        more than ``max_future_s`` ahead of ``clock()`` is rejected (``future``), one older than
+        ``max_age_s`` (``stale``); a NaN clock rejects nothing. Off by default for subscribers
+        whose batches are stamped on another time base (a simulator's sim time); a flying
+        companion turns it on.
 
         ``wanted(sensor_id)``, asked before a batch is decoded (the sensor's id is in the key):
         False skips it unparsed and counts it in ``received["detections_skipped"]``. With it a
@@ -550,7 +597,7 @@ class SwarmBus:
         def on_sample(sample: zenoh.Sample) -> None:
             t0 = time.thread_time()
             try:
-                self._on_detections(sample, callback, wanted)
+                self._on_detections(sample, callback, wanted, check_time)
             except Exception:
                 self._reject("callback_error", "detections handler")
                 log.exception("bus detections handler")
@@ -564,6 +611,7 @@ class SwarmBus:
         sample: zenoh.Sample,
         callback: DetectionsCallback,
         wanted: Callable[[int], bool] | None = None,
+        check_time: bool = False,
     ) -> None:
         key = str(sample.key_expr)
         if sample.kind != zenoh.SampleKind.PUT:
@@ -582,9 +630,21 @@ class SwarmBus:
         if batch.vehicle_id != key_id:
             self._reject("id_mismatch", key)
             return
+        if check_time and (reason := self._time_reject(batch.t_s)) is not None:
+            self._reject(reason, key)
+            return
         with self._lock:
             self._received["detections"] += 1
         self._run_user(callback, batch)
+
+    def _time_reject(self, t_s: float) -> str | None:
+        """``future``, ``stale`` or None (acceptable) for a stamp ``t_s`` on the bus's clock."""
+        now = self._clock()
+        if t_s > now + self.max_future_s:
+            return "future"
+        if now - t_s > self.max_age_s:
+            return "stale"
+        return None
 
     # ------------------------------------------------------------------ liveliness
     def subscribe_liveliness(

@@ -33,7 +33,7 @@ Messages (sizes in bytes):
       2   2  u16      vehicle_id (the sensing vehicle)
       4   2  u16      count K
       6   2  u16      reserved, 0
-      8   8  f64      t_s (time stamp of the detections, s: sim time or wall clock)
+      8   8  f64      t_s (time stamp of the detections: swarm time, Unix s)
     record k (56 bytes, at 16 + 56 k)
       0  24  3 x f64  position_enu_m (measured centre)
      24   4  i32      obstacle id (-1: unknown)
@@ -173,7 +173,7 @@ class Mode(enum.IntEnum):
 
 
 class Health(enum.IntFlag):
-    """Health bits of a vehicle (u16 on the wire; bits 7..15 reserved, must be 0)."""
+    """Health bits of a vehicle (u16 on the wire; bits 10..15 reserved, must be 0)."""
 
     NONE = 0
     LINK_OK = 1 << 0  # MAVLink link to the autopilot is up
@@ -183,6 +183,9 @@ class Health(enum.IntFlag):
     AVOIDING = 1 << 4  # obstacle avoidance is shaping the command
     IN_FORMATION = 1 << 5  # VRB formation control active
     POSITION_OK = 1 << 6  # the autopilot's position estimate is valid
+    YIELDED = 1 << 7  # the pilot, the GCS or a failsafe has the vehicle: not a formation member
+    FAILSAFE = 1 << 8  # the autopilot reports a failsafe (HEARTBEAT system_status critical)
+    SENSOR_LOST = 1 << 9  # the obstacle sensor went quiet
 
 
 _HEALTH_MASK = int(
@@ -193,6 +196,9 @@ _HEALTH_MASK = int(
     | Health.AVOIDING
     | Health.IN_FORMATION
     | Health.POSITION_OK
+    | Health.YIELDED
+    | Health.FAILSAFE
+    | Health.SENSOR_LOST
 )
 
 
@@ -489,7 +495,9 @@ class DetectionBatch:
 
     Attributes:
         vehicle_id: the sensing vehicle, 0..65534.
-        t_s: time stamp of the detections, s (sim time or wall clock), >= 0.
+        t_s: time stamp of the detections, s, >= 0: the swarm time (the autopilots' Unix
+            time) of the measurement, which a companion checks against its own swarm clock
+            (:meth:`companion.bus.SwarmBus.subscribe_detections`, ``check_time``).
         ids: (K,) int64 obstacle ids, -1 where the sensor cannot tell.
         position_enu_m: (K, 3) measured centres, ENU, m.
         semi_axes_m: (K, 3) ellipsoid semi-axes, m, > 0.
@@ -571,8 +579,9 @@ class DetectionBatch:
     def to_detections(self) -> Detections:
         """As the simulator's :class:`sim_bridge.world.Detections` (quaternions -> matrices).
 
-        Feed the tracker with ``tracker.update(b.t_s, b.position_enu_m, ids=b.ids,
-        semi_axes=b.semi_axes_m, rotations=b.rotations())``.
+        Feed the tracker with ``tracker.update(b.t_s - epoch_s, b.position_enu_m, ids=b.ids,
+        semi_axes=b.semi_axes_m, rotations=b.rotations(), now=swarm_now - epoch_s)`` (mission
+        time; an empty batch, a sensor's heartbeat, just advances the tracker's time).
         """
         from sim_bridge.world import Detections
 

@@ -194,11 +194,13 @@ def test_stale_states_are_dropped_at_read_time(bus_factory):
 
 
 def test_receive_age_guards_against_a_clock_running_ahead(bus_factory):
+    """A sender 0.4 s ahead (within max_future_s 0.5; 100 s ahead is rejected as ``future``,
+    see below): its send-time age stays negative, so the receive age alone expires it."""
     a = bus_factory.bus(1, max_age_s=0.2)
     b = bus_factory.bus(2, connect=[a.endpoint])
     a.subscribe_states()
     assert publish_until(b, a, 2)
-    b.publish_state(make_state(2, 10_000, send_time_s=time.time() + 100.0))  # sender 100 s ahead
+    b.publish_state(make_state(2, 10_000, send_time_s=time.time() + 0.4))  # sender 0.4 s ahead
     assert wait_until(lambda: (s := a.peers_snapshot().get(2)) is not None and s.seq == 10_000)
     assert wait_until(lambda: 2 not in a.peers_snapshot(), 1.0)  # silent for 0.2 s: gone
 
@@ -514,3 +516,186 @@ def test_pull_mode_handles_samples_on_the_callers_thread(bus_factory):
     assert vehicle.poll() == 8
     assert vehicle.peers_snapshot()[2].seq == seq[0] + 29
     assert vehicle.rejected["ring_overflow"] == 1
+
+
+# ----------------------------------------------------------------------------- time and ordering
+FORGED_SEQ = 0xFFFFFFFF
+
+
+@pytest.fixture
+def own_buses():
+    """Buses a test opens itself (with arguments bus_factory does not pass on), closed after."""
+    made: list[SwarmBus] = []
+    yield made
+    for bus in made:
+        bus.close()
+
+
+class FakeClock:
+    """The swarm clock of a test (s), moved by hand."""
+
+    def __init__(self, t: float = 1024.0) -> None:
+        self.t = t
+
+    def __call__(self) -> float:
+        return self.t
+
+
+def handled(bus: SwarmBus) -> int:
+    """Samples a bus has dealt with: accepted or rejected."""
+    return bus.received["state"] + bus.received["detections"] + sum(bus.rejected.values())
+
+
+def deliver(pub: SwarmBus, sub: SwarmBus, state: VehicleState) -> None:
+    """Publish one state on ``pub`` and poll the pull-mode ``sub`` until it has been accepted
+    or rejected (loopback: about a millisecond)."""
+    n = handled(sub)
+    pub.publish_state(state)
+    assert wait_until(lambda: (sub.poll(), handled(sub) > n)[1], 3.0), "not delivered"
+
+
+def timed_pair(
+    bus_factory, own_buses: list, clock: FakeClock, **sub_kw
+) -> tuple[SwarmBus, SwarmBus]:
+    """An observer publisher (may publish any vehicle's state) and a pull-mode subscriber of
+    vehicle 1 on ``clock`` (``sub_kw`` go to :class:`SwarmBus`), states of vehicle 2 flowing:
+    the subscriber holds a fresh state of 2 stamped ``clock.t``."""
+    pub = bus_factory.bus(None)
+    sub = SwarmBus(
+        BusConfig(swarm=SWARM, connect=[pub.endpoint]), 1, clock=clock, pull=True, **sub_kw
+    )
+    own_buses.append(sub)
+    sub.subscribe_states()
+    seq = [0]
+
+    def step():
+        pub.publish_state(make_state(2, seq[0], send_time_s=clock.t))
+        seq[0] += 1
+        sub.poll()
+        return 2 in sub.peers_snapshot()
+
+    assert wait_until(step, 3.0, 0.02)
+    time.sleep(0.2)  # states of the handshake still on their way: handled now, not later
+    sub.poll()
+    return pub, sub
+
+
+def genuine_run(pub, sub, clock, n, step_s=0.0625, seq0=1000):
+    """``n`` genuine states of vehicle 2, one per ``step_s`` of the clock, each stamped with
+    the clock; returns, per state, (seconds since the run began, whether it was accepted)."""
+    out = []
+    t0 = clock.t
+    for k in range(1, n + 1):
+        clock.t = t0 + k * step_s
+        before = sub.received["state"]
+        deliver(pub, sub, make_state(2, seq0 + k, send_time_s=clock.t))
+        out.append((k * step_s, sub.received["state"] > before))
+    return out
+
+
+def test_a_far_future_forged_state_is_rejected_and_genuine_states_keep_arriving(
+    bus_factory, own_buses
+):
+    """Given a peer's states flowing, when a forged state of it with seq 0xFFFFFFFF and send
+    time 1e12 arrives, then it is rejected as ``future`` (never stored), and every later
+    genuine state is accepted and shown."""
+    clock = FakeClock()
+    pub, sub = timed_pair(bus_factory, own_buses, clock)
+    deliver(pub, sub, make_state(2, FORGED_SEQ, send_time_s=1e12))
+    assert sub.rejected["future"] == 1 and sub.peers_snapshot()[2].seq != FORGED_SEQ
+    run = genuine_run(pub, sub, clock, 5)
+    assert all(ok for _, ok in run) and sub.rejected["out_of_order"] == 0
+    assert sub.peers_snapshot()[2].seq == 1005
+
+
+@pytest.mark.parametrize(
+    ("max_future_s", "lead_s"),
+    [(0.5, 0.4375), (2.0, 1.9375)],  # stamps the future bound lets through; 2 s > max_age
+)
+def test_a_forged_state_with_a_plausible_stamp_locks_out_at_most_max_age_s(
+    bus_factory, own_buses, max_future_s, lead_s
+):
+    """Given a peer's states flowing (max_age_s 0.5), when a forged state with seq 0xFFFFFFFF
+    stamped ``lead_s`` ahead arrives, then genuine states are rejected for at most max_age_s
+    after it (fewer when their stamps overtake the forged one first), and every genuine state
+    after that is accepted: ordering never outlives the stored state's freshness."""
+    clock = FakeClock()
+    pub, sub = timed_pair(bus_factory, own_buses, clock, max_future_s=max_future_s)
+    deliver(pub, sub, make_state(2, FORGED_SEQ, send_time_s=clock.t + lead_s))
+    assert sub.rejected["future"] == 0 and sub.peers_snapshot()[2].seq == FORGED_SEQ
+    run = genuine_run(pub, sub, clock, 16)  # 1 s of genuine states, one per 1/16 s
+    locked = [t for t, ok in run if not ok]
+    assert locked and max(locked) <= sub.max_age_s  # there was a lock-out, and it was bounded
+    assert all(ok for t, ok in run if t > sub.max_age_s)
+    assert sub.rejected["out_of_order"] == len(locked)
+    assert sub.peers_snapshot()[2].seq == 1016
+
+
+def test_a_replayed_old_state_is_rejected_and_never_shown(bus_factory, own_buses):
+    """Given a peer's genuine states, when an older one of them is replayed, then it is
+    rejected as ``out_of_order`` while the newest is fresh; replayed after the peer fell
+    silent, it is not shown either (stale as it is), and the peer's next state is taken."""
+    clock = FakeClock()
+    pub, sub = timed_pair(bus_factory, own_buses, clock)
+    t0 = clock.t
+    genuine_run(pub, sub, clock, 4)
+    old = make_state(2, 1001, send_time_s=t0 + 0.0625)
+    deliver(pub, sub, old)
+    assert sub.rejected["out_of_order"] == 1 and sub.peers_snapshot()[2].seq == 1004
+    clock.t += 1.0  # the peer is silent for 1 s: its newest state is stale
+    deliver(pub, sub, old)
+    assert 2 not in sub.peers_snapshot()
+    deliver(pub, sub, make_state(2, 1005, send_time_s=clock.t))
+    assert sub.peers_snapshot()[2].seq == 1005
+
+
+def test_max_future_s_is_validated():
+    with pytest.raises(ValueError):
+        SwarmBus(BusConfig(swarm=SWARM), 1, max_future_s=float("nan"))
+    with pytest.raises(ValueError):
+        SwarmBus(BusConfig(swarm=SWARM), 1, max_future_s=-0.1)
+
+
+def a_batch(t_s: float, k: int = 1) -> DetectionBatch:
+    """A batch of vehicle 2's sensor with ``k`` detections (0: the sensor's heartbeat)."""
+    return DetectionBatch(
+        2,
+        t_s,
+        np.arange(k),
+        np.tile([1.0, 2.0, 3.0], (k, 1)),
+        np.ones((k, 3)),
+        np.tile([1.0, 0.0, 0.0, 0.0], (k, 1)),
+    )
+
+
+def test_time_checked_detections_reject_future_and_stale_batches(bus_factory, own_buses):
+    """Given a subscription with ``check_time`` on the bus clock (max_age_s and max_future_s
+    0.5), when batches stamped now, 1 s ahead, 1 s old and an empty one (a heartbeat) stamped
+    now arrive, then the future and the stale ones are rejected and counted, the others
+    delivered; a subscription without ``check_time`` takes them all."""
+    clock = FakeClock()
+    pub, sub = timed_pair(bus_factory, own_buses, clock)
+    checked: list[DetectionBatch] = []
+    unchecked: list[DetectionBatch] = []
+    sub.subscribe_detections(checked.append, vehicle_id=2, check_time=True)
+    sub.subscribe_detections(unchecked.append, vehicle_id=2)
+    assert wait_until(lambda: (pub.publish_detections(a_batch(clock.t)), sub.poll(), checked)[2])
+    time.sleep(0.2)  # the handshake's batches still on their way
+    sub.poll()
+    checked.clear()
+    unchecked.clear()
+    rejected0 = sub.rejected
+    batches = [
+        a_batch(clock.t),
+        a_batch(clock.t + 1.0),
+        a_batch(clock.t - 1.0),
+        a_batch(clock.t, 0),
+    ]
+    for b in batches:
+        n = handled(sub)
+        pub.publish_detections(b)
+        assert wait_until(lambda n=n: (sub.poll(), handled(sub) >= n + 2)[1], 3.0)
+    assert [b.t_s - clock.t for b in checked] == [0.0, 0.0] and [len(b) for b in checked] == [1, 0]
+    assert len(unchecked) == 4
+    new = {k: v - rejected0[k] for k, v in sub.rejected.items() if v != rejected0[k]}
+    assert new == {"future": 1, "stale": 1}

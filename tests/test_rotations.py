@@ -28,6 +28,7 @@ from companion.guidance.rotations import (
     quat_to_dcm,
     quat_to_dcm_i2b,
     quat_to_euler,
+    yaw_from_quat,
     rotation_from_yaw,
     skew,
     wrap_angle,
@@ -206,3 +207,12 @@ def test_skew_and_wrap():
 def test_zero_quaternion_rejected():
     with pytest.raises(ValueError):
         quat_normalize([0.0, 0.0, 0.0, 0.0])
+
+
+def test_yaw_from_quat_inverts_quat_from_yaw_and_ignores_tilt():
+    for yaw in np.linspace(-3.1, 3.1, 13):
+        assert yaw_from_quat(quat_from_yaw(yaw)) == pytest.approx(yaw, abs=1e-12)
+    # a 10 deg roll does not change the heading of a frame yawed by 0.7 rad
+    roll = quat_from_axis_angle([1.0, 0.0, 0.0], np.radians(10.0))
+    q = quat_multiply(quat_from_yaw(0.7), roll)
+    assert yaw_from_quat(q) == pytest.approx(0.7, abs=1e-12)

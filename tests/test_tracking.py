@@ -329,3 +329,160 @@ def test_update_without_returning_tracks_changes_nothing_else():
     np.testing.assert_array_equal(ta.positions, tb.positions)
     np.testing.assert_array_equal(ta.position_covariances, tb.position_covariances)
     assert a.rejected == b.rejected and a.rejected["out_of_order"] == 2
+
+
+# ----------------------------------------------------------------------------- time bounds
+def track_genuine(tr, t0, n, dt=0.05, now_lead_s=0.0, p=(0.0, 0.0, 20.0)):
+    """``n`` detections of obstacle 4 at rest at ``p``, stamped t0 + k dt, with ``now`` that
+    time plus ``now_lead_s``; returns how many were absorbed (its n_updates grew)."""
+    absorbed = 0
+    for k in range(n):
+        t = t0 + k * dt
+        before = int(tr.tracks_at(t).n_updates[tr.tracks_at(t).ids == 4].sum())
+        ts = tr.update(t, np.array([p]), ids=[4], now=t + now_lead_s)
+        absorbed += int(ts.n_updates[ts.ids == 4].sum()) > before
+    return absorbed
+
+
+def test_a_future_stamped_batch_is_refused_and_tracking_goes_on():
+    """Given a tracked obstacle, when one batch stamped 1000 s ahead of ``now`` arrives, then
+    it is refused as ``future`` (no track, time unchanged) and every later genuine batch is
+    absorbed; without ``now`` the same batch would have locked out the rest of the mission."""
+    tr = ObstacleTracker()
+    assert track_genuine(tr, 0.0, 10) == 10
+    ts = tr.update(1000.0, np.array([[50.0, 0.0, 20.0]]), ids=[9], now=0.5)
+    assert tr.rejected["future"] == 1 and ts.ids.tolist() == [4] and tr.latest_time_s == 0.45
+    assert track_genuine(tr, 0.5, 40) == 40
+    assert tr.rejected["out_of_order"] == 0
+    legacy = ObstacleTracker()
+    track_genuine(legacy, 0.0, 10)
+    legacy.update(1000.0, np.array([[50.0, 0.0, 20.0]]), ids=[9])  # no now: accepted
+    for k in range(10):
+        legacy.update(0.5 + 0.05 * k, np.array([[0.0, 0.0, 20.0]]), ids=[4])
+    assert legacy.rejected["out_of_order"] == 10
+
+
+def test_a_stamp_within_the_future_bound_locks_out_at_most_max_future_s():
+    """Given ``max_future_s`` 0.5, when a batch stamped 0.4 s ahead of ``now`` is accepted,
+    then genuine batches stamped before it are out of order, and those after it are absorbed
+    again: at most 0.4 s of them are lost."""
+    tr = ObstacleTracker(TrackerConfig(max_future_s=0.5))
+    track_genuine(tr, 0.0, 10)
+    tr.update(0.9, np.array([[50.0, 0.0, 20.0]]), ids=[9], now=0.5)
+    assert tr.rejected["future"] == 0 and tr.latest_time_s == 0.9
+    absorbed = track_genuine(tr, 0.5, 20)  # stamped 0.5 .. 1.45
+    lost = tr.rejected["out_of_order"]
+    assert lost == 8 and absorbed == 12  # 0.5 .. 0.85 lost (0.4 s), 0.9 .. 1.45 absorbed
+
+
+def test_future_stamps_accepted_without_now_are_forgotten_once_now_is_given():
+    """Given a batch stamped 1e6 s accepted by a call without ``now`` (the genuine track went
+    with it: stale at 1e6 s), when the next call passes ``now``, then the forged track is
+    forgotten and the genuine batches are absorbed again."""
+    tr = ObstacleTracker()
+    track_genuine(tr, 0.0, 5)
+    tr.update(1e6, np.array([[50.0, 0.0, 20.0]]), ids=[9])
+    assert tr.latest_time_s == 1e6 and tr.tracks_at(1e6).ids.tolist() == [9]
+    assert track_genuine(tr, 0.25, 5) == 5
+    assert tr.tracks_at(0.45).ids.tolist() == [4] and len(tr) == 1
+    assert tr.latest_time_s == 0.45 and tr.rejected["out_of_order"] == 0
+
+
+def test_a_nan_now_drops_the_batch_as_bad_time():
+    tr = ObstacleTracker()
+    tr.update(0.0, np.array([[0.0, 0.0, 20.0]]), now=math.nan)
+    assert tr.rejected["bad_time"] == 1 and len(tr) == 0 and tr.latest_time_s is None
+
+
+def test_empty_batches_advance_time_cleanly():
+    """Given a track, when only empty batches (the sensor's heartbeat, arrays of K = 0) come,
+    with ``now``, then nothing is rejected, time advances and the track coasts out."""
+    tr = ObstacleTracker(TrackerConfig(coast_timeout_s=1.0))
+    track_genuine(tr, 0.0, 5)
+    empty = dict(
+        ids=np.zeros(0, np.int64), semi_axes=np.zeros((0, 3)), rotations=np.zeros((0, 3, 3))
+    )
+    for k in range(1, 25):
+        t = 0.2 + 0.05 * k
+        ts = tr.update(t, np.zeros((0, 3)), **empty, now=t, return_tracks=(k == 1))
+        if k == 1:
+            assert ts.ids.tolist() == [4]
+    tr.update(1.5, Detections(np.zeros((0, 3)), **empty), now=1.5)  # the same, as Detections
+    assert sum(tr.rejected.values()) == 0
+    assert tr.latest_time_s == 1.5 and len(tr) == 0  # last detection at 0.2: deleted at 1.25
+
+
+# ----------------------------------------------------------------------------- sizes and floods
+def test_claimed_sizes_beyond_the_bound_or_not_positive_are_rejected():
+    """Given max_obstacle_radius_m 10, when detections claim a 1 km, a 0 m and a negative
+    semi-axis, then each is dropped as ``oversized`` (no track); a 10 m one is tracked."""
+    tr = ObstacleTracker()
+    z = np.array([[0.0, 0.0, 20.0], [30.0, 0.0, 20.0], [60.0, 0.0, 20.0], [90.0, 0.0, 20.0]])
+    axes = [[1000.0, 1.0, 1.0], [1.0, 0.0, 1.0], [1.0, 1.0, -2.0], [10.0, 10.0, 10.0]]
+    ts = tr.update(0.0, z, ids=[1, 2, 3, 4], semi_axes=axes)
+    assert tr.rejected["oversized"] == 3 and ts.ids.tolist() == [4]
+    np.testing.assert_array_equal(ts.semi_axes[0], [10.0, 10.0, 10.0])
+    ts = tr.update(0.05, z[:1], semi_axes=axes[:1])  # anonymous: the same
+    assert tr.rejected["oversized"] == 4 and ts.ids.tolist() == [4]
+    small = ObstacleTracker(TrackerConfig(max_obstacle_radius_m=2.0))
+    assert len(small.update(0.0, z[:1], semi_axes=[[3.0, 1.0, 1.0]])) == 0
+    assert small.rejected["oversized"] == 1
+
+
+def test_the_association_gate_does_not_grow_with_the_claimed_size():
+    """Given a track, when an anonymous detection 3 m away claims a 9 m obstacle, then it opens
+    a new track: the gate stays ``gate_max_m`` (2 m) whatever the size."""
+    tr = ObstacleTracker()
+    tr.update(0.0, np.array([[0.0, 0.0, 20.0]]), semi_axes=[[9.0, 9.0, 9.0]])
+    ts = tr.update(0.05, np.array([[3.0, 0.0, 20.0]]), semi_axes=[[9.0, 9.0, 9.0]])
+    assert len(ts) == 2 and ts.n_updates.tolist() == [1, 1]
+
+
+def grid(n, spacing_m=3.0):
+    """``n`` points on a square grid ``spacing_m`` apart (beyond the 2 m gate), z = 20 m."""
+    side = math.ceil(math.sqrt(n))
+    k = np.arange(n)
+    return np.stack([spacing_m * (k % side), spacing_m * (k // side), np.full(n, 20.0)], axis=1)
+
+
+def test_ten_thousand_anonymous_detections_cost_a_bounded_update():
+    """Given a tracked obstacle with an id, when one batch brings it and 10,000 anonymous
+    detections (twice), then at most ``max_anonymous_tracks`` anonymous tracks exist, the
+    identified obstacle is still tracked, and every dropped detection is counted."""
+    cfg = TrackerConfig()
+    tr = ObstacleTracker(cfg)
+    flood = grid(10_000) + [1000.0, 0.0, 0.0]
+    z = np.concatenate([[[0.0, 0.0, 20.0]], flood])
+    ids = np.concatenate([[4], np.full(10_000, -1)])
+    cap, n_anon = cfg.max_detections_per_update, cfg.max_anonymous_tracks
+    for k in range(2):
+        ts = tr.update(0.05 * k, z, ids=ids, now=0.05 * k)
+        assert len(tr) == len(ts) == 1 + n_anon and np.sum(ts.ids < 0) == n_anon
+        assert tr.rejected["overflow"] == (k + 1) * (10_001 - cap)
+        assert tr.rejected["track_limit"] == (k + 1) * (cap - 1 - n_anon)
+    assert ts.n_updates[ts.ids == 4].tolist() == [2]
+    assert ts.n_updates[ts.ids < 0].tolist() == [2] * n_anon  # the same 16, matched again
+
+
+def test_identified_tracks_are_capped_and_the_pools_are_separate():
+    """Given max_identified_tracks 8, when 20 new ids arrive, then 8 tracks open (12
+    ``track_limit``), and an anonymous obstacle still gets its own track."""
+    tr = ObstacleTracker(TrackerConfig(max_identified_tracks=8))
+    z = np.concatenate([grid(20), [[-50.0, 0.0, 20.0]]])
+    ts = tr.update(0.0, z, ids=[*range(20), -1])
+    assert ts.ids.tolist() == [-1, *range(8)] and tr.rejected["track_limit"] == 12
+
+
+def test_new_config_bounds_are_validated():
+    with pytest.raises(ValueError):
+        TrackerConfig(gate_max_m=7.0)  # beyond max_gate_m (6 m)
+    assert TrackerConfig(gate_max_m=7.0, max_gate_m=8.0).gate_max_m == 7.0
+    for bad in (
+        dict(max_future_s=math.nan),
+        dict(max_obstacle_radius_m=0.0),
+        dict(max_detections_per_update=0),
+        dict(max_anonymous_tracks=2.5),
+        dict(max_identified_tracks=True),
+    ):
+        with pytest.raises(ValueError):
+            TrackerConfig(**bad)

@@ -306,7 +306,7 @@ ODD_VALUES = [
     (1.0, 0.0, 0.0, 0.0),
     (1.0, 2.0, 3.0),
     np.array([1.0, math.nan, 0.0]),
-    1 << 7,
+    1 << 10,
     9,
     "x",
 ]
@@ -382,7 +382,7 @@ def test_state_rejects_out_of_range_fields():
     assert reason(decode_state, patched(data, 92, "f", -0.1)) == "range"
     assert reason(decode_state, patched(data, 64, "f", 0.0)) == "bad_quat"  # zero quaternion
     assert reason(decode_state, patched(data, 64, "f", 2.0)) == "bad_quat"
-    assert reason(decode_state, patched(data, 96, "H", 1 << 7)) == "bad_flags"
+    assert reason(decode_state, patched(data, 96, "H", 1 << 10)) == "bad_flags"
     assert reason(decode_state, patched(data, 98, "B", 7)) == "bad_mode"
     assert decode_state(patched(data, 4, "I", wire.SEQ_MAX)).seq == wire.SEQ_MAX
 
@@ -635,3 +635,35 @@ def test_codec_speed():
         decode_detections(db)
     t_det = (time.perf_counter() - t0) / 200
     assert t_dec < 500e-6 and t_enc < 100e-6 and t_det < 2e-3, (t_enc, t_dec, t_det)
+
+
+# ----------------------------------------------------------------------------- batch bounds
+def test_max_detections_is_the_limit_both_ways():
+    """Given batches of exactly MAX_DETECTIONS and one more, then the first encodes and decodes
+    (57 kB) and the second is refused as ``count`` by the constructor and the decoder, even
+    with a body of the matching length."""
+    k = wire.MAX_DETECTIONS
+    data = encode_detections(a_batch(k))
+    assert len(data) == wire.detection_batch_size(k) and len(decode_detections(data)) == k
+    longer = patched(data + data[16 : 16 + 56], 4, "H", k + 1)
+    assert len(longer) == wire.detection_batch_size(k + 1)
+    assert reason(decode_detections, longer) == "count"
+
+
+def test_an_empty_batch_feeds_the_tracker_cleanly():
+    """Given an empty batch (the sensor's heartbeat) off the wire, when it is fed to the tracker
+    as documented, then nothing is rejected and the tracker's time advances."""
+    empty = DetectionBatch(2, 1.7e9 + 3.0, [], np.zeros((0, 3)), np.zeros((0, 3)), np.zeros((0, 4)))
+    batch = decode_detections(encode_detections(empty))
+    epoch = 1.7e9
+    tracker = ObstacleTracker()
+    tracks = tracker.update(
+        batch.t_s - epoch,
+        batch.position_enu_m,
+        ids=batch.ids,
+        semi_axes=batch.semi_axes_m,
+        rotations=batch.rotations(),
+        now=batch.t_s - epoch + 0.01,
+    )
+    assert len(tracks) == 0 and tracker.latest_time_s == 3.0
+    assert sum(tracker.rejected.values()) == 0

@@ -23,6 +23,8 @@ All functions broadcast over leading axes: a quaternion argument is ``(..., 4)``
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
@@ -132,6 +134,13 @@ def quat_from_yaw(yaw: ArrayLike) -> Array:
     half = 0.5 * _f(yaw)
     z = np.zeros_like(half)
     return np.stack([np.cos(half), z, z, np.sin(half)], axis=-1)
+
+
+def yaw_from_quat(q_wxyz: ArrayLike) -> float:
+    """Heading [rad] of one attitude quaternion ``(w, x, y, z)``: the yaw of its z-y-x Euler
+    angles (the inverse of :func:`quat_from_yaw` for a level attitude)."""
+    w, x, y, z = (float(v) for v in np.asarray(q_wxyz, dtype=float).reshape(4))
+    return math.atan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
 
 
 def rotation_from_yaw(yaw: ArrayLike) -> Array:

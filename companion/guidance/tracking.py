@@ -28,11 +28,20 @@ Track ids: a detection's own id (>= 0) becomes its track's id; tracks opened by 
 detections get negative ids (-1, -2, ... never reused), so the two kinds never collide.
 
 Size/shape (``semi_axes``, ``rotations``) is carried through unfiltered: the latest finite value
-wins. Bad values never raise inside the tracker: non-finite detections, duplicate ids and batches
-stamped earlier than the latest accepted batch are dropped and counted in :attr:`rejected` (arrays
-of the wrong shape are a programming error and do raise). A batch should hold at most one
-detection per obstacle: two anonymous detections of one obstacle in one batch open a second track
-(several sensors seeing one obstacle at one instant: one batch each, same ``t_s``, is fine).
+wins. Bad values never raise inside the tracker: non-finite detections, claimed sizes beyond
+``max_obstacle_radius_m``, duplicate ids, batches stamped earlier than the latest accepted batch
+or (given the caller's ``now``) beyond ``now + max_future_s`` are dropped and counted in
+:attr:`rejected` (arrays of the wrong shape are a programming error and do raise). A batch should
+hold at most one detection per obstacle: two anonymous detections of one obstacle in one batch
+open a second track (several sensors seeing one obstacle at one instant: one batch each, same
+``t_s``, is fine).
+
+Bounded cost, whatever arrives: an update considers at most ``max_detections_per_update`` valid
+detections (the rest: ``overflow``), and new tracks open only while there are fewer than
+``max_identified_tracks`` (id >= 0) and ``max_anonymous_tracks`` (id -1) of each kind (the
+detections refused one: ``track_limit``), so association is at most a (tracks x detections)
+assignment of bounded size and the per-track work of an update is bounded too. The screening of
+the input (finite, sizes, duplicate ids) is vectorised over every detection given.
 """
 
 from __future__ import annotations
@@ -54,7 +63,17 @@ CHI2_3DOF_1E6 = 30.665
 _H = np.hstack([np.eye(3), np.zeros((3, 3))])
 
 #: Keys of :attr:`ObstacleTracker.rejected`.
-REJECT_REASONS = ("non_finite", "non_finite_shape", "duplicate_id", "out_of_order", "bad_time")
+REJECT_REASONS = (
+    "non_finite",
+    "non_finite_shape",
+    "oversized",
+    "duplicate_id",
+    "overflow",
+    "track_limit",
+    "out_of_order",
+    "future",
+    "bad_time",
+)
 
 
 @dataclass(frozen=True)
@@ -79,7 +98,30 @@ class TrackerConfig:
             in a thousand - at 20 Hz a spurious duplicate track every ~50 s per obstacle, which
             then competes for the obstacle's detections. The Euclidean gate bounds it anyway.
         gate_max_m: Euclidean gate on the innovation, m (caps the gate of uncertain tracks).
+            It does not depend on the obstacles' claimed sizes; it must not exceed
+            ``max_gate_m``.
         coast_timeout_s: a track without detections for longer than this is deleted, s.
+        max_gate_m: the largest ``gate_max_m`` accepted, m. Default 6 m: the smallest extent of
+            the default sensing cylinder (radius 10 m, half height 3 m: 6 m tall). A gate as
+            large as the sensing region would let one track take any anonymous detection its
+            sensor reports; a companion passes ``2 * min(radius_m, half_height_m)`` of its
+            vehicle's sensing cylinder.
+        max_future_s: with the caller's present time (``update(now=...)``), batches stamped
+            more than this after it are rejected (``future``), s (default 0.5: the scenario's
+            ``safety.max_future_s``).
+        max_obstacle_radius_m: the largest semi-axis a detection may claim, m (the scenario's
+            ``sensing.max_obstacle_radius_m``, default 10): larger claims, and semi-axes <= 0,
+            drop the detection (``oversized``).
+        max_detections_per_update: valid detections considered per update (in batch order;
+            the rest are dropped as ``overflow``). Default 256: the busiest scenario has 4
+            obstacles, seen by each near sensor; 256 is an order of magnitude over a swarm's
+            shared view and bounds the assignment at ``(tracks x 256)``.
+        max_identified_tracks: tracks of detections with an id (>= 0), at most. Default 64.
+        max_anonymous_tracks: tracks opened by anonymous detections (id -1), at most. Default
+            16: 4x the obstacles of the busiest scenario (an anonymous obstacle may briefly
+            hold two tracks); beyond it a flood of anonymous detections only costs the
+            assignment, never more tracks. The two pools are separate, so a flood of one kind
+            cannot keep the other out.
     """
 
     measurement_std_m: float = 0.05
@@ -88,6 +130,12 @@ class TrackerConfig:
     gate_chi2: float = CHI2_3DOF_1E6
     gate_max_m: float = 2.0
     coast_timeout_s: float = 1.0
+    max_gate_m: float = 6.0
+    max_future_s: float = 0.5
+    max_obstacle_radius_m: float = 10.0
+    max_detections_per_update: int = 256
+    max_identified_tracks: int = 64
+    max_anonymous_tracks: int = 16
 
     def __post_init__(self) -> None:
         for name in (
@@ -97,10 +145,22 @@ class TrackerConfig:
             "gate_chi2",
             "gate_max_m",
             "coast_timeout_s",
+            "max_gate_m",
+            "max_future_s",
+            "max_obstacle_radius_m",
         ):
             value = getattr(self, name)
             if not (math.isfinite(value) and value > 0.0):
                 raise ValueError(f"TrackerConfig.{name} must be finite and > 0, got {value}")
+        if self.gate_max_m > self.max_gate_m:
+            raise ValueError(
+                f"TrackerConfig.gate_max_m ({self.gate_max_m}) exceeds max_gate_m "
+                f"({self.max_gate_m})"
+            )
+        for name in ("max_detections_per_update", "max_identified_tracks", "max_anonymous_tracks"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+                raise ValueError(f"TrackerConfig.{name} must be an integer >= 1, got {value}")
 
 
 @dataclass(frozen=True)
@@ -213,10 +273,14 @@ class ObstacleTracker:
     # ------------------------------------------------------------------ queries
     @property
     def rejected(self) -> dict[str, int]:
-        """Counts of dropped input, by reason (a copy): ``non_finite`` detections,
-        ``non_finite_shape`` (position kept, shape ignored), ``duplicate_id`` (later duplicates
-        in one batch), ``out_of_order`` detections (batch older than the latest accepted one),
-        ``bad_time`` batches (non-finite ``t_s``)."""
+        """Counts of dropped input, by reason (a copy; keys :data:`REJECT_REASONS`). Per
+        detection: ``non_finite`` (position), ``non_finite_shape`` (position kept, shape
+        ignored), ``oversized`` (a semi-axis > ``max_obstacle_radius_m`` or <= 0: dropped),
+        ``duplicate_id`` (later duplicates in one batch), ``overflow`` (beyond
+        ``max_detections_per_update``), ``track_limit`` (would open a track beyond
+        ``max_identified_tracks`` / ``max_anonymous_tracks``), ``out_of_order`` (batch older
+        than the latest accepted one). Per batch (empty ones included): ``future`` (stamped
+        beyond ``now + max_future_s``), ``bad_time`` (non-finite ``t_s`` or ``now``)."""
         return dict(self._rejected)
 
     @property
@@ -274,6 +338,7 @@ class ObstacleTracker:
         semi_axes: ArrayLike | None = None,
         rotations: ArrayLike | None = None,
         *,
+        now: float | None = None,
         return_tracks: bool = True,
     ) -> TrackSet | None:
         """Absorb one batch of detections stamped ``t_s`` (s); return the tracks at ``t_s``
@@ -282,10 +347,18 @@ class ObstacleTracker:
 
         ``detections`` is a :class:`Detections`, or a bare (K, 3) position array (m) with the
         optional ``ids`` (K,), ``semi_axes`` (K, 3) m and ``rotations`` (K, 3, 3) given as
-        keywords. An empty batch just advances time (coasting, deleting stale tracks). Several
-        batches may carry the same ``t_s`` (e.g. one per vehicle's sensor); a batch stamped
-        earlier than the latest accepted one is dropped whole (counted per detection as
-        ``out_of_order``).
+        keywords. An empty batch (K = 0, a sensor's heartbeat) just advances time (coasting,
+        deleting stale tracks). Several batches may carry the same ``t_s`` (e.g. one per
+        vehicle's sensor); a batch stamped earlier than the latest accepted one is dropped whole
+        (counted per detection as ``out_of_order``).
+
+        ``now``: the caller's present time on the clock of ``t_s`` (a companion: its mission
+        time). Given, a batch stamped after ``now + max_future_s`` is dropped whole (``future``),
+        so the ordering above can lock out later batches by at most ``max_future_s``; and if the
+        latest accepted time is itself beyond that bound (stamped before ``now`` was passed, or
+        the caller's clock stepped back), the tracks updated beyond it are forgotten and ordering
+        restarts from the rest. A NaN ``now`` drops the batch (``bad_time``). Without ``now``
+        nothing bounds the future: a flying caller always passes it.
         """
         if isinstance(detections, Detections):
             det = detections
@@ -294,23 +367,75 @@ class ObstacleTracker:
         z = np.asarray(det.positions, dtype=float).reshape(-1, 3)
         k = z.shape[0]
         t_s = float(t_s)
-        if not math.isfinite(t_s):
-            self._rejected["bad_time"] += 1
-            if not return_tracks:
-                return None
-            return self.tracks_at(self._t_latest_s if self._t_latest_s is not None else 0.0)
-        if self._t_latest_s is not None and t_s < self._t_latest_s:
-            self._rejected["out_of_order"] += k
-            return self.tracks_at(self._t_latest_s) if return_tracks else None
+        now = None if now is None else float(now)
+        if now is not None and math.isfinite(now):
+            self._forget_beyond(now + self.config.max_future_s)
+        reason = self._time_reason(t_s, now)
+        if reason is not None:
+            self._rejected[reason] += k if reason == "out_of_order" else 1
+            return self._current() if return_tracks else None
 
+        ids, axes, rots, shape_ok, keep = self._screen(det, z)
+
+        # Delete stale tracks before association, then predict the rest to t_s.
+        timeout = self.config.coast_timeout_s
+        for tid in [tid for tid, tr in self._tracks.items() if t_s - tr.last_update_s > timeout]:
+            del self._tracks[tid]
+        for tr in self._tracks.values():
+            self._predict_track(tr, t_s)
+
+        matched = self._match(z, ids, keep)
+        self._absorb(t_s, z, matched, np.flatnonzero(keep), axes, rots, shape_ok)
+        self._t_latest_s = t_s
+        return self.tracks_at(t_s) if return_tracks else None
+
+    # ------------------------------------------------------------------ internals
+    def _current(self) -> TrackSet:
+        """The tracks at the latest accepted time (0 before any): what a dropped batch returns."""
+        return self.tracks_at(self._t_latest_s if self._t_latest_s is not None else 0.0)
+
+    def _time_reason(self, t_s: float, now: float | None) -> str | None:
+        """Why a batch stamped ``t_s`` is dropped whole (a :data:`REJECT_REASONS` key), or None
+        (``now``: the caller's present time, or None)."""
+        if not math.isfinite(t_s) or (now is not None and not math.isfinite(now)):
+            return "bad_time"
+        if now is not None and t_s > now + self.config.max_future_s:
+            return "future"
+        if self._t_latest_s is not None and t_s < self._t_latest_s:
+            return "out_of_order"
+        return None
+
+    def _forget_beyond(self, bound: float) -> None:
+        """If the latest accepted time is after ``bound`` (it came from the future of the
+        caller's present), delete the tracks updated after ``bound`` and take the latest time
+        from the others, so that ordering is never held against a future stamp."""
+        if self._t_latest_s is None or self._t_latest_s <= bound:
+            return
+        for tid in [tid for tid, tr in self._tracks.items() if tr.last_update_s > bound]:
+            del self._tracks[tid]
+        self._t_latest_s = max((tr.last_update_s for tr in self._tracks.values()), default=None)
+
+    def _screen(
+        self, det: Detections, z: FloatArray
+    ) -> tuple[IntArray, FloatArray, FloatArray, NDArray[np.bool_], NDArray[np.bool_]]:
+        """Ids, shapes and the mask of the detections to use (vectorised, every one counted):
+        finite position, a size within bounds, first of its id, within the per-update cap."""
+        k = z.shape[0]
         ids = (
             np.full(k, -1, dtype=np.int64)
             if det.ids is None
             else np.asarray(det.ids).astype(np.int64).reshape(k)
         )
-        axes, rots, shape_ok = self._shapes(det, k)
         keep = np.all(np.isfinite(z), axis=1)
         self._rejected["non_finite"] += int(np.count_nonzero(~keep))
+        axes, rots, shape_ok = self._shapes(det, k)
+        with np.errstate(invalid="ignore"):  # NaN: not oversized, a non-finite shape
+            bad_size = np.any((axes <= 0.0) | (axes > self.config.max_obstacle_radius_m), axis=1)
+        bad_size &= keep
+        self._rejected["oversized"] += int(np.count_nonzero(bad_size))
+        keep &= ~bad_size
+        if det.semi_axes is not None or det.rotations is not None:
+            self._rejected["non_finite_shape"] += int(np.count_nonzero(~shape_ok & keep))
         # Duplicate ids inside one batch: the first one counts.
         known = ids >= 0
         _, first = np.unique(ids[known & keep], return_index=True)
@@ -320,41 +445,14 @@ class ObstacleTracker:
         dup[cand[first]] = False
         self._rejected["duplicate_id"] += int(np.count_nonzero(dup))
         keep &= ~dup
+        # At most max_detections_per_update of the valid ones, in batch order.
+        over = np.flatnonzero(keep)[self.config.max_detections_per_update :]
+        keep[over] = False
+        self._rejected["overflow"] += int(over.size)
+        return ids, axes, rots, shape_ok, keep
 
-        # Delete stale tracks before association, then predict the rest to t_s.
-        timeout = self.config.coast_timeout_s
-        for tid in [tid for tid, tr in self._tracks.items() if t_s - tr.last_update_s > timeout]:
-            del self._tracks[tid]
-        for tr in self._tracks.values():
-            self._predict_track(tr, t_s)
-
-        matched: dict[int, int] = {}  # detection index -> track id
-        for d in np.flatnonzero(keep & known):
-            matched[int(d)] = int(ids[d])
-        anon = np.flatnonzero(keep & ~known)
-        taken = set(matched.values())
-        free_tracks = [tid for tid in sorted(self._tracks) if tid not in taken]
-        if anon.size and free_tracks:
-            for d, tid in self._associate(z[anon], free_tracks):
-                matched[int(anon[d])] = tid
-
-        for d in np.flatnonzero(keep):
-            d = int(d)
-            tid = matched.get(d)
-            if tid is not None and tid in self._tracks:
-                tr = self._tracks[tid]
-                tr.kf.update(z[d].reshape(3, 1), R=self._r)
-                tr.last_update_s = t_s
-                tr.n_updates += 1
-            else:
-                tr = self._new_track(z[d], t_s, tid)
-            if shape_ok[d]:
-                tr.semi_axes, tr.rotation, tr.has_shape = axes[d].copy(), rots[d].copy(), True
-        self._t_latest_s = t_s
-        return self.tracks_at(t_s) if return_tracks else None
-
-    # ------------------------------------------------------------------ internals
     def _shapes(self, det: Detections, k: int) -> tuple[FloatArray, FloatArray, NDArray[np.bool_]]:
+        """Semi-axes (K, 3), rotations (K, 3, 3) and whether both are finite (K,)."""
         axes = np.full((k, 3), np.nan)
         rots = np.broadcast_to(np.eye(3), (k, 3, 3)).copy()
         ok = np.zeros(k, dtype=bool)
@@ -365,13 +463,57 @@ class ObstacleTracker:
         if det.rotations is not None:
             rots = np.asarray(det.rotations, dtype=float).reshape(k, 3, 3)
         ok = np.all(np.isfinite(axes), axis=1) & np.all(np.isfinite(rots), axis=(1, 2))
-        pos_ok = np.all(np.isfinite(np.asarray(det.positions, dtype=float).reshape(k, 3)), axis=1)
-        self._rejected["non_finite_shape"] += int(np.count_nonzero(~ok & pos_ok))
         return axes, rots, ok
+
+    def _match(self, z: FloatArray, ids: IntArray, keep: NDArray[np.bool_]) -> dict[int, int]:
+        """Detection index -> track id: by id (a new id maps to a track not yet open), then
+        the anonymous ones by gated global nearest neighbour among the remaining tracks."""
+        known = ids >= 0
+        matched = {int(d): int(ids[d]) for d in np.flatnonzero(keep & known)}
+        anon = np.flatnonzero(keep & ~known)
+        taken = set(matched.values())
+        free_tracks = [tid for tid in sorted(self._tracks) if tid not in taken]
+        if anon.size and free_tracks:
+            for d, tid in self._associate(z[anon], free_tracks):
+                matched[int(anon[d])] = tid
+        return matched
+
+    def _absorb(
+        self,
+        t_s: float,
+        z: FloatArray,
+        matched: dict[int, int],
+        rows: IntArray,
+        axes: FloatArray,
+        rots: FloatArray,
+        shape_ok: NDArray[np.bool_],
+    ) -> None:
+        """Each detection ``rows[i]`` updates its matched track, or opens a new one while its
+        kind (anonymous or identified) has room (else ``track_limit``)."""
+        n_anon = sum(1 for tid in self._tracks if tid < 0)
+        room = {
+            True: self.config.max_anonymous_tracks - n_anon,
+            False: self.config.max_identified_tracks - (len(self._tracks) - n_anon),
+        }
+        for d in rows.tolist():
+            tid = matched.get(d)
+            tr = self._tracks.get(tid) if tid is not None else None
+            if tr is not None:
+                tr.kf.update(z[d].reshape(3, 1), R=self._r)
+                tr.last_update_s = t_s
+                tr.n_updates += 1
+            elif room[tid is None] > 0:
+                room[tid is None] -= 1
+                tr = self._new_track(z[d], t_s, tid)
+            else:
+                self._rejected["track_limit"] += 1
+                continue
+            if shape_ok[d]:
+                tr.semi_axes, tr.rotation, tr.has_shape = axes[d].copy(), rots[d].copy(), True
 
     def _predict_track(self, tr: _Track, t_s: float) -> None:
         dt = t_s - tr.t_state_s
-        if dt > 0.0:
+        if dt != 0.0:  # < 0 only after _forget_beyond: back to t_s (covariance still grows)
             tr.kf.predict(F=transition(dt), Q=process_noise(dt, self.config.accel_psd_m2ps3))
             tr.t_state_s = t_s
 

@@ -1,0 +1,335 @@
+"""The companion process against a scripted autopilot (tests/scripted_autopilot.py): who has the
+vehicle, stale data, lossy links. In-process and deterministic: one manual clock drives the
+autopilot, the companion's link and its swarm clock; each test flies ``Companion.tick`` by hand,
+given/when/then, as PX4's unit tests do on an injected clock. No Zenoh (the bus's own checks are
+in test_bus.py); the obstacle sensor's batches go in through the bus's callback."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+
+import numpy as np
+import pytest
+from scripted_autopilot import ScriptedAutopilot
+
+from companion import wire
+from companion.app import Companion, CompanionConfig
+from companion.authority import Authority
+from companion.scenario import load_scenario, scenario_from_dict
+
+DO_SET_MODE, NAV_TAKEOFF, NAV_LAND, ARM = 176, 22, 21, 400
+#: mission time 0 comes this long after the autopilot booted (the clock syncs before)
+EPOCH_AFTER_BOOT_S = 5.0
+MISSION = {"takeoff_at_s": 1.0, "offboard_at_s": 6.0, "trajectory_at_s": 9.0, "land_at_s": 30.0}
+
+
+class Rig:
+    """A companion (vehicle 0) flying against a scripted autopilot on a shared manual clock."""
+
+    def __init__(
+        self,
+        tmp_path,
+        flavour="px4",
+        *,
+        mission=None,
+        safety=None,
+        epoch_after_boot_s=EPOCH_AFTER_BOOT_S,
+        **cfg,
+    ):
+        self.ap = ScriptedAutopilot(flavour, system_id=1, seed=cfg.pop("seed", 0))
+        self.ap.drop_in = cfg.pop("drop_in", 0.0)
+        self.ap.drop_out = cfg.pop("drop_out", 0.0)
+        base = load_scenario("single_figure_eight")
+        raw = dict(base.raw, mission=mission or MISSION, safety=safety or {})
+        raw["vehicle"] = base.raw["vehicle"]
+        sc = scenario_from_dict(raw, path=base.path)
+        if "setpoint_mode" in cfg:
+            sp = dataclasses.replace(sc.setpoints, mode=cfg.pop("setpoint_mode"))
+            sc = dataclasses.replace(sc, setpoints=sp)
+        self.sc = sc
+        self.out = tmp_path
+        self.epoch = ScriptedAutopilot.UNIX_AT_BOOT_S + epoch_after_boot_s
+        self.comp = Companion(
+            CompanionConfig(
+                scenario=sc,
+                vehicle_id=0,
+                fc=self.ap.connection,
+                epoch_s=self.epoch,
+                bus=None,
+                out_dir=tmp_path,
+                clock=self.ap.clock,
+                **cfg,
+            )
+        )
+        self.link = self.comp.link
+        assert self.ap.handshake(self.link)
+        self.comp.prepare()
+        assert self.ap.pump(self.link, 10.0, until=lambda: self.comp.clock.synced)
+        self.tick_s = self.comp.tick_s
+
+    def fly(self, seconds: float, until=None, each=None) -> bool:
+        """Tick the companion for up to ``seconds`` of clock time (the autopilot steps between
+        ticks); stop early once ``until()`` holds (returns whether it did)."""
+        for _ in range(round(seconds / self.tick_s)):
+            self.ap.step(self.tick_s)
+            if each is not None:
+                each()
+            self.comp.tick()
+            if until is not None and until():
+                return True
+        return until is None
+
+    def fly_to(self, tau_s: float, **kw) -> None:
+        self.fly(tau_s - self.comp.tau(), **kw)
+
+    def events(self, kind: str | None = None) -> list[dict]:
+        self.comp._events.flush()
+        lines = (self.out / "vehicle_0.events.jsonl").read_text().splitlines()
+        evs = [json.loads(x) for x in lines]
+        return [e for e in evs if kind is None or e["event"] == kind]
+
+    def commands(self, cmd: int, first_only: bool = True) -> list:
+        """The autopilot's received commands with that id (first transmissions only)."""
+        return [
+            c
+            for c in self.ap.commands
+            if c.command == cmd and (c.confirmation == 0 or not first_only)
+        ]
+
+    def engaged(self) -> None:
+        """Given: the vehicle took off and flies the trajectory under guidance."""
+        self.fly_to(MISSION["trajectory_at_s"] + 1.0)
+        assert self.comp.authority.state is Authority.ENGAGED
+        assert self.ap.mode == ("OFFBOARD" if self.ap.flavour == "px4" else "GUIDED")
+
+    def close(self) -> None:
+        self.comp.close()
+        self.ap.close()
+
+
+@pytest.fixture
+def rig(tmp_path, request):
+    rigs = []
+
+    def make(*args, **kw):
+        r = Rig(tmp_path / f"r{len(rigs)}", *args, **kw)
+        rigs.append(r)
+        return r
+
+    yield make
+    for r in rigs:
+        r.close()
+
+
+HOLD = {"px4": "AUTO.LOITER", "ardupilot": "LOITER"}
+OURS = {"px4": "OFFBOARD", "ardupilot": "GUIDED"}
+LAND = {"px4": "AUTO.LAND", "ardupilot": "LAND"}
+
+
+@pytest.mark.parametrize("flavour", ["px4", "ardupilot"])
+def test_a_pilot_switch_to_hold_is_left_alone_until_handed_back(rig, flavour):
+    r = rig(flavour)
+    r.engaged()
+    # when the pilot (RC or GCS) selects Hold mid-mission
+    r.ap.pilot_set_mode(HOLD[flavour])
+    n_mode = len(r.commands(DO_SET_MODE))
+    r.fly(5.0)
+    # then the vehicle stays in Hold: no mode request, and the pilot's GCS is told why
+    assert r.ap.mode == HOLD[flavour]
+    assert len(r.commands(DO_SET_MODE)) == n_mode
+    assert r.comp.authority.state is Authority.YIELDED
+    assert any("yielded to " + HOLD[flavour] in t for t in r.ap.statustexts)
+    [ev] = r.events("authority_yielded")
+    assert ev["from"] == "engaged"
+    # when the pilot hands back (selects OFFBOARD/GUIDED again)
+    here = r.ap.position_enu_m.copy()
+    n_sp = len(r.ap.setpoints)
+    r.ap.pilot_set_mode(OURS[flavour])
+    r.fly(0.2)
+    # then guidance resumes from where the vehicle is: the first setpoints start at it
+    assert r.comp.authority.state is Authority.ENGAGED
+    assert any("handed back" in t for t in r.ap.statustexts)
+    first = r.ap.setpoints[n_sp]
+    sp_enu = np.array([first.y, first.x, -first.z])
+    assert np.linalg.norm(sp_enu - here) < 0.6  # the shaper's leash, not the slot 10 m away
+
+
+@pytest.mark.parametrize("flavour", ["px4", "ardupilot"])
+def test_a_vehicle_landed_by_the_gcs_stays_on_the_ground(rig, flavour):
+    r = rig(flavour)
+    r.engaged()
+    n_arm = len(r.commands(ARM))
+    # when the GCS lands it mid-mission and it disarms on the ground
+    r.ap.pilot_set_mode(LAND[flavour])
+    assert r.fly(20.0, until=lambda: not r.ap.armed)
+    # then the companion never arms it again, to the end of the mission
+    r.fly_to(MISSION["land_at_s"] + 5.0)
+    assert not r.ap.armed and r.ap.on_ground
+    assert len(r.commands(ARM)) == n_arm
+    assert len(r.commands(NAV_TAKEOFF)) == 1  # the one of the take-off window
+    assert r.comp.authority.state is Authority.GROUNDED
+    assert r.commands(NAV_LAND) == []  # yielded: no LAND of its own either
+
+
+def test_px4_takes_off_to_the_scenario_altitude(rig):
+    r = rig("px4", mission=MISSION | {"takeoff_altitude_m": 4.0})
+    r.fly_to(MISSION["offboard_at_s"] - 0.5)
+    assert r.ap.param("MIS_TAKEOFF_ALT") == pytest.approx(4.0)
+    assert r.ap.position_enu_m[2] == pytest.approx(4.0, abs=0.05)
+
+
+def test_the_land_phase_sends_land_until_acknowledged_once(rig):
+    r = rig("px4")
+    r.engaged()
+    r.ap.unanswered_commands.add(NAV_LAND)  # the first LANDs are lost
+    r.fly_to(MISSION["land_at_s"] + 1.0)
+    assert r.ap.mode == "OFFBOARD" and len(r.commands(NAV_LAND, first_only=False)) >= 2
+    r.ap.unanswered_commands.discard(NAV_LAND)
+    assert r.fly(30.0, until=lambda: r.comp.done)
+    assert not r.ap.armed
+    # one LAND command: retransmitted under the command protocol until its ACK, then no more
+    assert len(r.commands(NAV_LAND)) == 1
+    assert [e["result"] for e in r.events("land_ack")] == [0]
+
+
+def test_no_land_command_when_yielded_in_the_land_phase(rig):
+    r = rig("px4")
+    r.engaged()
+    r.ap.pilot_set_mode("AUTO.LOITER")
+    r.fly_to(MISSION["land_at_s"] + 5.0)
+    assert r.commands(NAV_LAND) == [] and r.ap.mode == "AUTO.LOITER"
+
+
+def test_engaging_gives_up_when_the_mode_never_comes(rig):
+    r = rig("px4", safety={"engage_attempts": 3, "engage_retry_s": 1.0})
+    r.ap.unanswered_commands.add(DO_SET_MODE)
+    # each request is retried under the command protocol (6 tries, 0.5 s apart) before the next
+    assert r.fly(30.0, until=lambda: r.comp.authority.state is Authority.GAVE_UP)
+    assert len(r.commands(DO_SET_MODE)) == 3
+    n = len(r.ap.commands)
+    r.fly(5.0)
+    assert any("gave up" in t for t in r.ap.statustexts)
+    assert all(c.command != DO_SET_MODE for c in r.ap.commands[n:])
+
+
+def test_a_late_start_does_not_take_off(rig):
+    r = rig("px4", epoch_after_boot_s=-10.0)  # mission time 10 s at start: form-up
+    r.fly(3.0)  # the vehicle on the ground
+    assert r.comp.authority.state is Authority.GROUNDED
+    assert r.commands(ARM) == [] and not r.ap.armed
+
+
+def test_frozen_telemetry_stops_the_setpoints_and_the_failsafe_has_the_last_word(rig):
+    r = rig("px4")
+    r.engaged()
+    # when LOCAL_POSITION_NED stops while heartbeats go on
+    r.ap.freeze_telemetry(True)
+    n_sp = len(r.ap.setpoints)
+    r.fly(0.5)
+    # then the setpoints stop within the state-age bound (0.2 s) plus a tick
+    assert len(r.ap.setpoints) - n_sp <= round(0.22 / r.tick_s) + 1
+    assert r.events("state_stale")
+    # and the autopilot's offboard-loss failsafe takes over (COM_OF_LOSS_T): latched yielded
+    assert r.fly(3.0, until=lambda: r.ap.mode == "AUTO.LOITER")
+    assert r.fly(1.5, until=lambda: r.comp.authority.state is Authority.YIELDED)
+    # when the telemetry comes back, the companion does not take the vehicle back
+    r.ap.freeze_telemetry(False)
+    r.fly(3.0)
+    assert r.events("state_fresh") and r.ap.mode == "AUTO.LOITER"
+
+
+def test_stale_telemetry_resumes_by_itself_while_still_in_offboard(rig):
+    r = rig("px4")
+    r.engaged()
+    r.ap.freeze_telemetry(True)
+    r.fly(0.4)  # shorter than COM_OF_LOSS_T: still in OFFBOARD
+    r.ap.freeze_telemetry(False)
+    n_sp = len(r.ap.setpoints)
+    r.fly(1.0)
+    assert r.ap.mode == "OFFBOARD" and r.comp.authority.guiding
+    assert len(r.ap.setpoints) - n_sp >= round(0.9 / r.tick_s)
+
+
+def test_a_lost_link_publishes_nothing_and_commands_nothing(rig):
+    r = rig("px4")
+    r.engaged()
+    r.ap.silence(True)
+    n_cmd = len(r.ap.commands)
+    r.fly(5.0)
+    assert r.events("link_lost")
+    r.ap.silence(False)
+    r.fly(3.0)
+    # the failsafe took the vehicle while the link was down: it stays the pilot's
+    assert r.ap.mode == "AUTO.LOITER" and r.comp.authority.state is Authority.YIELDED
+    assert all(c.command != DO_SET_MODE for c in r.ap.commands[n_cmd:])
+
+
+@pytest.mark.parametrize("loss", [0.05, 0.20])
+def test_a_whole_mission_over_a_lossy_link(rig, loss):
+    """5 % and 20 % of the datagrams lost both ways (seeded): take-off, engagement and landing
+    still happen, every stream request is applied and every command callback fires once."""
+    r = rig("px4", seed=3, drop_in=loss, drop_out=loss)
+    r.fly_to(MISSION["trajectory_at_s"] + 1.0)
+    assert r.comp.authority.state is Authority.ENGAGED
+    requested = {m for m, _ in r.ap.interval_requests}
+    assert {32, 2, 31, 245} <= requested
+    assert r.fly(40.0, until=lambda: r.comp.done)
+    assert not r.ap.armed
+    assert r.link.callback_errors == 0
+    acks = [e["event"] for e in r.events() if e["event"].endswith("_ack")]
+    assert acks.count("land_ack") == 1 and acks.count("arm_ack") == 1
+
+
+def test_sensor_loss_holds_where_the_vehicle_is_and_resumes(rig):
+    r = rig("px4", sensor_watch=True)
+
+    def heartbeat():  # the simulator's sensor: an empty batch every tick
+        if beating:
+            t = r.comp.swarm_now()
+            r.comp._on_detections(
+                wire.DetectionBatch(0, t, [], np.zeros((0, 3)), np.zeros((0, 3)), np.zeros((0, 4)))
+            )
+
+    beating = True
+    r.fly_to(MISSION["trajectory_at_s"] + 1.0, each=heartbeat)
+    assert r.comp.authority.guiding and not r.comp._sensor_lost
+    beating = False
+    r.fly(0.6, each=heartbeat)
+    assert r.events("sensor_lost") and any("sensor lost: hold" in t for t in r.ap.statustexts)
+    held = r.ap.setpoints[-1]
+    r.fly(1.0, each=heartbeat)
+    last = r.ap.setpoints[-1]
+    assert (last.x, last.y, last.z) == (held.x, held.y, held.z)  # one fixed position
+    beating = True
+    r.fly(0.5, each=heartbeat)
+    assert r.events("sensor_back")
+    assert (r.ap.setpoints[-1].x, r.ap.setpoints[-1].y) != (held.x, held.y)
+
+
+def test_ardupilot_attitude_thrust_sets_guid_options_first(rig):
+    r = rig("ardupilot", setpoint_mode="attitude_thrust")
+    r.fly(1.0)
+    assert r.ap.param("GUID_OPTIONS") & 8
+    assert [e["thrust_is_thrust"] for e in r.events("guid_options")] == [True]
+
+
+def test_a_restarted_companion_keeps_the_latch(rig, tmp_path):
+    r = rig("px4")
+    r.engaged()
+    r.ap.pilot_set_mode("AUTO.LOITER")
+    r.fly(0.5)
+    saved = json.loads((r.out / "vehicle_0.authority.json").read_text())
+    assert saved["state"] == "yielded"
+    r.comp.close()
+    # a new process of the same mission, same output folder: still hands off
+    r.comp = Companion(dataclasses.replace(r.comp.cfg))
+    r.link = r.comp.link
+    assert r.comp.authority.state is Authority.YIELDED
+    assert r.ap.handshake(r.link)
+    r.comp.prepare()
+    assert r.ap.pump(r.link, 10.0, until=lambda: r.comp.clock.synced)
+    n = len(r.ap.commands)
+    r.fly(5.0)
+    assert all(c.command != DO_SET_MODE for c in r.ap.commands[n:])
+    assert r.ap.mode == "AUTO.LOITER"
