@@ -22,7 +22,9 @@ sensing region, a message from another system) is rejected and counted, and the 
 flying.
 
 Outputs in ``--out``: ``vehicle_<id>.tlog`` (MAVLink, both directions),
-``vehicle_<id>.events.jsonl`` (structured events), ``vehicle_<id>.ticks.npz`` (per-tick records).
+``vehicle_<id>.events.jsonl`` (structured events), ``vehicle_<id>.ticks.<n>.npz`` (per-tick
+records in 10 s chunks: :func:`companion.records.read_ticks` joins them). All are appended to by a
+restarted process, never truncated.
 """
 
 from __future__ import annotations
@@ -68,6 +70,7 @@ from companion.guidance.rotations import quat_to_dcm, yaw_from_quat
 from companion.guidance.setpoints import SETPOINT_MODES, SetpointShaper
 from companion.guidance.tracking import ObstacleTracker, TrackerConfig
 from companion.mission import Membership, MissionTimeline, Phase, formation_reference
+from companion.records import TickRecorder
 from companion.scenario import Scenario, load_scenario
 
 log = logging.getLogger("flowswarm.companion")
@@ -226,7 +229,7 @@ class Companion:
         self._lock = threading.Lock()
         self._stop = threading.Event()
         self._seq = 0
-        self._records: dict[str, list] = collections.defaultdict(list)
+        self._records: TickRecorder | None = None  # opened with the output files below
         self._requested: dict[str, float] = {}
         self.done = False
         self._t_start = time.monotonic()
@@ -266,8 +269,9 @@ class Companion:
             state=latched,
             flown=flown,
         )
-        self._events = open(f"{stem}.events.jsonl", "w", encoding="utf-8")  # noqa: SIM115
-        self._ticks_path = Path(f"{stem}.ticks.npz")
+        # appended, never truncated: a restarted process adds to its predecessor's records
+        self._events = open(f"{stem}.events.jsonl", "a", encoding="utf-8")  # noqa: SIM115
+        self._records = TickRecorder(stem, clock=cfg.clock)  # vehicle_<id>.ticks.<n>.npz
         self.link = AutopilotLink(
             cfg.fc,
             target_system=self.vid + 1,
@@ -496,6 +500,7 @@ class Companion:
                         self.event("error", message=f"tick: {type(exc).__name__}: {exc}")
                 self._records["tick_ms"].append((time.perf_counter() - t0) * 1e3)
                 self._records["late_ms"].append(max(lateness, 0.0) * 1e3)
+                self._records.maybe_flush()
                 k += 1
             return 0
         except LinkError as exc:
@@ -531,13 +536,7 @@ class Companion:
             self._events.close()
 
     def _save_records(self) -> None:
-        arrays = {}
-        for k, v in self._records.items():
-            try:
-                arrays[k] = np.asarray(v, dtype=float)
-            except (TypeError, ValueError):
-                continue
-        np.savez_compressed(self._ticks_path, **arrays)
+        self._records.flush()
 
     # --- one tick ----------------------------------------------------------------------------
     def _once(self, key: str, period_s: float = 2.0) -> bool:

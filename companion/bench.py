@@ -744,6 +744,7 @@ def _stack_shares(
 
     from companion.config import CONFIG_DIR
     from companion.launcher import Launch
+    from companion.records import read_ticks
 
     d = yaml.safe_load((CONFIG_DIR / "paper_delta_obstacles.yaml").read_text())
     d["vehicle"] = str(CONFIG_DIR / d.get("vehicle", "vehicles/quad_table2.yaml"))
@@ -770,8 +771,8 @@ def _stack_shares(
             b = {k: sum(_cpu_ticks(p) for p in v) for k, v in pids.items()}
             span = time.monotonic() - t0
         lates = []
-        for f in sorted(out.glob("vehicle_*.ticks.npz")):
-            rec = np.load(f)
+        for k in range(8):
+            rec = read_ticks(out / f"vehicle_{k}")
             if "late_ms" in rec:
                 lates.append(rec["late_ms"])
     return {k: 100.0 * (b[k] - a[k]) / hz / span for k in a}, lates

@@ -28,6 +28,7 @@ import numpy as np
 from companion.guidance.law import Formation
 from companion.guidance.setpoints import SETPOINT_MODES
 from companion.mission import MissionTimeline
+from companion.records import read_ticks, write_atomic
 from companion.scenario import Scenario, load_scenario
 
 #: Formation RMS error (m) below which the formation counts as re-formed (issue's criterion).
@@ -246,7 +247,7 @@ class Launch:
 
     # --- processes -----------------------------------------------------------------------------
     def _spawn(self, args: list[str], log_name: str) -> subprocess.Popen:
-        log = open(self.out / log_name, "w", encoding="utf-8")  # noqa: SIM115
+        log = open(self.out / log_name, "a", encoding="utf-8")  # noqa: SIM115 (a restart appends)
         self._logs.append(log)
         env = dict(os.environ, PYTHONUNBUFFERED="1", MAVLINK20="1")
         return subprocess.Popen(
@@ -479,10 +480,9 @@ def evaluate_run(sc: Scenario, out: Path, epoch: float, timeline: MissionTimelin
     lates = []
     rates = []
     for k in range(n):
-        path = out / f"vehicle_{k}.ticks.npz"
-        if not path.exists():
+        rec = read_ticks(out / f"vehicle_{k}")
+        if not rec:
             continue
-        rec = np.load(path)
         if "compute_ms" in rec:
             ticks.append(rec["compute_ms"])
         if "tick_ms" in rec:
@@ -663,7 +663,7 @@ def up(args: argparse.Namespace) -> int:
         return 2
     r["mission_completed"] = ok
     r["speed_factor"] = speed
-    (out / "results.json").write_text(json.dumps(r, indent=2) + "\n")
+    write_atomic(out / "results.json", json.dumps(r, indent=2) + "\n")
     print_results(r)
     print(f"\nresults.json and figures in {out}/", file=sys.stderr)
     return 0 if ok and r["collisions"] == 0 else 1

@@ -25,6 +25,7 @@ import yaml
 from companion.config import CONFIG_DIR
 from companion.guidance.setpoints import SETPOINT_MODES
 from companion.launcher import REFORM_THRESHOLD_M, Launch
+from companion.records import read_ticks
 
 pytestmark = pytest.mark.live
 
@@ -110,7 +111,7 @@ def test_single_vehicle_figure_eight(tmp_path, autopilot, speed):
     assert "SET_POSITION_TARGET_LOCAL_NED" in types  # what we sent is in the log too
     kinds = [e["event"] for e in _events(run, 0)]
     assert kinds[0] == "start" and "landed" in kinds and kinds[-1] == "stop"
-    ticks = np.load(run / "vehicle_0.ticks.npz")
+    ticks = read_ticks(run / "vehicle_0")
     assert ticks["position"].shape[1] == 3 and np.isfinite(ticks["compute_ms"]).all()
     assert (run / "trajectories.png").stat().st_size > 10_000
     _batch_agrees_with_live(path, res)

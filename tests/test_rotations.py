@@ -28,10 +28,10 @@ from companion.guidance.rotations import (
     quat_to_dcm,
     quat_to_dcm_i2b,
     quat_to_euler,
-    yaw_from_quat,
     rotation_from_yaw,
     skew,
     wrap_angle,
+    yaw_from_quat,
 )
 
 RNG = np.random.default_rng(1234)

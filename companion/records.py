@@ -1,0 +1,103 @@
+"""Records that survive the faults they record: atomic files and per-tick records in chunks.
+
+- :func:`write_atomic`: a file appears whole or not at all (a temporary file in the same folder,
+  flushed, then renamed over the target), so a crash never leaves a half-written results file.
+- :class:`TickRecorder`: a companion's per-tick records (``recorder["tau"].append(x)``), written
+  every ``chunk_s`` seconds to ``<stem>.ticks.<n>.npz``, each chunk atomically. Memory holds one
+  chunk; a SIGKILL loses at most the last ``chunk_s``; a restarted process goes on numbering
+  after the chunks already there, so nothing is overwritten.
+- :func:`read_ticks`: the chunks of a vehicle joined column by column, in order.
+"""
+
+from __future__ import annotations
+
+import collections
+import io
+import os
+import re
+from collections.abc import Callable
+from pathlib import Path
+
+import numpy as np
+
+CHUNK_S = 10.0
+
+
+def write_atomic(path: Path, data: str | bytes) -> None:
+    """Write ``data`` to ``path`` whole or not at all."""
+    path = Path(path)
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    with open(tmp, "wb") as f:
+        f.write(data.encode() if isinstance(data, str) else data)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+
+
+def _chunks(stem: Path) -> list[tuple[int, Path]]:
+    pat = re.compile(re.escape(stem.name) + r"\.ticks\.(\d+)\.npz$")
+    found = []
+    for p in stem.parent.glob(f"{stem.name}.ticks.*.npz"):
+        m = pat.match(p.name)
+        if m:
+            found.append((int(m.group(1)), p))
+    return sorted(found)
+
+
+class TickRecorder:
+    """Columns of per-tick values (``recorder[key].append(value)``), saved in chunks."""
+
+    def __init__(
+        self, stem: Path, chunk_s: float = CHUNK_S, clock: Callable[[], float] | None = None
+    ):
+        self.stem = Path(stem)
+        self.chunk_s = float(chunk_s)
+        self._clock = clock
+        self._columns: dict[str, list] = collections.defaultdict(list)
+        chunks = _chunks(self.stem)
+        self._next = chunks[-1][0] + 1 if chunks else 0
+        self._last_flush = clock() if clock is not None else 0.0
+
+    def __getitem__(self, key: str) -> list:
+        return self._columns[key]
+
+    def items(self):
+        return self._columns.items()
+
+    def maybe_flush(self) -> bool:
+        """Write a chunk if ``chunk_s`` of the clock has passed since the last one."""
+        if self._clock is None or self._clock() - self._last_flush < self.chunk_s:
+            return False
+        self.flush()
+        return True
+
+    def flush(self) -> None:
+        """Write what has been recorded since the last chunk (nothing if empty)."""
+        if self._clock is not None:
+            self._last_flush = self._clock()
+        arrays = {}
+        for k, v in self._columns.items():
+            if not v:
+                continue
+            try:
+                arrays[k] = np.asarray(v, dtype=float)
+            except (TypeError, ValueError):
+                continue
+        self._columns.clear()
+        if not arrays:
+            return
+        buf = io.BytesIO()
+        np.savez_compressed(buf, **arrays)
+        name = f"{self.stem.name}.ticks.{self._next}.npz"
+        write_atomic(self.stem.with_name(name), buf.getvalue())
+        self._next += 1
+
+
+def read_ticks(stem: Path) -> dict[str, np.ndarray]:
+    """Every chunk of ``<stem>.ticks.<n>.npz`` joined per column (empty if there is none)."""
+    parts: dict[str, list[np.ndarray]] = collections.defaultdict(list)
+    for _, path in _chunks(Path(stem)):
+        with np.load(path) as z:
+            for k in z.files:
+                parts[k].append(z[k])
+    return {k: np.concatenate(v) for k, v in parts.items()}

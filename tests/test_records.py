@@ -1,0 +1,55 @@
+"""Records that survive faults (companion.records): atomic files, per-tick records in chunks."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from companion.records import TickRecorder, read_ticks, write_atomic
+
+
+class Clock:
+    def __init__(self) -> None:
+        self.t = 100.0
+
+    def __call__(self) -> float:
+        return self.t
+
+
+def test_write_atomic_replaces_whole_and_leaves_no_temporary(tmp_path):
+    target = tmp_path / "results.json"
+    target.write_text("old")
+    write_atomic(target, '{"new": 1}\n')
+    assert target.read_text() == '{"new": 1}\n'
+    write_atomic(target, b"\x00\x01")
+    assert target.read_bytes() == b"\x00\x01"
+    assert [p.name for p in tmp_path.iterdir()] == ["results.json"]
+
+
+def test_a_killed_recorder_loses_at_most_one_chunk_and_a_restart_appends(tmp_path):
+    clock = Clock()
+    stem = tmp_path / "vehicle_0"
+    rec = TickRecorder(stem, chunk_s=10.0, clock=clock)
+    # given 25 s of ticks at 50 Hz, and the process killed (no flush at the end)
+    for k in range(1250):
+        clock.t += 0.02
+        rec["tau"].append(k * 0.02)
+        rec["position"].append(np.array([k, 0.0, 1.0]))
+        rec.maybe_flush()
+    saved = read_ticks(stem)
+    # then at least the first 15 s are on disk, whole, in order
+    assert saved["tau"].size >= 750 and saved["position"].shape == (saved["tau"].size, 3)
+    assert np.all(np.diff(saved["tau"]) > 0)
+    assert 1250 - saved["tau"].size <= 500  # at most the last 10 s lost
+    # when a new process of the same vehicle records more, nothing is overwritten
+    rec2 = TickRecorder(stem, chunk_s=10.0, clock=clock)
+    rec2["tau"].append(1000.0)
+    rec2.flush()
+    again = read_ticks(stem)
+    assert again["tau"].size == saved["tau"].size + 1 and again["tau"][-1] == 1000.0
+    assert not list(tmp_path.glob(".*.tmp"))
+
+
+def test_read_ticks_of_nothing_is_empty(tmp_path):
+    assert read_ticks(tmp_path / "vehicle_9") == {}
+    TickRecorder(tmp_path / "vehicle_9").flush()  # nothing recorded: no file
+    assert list(tmp_path.iterdir()) == []
