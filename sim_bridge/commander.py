@@ -28,7 +28,24 @@ PX4 flavour (``autopilot=12``), as PX4 v1.14+ commander/navigator behave (``User
   ``COM_OBL_RC_ACT`` 0/1/2 (Position/Altitude/Stabilized, which need RC the simulator does not
   have) and 5: Hold; 3: Return; 4: Land; 6 Terminate and 7 Disarm: motors off. A Hold failsafe
   switches to Land after ``SIM_OBL_LAND_T`` (sim only; < 0 never). The mode stays what the
-  failsafe chose when setpoints resume (PX4 changes the user intention).
+  failsafe chose when setpoints resume (PX4 changes the user intention);
+- battery, geofence and GCS link failsafes (``COM_LOW_BAT_ACT``, ``GF_ACTION``,
+  ``NAV_DLL_ACT``; see :mod:`sim_bridge.failsafe`): each engages once per episode (a warning
+  level reached, a breach, a link loss while armed and not excepted by ``COM_DLL_EXCEPT`` or
+  landing), only if worse than the failsafe already active; Return, Land and Descend first hold
+  ``COM_FAIL_ACT_T``; a Return while landing or returning is only a warning. The failsafe's
+  mode stays until the user changes mode or disarms (``ClearCondition::OnModeChangeOrDisarm``);
+- position estimate: after a GPS loss (fault injection) the position stays valid for
+  ``EKF2_NOAID_TOUT`` (EKF2 dead reckoning; the simulator flies on truth meanwhile), then every
+  mode that needs it (Hold, Takeoff, Land, Return, and OFFBOARD flown with position, velocity
+  or acceleration setpoints, which ``offboardCheck`` then counts as lost; attitude and rate
+  setpoints fly on) falls back to Descend (level attitude, ``MPC_LAND_SPEED`` down; HEARTBEAT
+  AUTO.LAND, PX4's "blind land": every fallback of a lost offboard signal ends there without a
+  position); changes into such modes are TEMPORARILY_REJECTED, arming too. When the position
+  comes back the vehicle returns to the mode it fell back from (a mode fallback clears with its
+  condition, unlike the failsafes above);
+- every failsafe queues a STATUSTEXT (:meth:`Commander.pop_messages`) and, while its mode is
+  active, makes HEARTBEAT.system_status CRITICAL.
 
 ArduCopter flavour (``autopilot=3``): boot STABILIZE(0), disarmed; modes GUIDED(4), LOITER(5),
 RTL(6), LAND(9); unknown or unsupported mode numbers, failed arming/takeoff: FAILED (ArduPilot's
@@ -37,6 +54,13 @@ acceleration and attitude setpoints time out after ``GUID_TIMEOUT`` (then hold t
 point). NAV_TAKEOFF needs GUIDED or LOITER, armed, landed and a positive altitude (param7,
 relative). LAND and RTL disarm on landing; ``DISARM_DELAY`` disarms on the ground otherwise.
 The simulator has no RC: STABILIZE in the air acts as a radio failsafe and switches to LAND.
+Failsafes (``BATT_FS_LOW_ACT``/``BATT_FS_CRT_ACT`` on ``BATT_LOW_MAH``/``BATT_CRT_MAH``,
+``FENCE_ENABLE``/``FENCE_TYPE``/``FENCE_ACTION``/``FENCE_ALT_MAX``/``FENCE_RADIUS``,
+``FS_GCS_ENABLE``/``FS_GCS_TIMEOUT`` on HEARTBEATs from ``SYSID_MYGCS``, ``FS_EKF_ACTION``/
+``FS_EKF_THRESH`` ``ARDUPILOT_EKF_CHECK_S`` after the position is lost, ``SIM_POS_LOSS_T``
+after a GPS loss): a landed vehicle is disarmed instead; LAND after a failsafe pauses
+``ARDUPILOT_LAND_PAUSE_S`` first; LAND flies without a position estimate (level, descending);
+STATUSTEXT ``"<kind> Failsafe"`` as ArduCopter's ``announce_failsafe``. No ``COM_FAIL_ACT_T``.
 
 Frames: ENU positions (m) relative to the simulator origin, the ground is ``z = 0``; yaw ENU.
 """
@@ -50,6 +74,32 @@ from enum import Enum, IntEnum
 import numpy as np
 
 from sim_bridge.dynamics import VehicleStateView
+from sim_bridge.failsafe import (
+    ARDUPILOT_EKF_CHECK_S,
+    ARDUPILOT_LAND_PAUSE_S,
+    CRITICAL,
+    DELAYABLE,
+    INFO,
+    NOTICE,
+    WARNING,
+    Action,
+    BatteryWarning,
+    Cause,
+    SimBattery,
+    ardupilot_battery_action,
+    ardupilot_ekf_action,
+    ardupilot_failsafe_text,
+    ardupilot_fence_action,
+    ardupilot_gcs_loss_action,
+    delayed_failsafe_text,
+    failsafe_text,
+    geofence_breach,
+    px4_battery_action,
+    px4_battery_warning_text,
+    px4_gcs_loss_action,
+    px4_geofence_action,
+    px4_geofence_texts,
+)
 from sim_bridge.flight_stack import (
     KIND_ATTITUDE,
     KIND_RATES,
@@ -117,6 +167,29 @@ class Mode(Enum):
     OFFBOARD = "offboard"  # PX4
     GUIDED = "guided"  # ArduCopter
     STABILIZE = "stabilize"  # ArduCopter
+    DESCEND = "descend"  # PX4 failsafe without a position estimate (HEARTBEAT: AUTO.LAND)
+
+
+class FailureUnit(IntEnum):
+    """MAVLink FAILURE_UNIT (MAV_CMD_INJECT_FAILURE param1), the units the simulator knows."""
+
+    SENSOR_GPS = 4
+    SYSTEM_BATTERY = 100
+    SYSTEM_RC_SIGNAL = 104
+    SYSTEM_MAVLINK_SIGNAL = 105
+
+
+class FailureType(IntEnum):
+    """MAVLink FAILURE_TYPE (MAV_CMD_INJECT_FAILURE param2)."""
+
+    OK = 0
+    OFF = 1
+    STUCK = 2
+    GARBAGE = 3
+    WRONG = 4
+    SLOW = 5
+    DELAYED = 6
+    INTERMITTENT = 7
 
 
 # MAV_MODE_FLAG bits
@@ -130,6 +203,7 @@ MAV_MODE_FLAG_SAFETY_ARMED = 128
 MAV_AUTOPILOT_ARDUPILOTMEGA = 3
 MAV_AUTOPILOT_PX4 = 12
 MAV_TYPE_QUADROTOR = 2
+MAV_TYPE_GCS = 6
 
 # PX4 custom main modes and AUTO sub modes (px4_custom_mode.h)
 PX4_MAIN_MANUAL = 1
@@ -158,9 +232,11 @@ _PX4_MODE_CODES: dict[Mode, tuple[int, int]] = {
     Mode.LAND: (PX4_MAIN_AUTO, PX4_SUB_AUTO_LAND),
     Mode.RTL: (PX4_MAIN_AUTO, PX4_SUB_AUTO_RTL),
     Mode.OFFBOARD: (PX4_MAIN_OFFBOARD, 0),
+    Mode.DESCEND: (PX4_MAIN_AUTO, PX4_SUB_AUTO_LAND),  # px4_custom_mode.h: Descend is AUTO.LAND
 }
 _PX4_MODE_NAMES = {Mode.HOLD: "AUTO.LOITER", Mode.TAKEOFF: "AUTO.TAKEOFF",
-                   Mode.LAND: "AUTO.LAND", Mode.RTL: "AUTO.RTL", Mode.OFFBOARD: "OFFBOARD"}
+                   Mode.LAND: "AUTO.LAND", Mode.RTL: "AUTO.RTL", Mode.OFFBOARD: "OFFBOARD",
+                   Mode.DESCEND: "DESCEND"}
 
 ARDUPILOT_MODES: dict[int, Mode] = {0: Mode.STABILIZE, 4: Mode.GUIDED, 5: Mode.HOLD,
                                     6: Mode.RTL, 9: Mode.LAND}
@@ -183,6 +259,20 @@ ARDUPILOT_TAKEOFF_DONE_M = 0.1
 #: Return mode: horizontal distance to home at which the descent starts, m.
 RTL_HOME_RADIUS_M = 1.0
 
+#: Modes that need a position estimate (PX4 ``mode_requirements``; ArduCopter lands without).
+_PX4_POSITION_MODES = frozenset({Mode.HOLD, Mode.TAKEOFF, Mode.LAND, Mode.RTL})
+_ARDUPILOT_POSITION_MODES = frozenset({Mode.GUIDED, Mode.HOLD, Mode.RTL})
+#: The mode each failsafe action flies.
+_ACTION_MODES = {Action.HOLD: Mode.HOLD, Action.RTL: Mode.RTL, Action.LAND: Mode.LAND,
+                 Action.DESCEND: Mode.DESCEND}
+#: Battery warning level -> failsafe cause.
+_BATTERY_CAUSES = {BatteryWarning.LOW: Cause.BATTERY_LOW,
+                   BatteryWarning.CRITICAL: Cause.BATTERY_CRITICAL,
+                   BatteryWarning.EMERGENCY: Cause.BATTERY_EMERGENCY}
+#: ArduCopter's announce_failsafe() names (a fence breach announces "Fence Breached" only).
+_ARDUPILOT_KINDS = {Cause.BATTERY_LOW: "Battery", Cause.BATTERY_CRITICAL: "Battery",
+                    Cause.GCS_LOSS: "GCS", Cause.POSITION_LOSS: "EKF"}
+
 
 @dataclass(frozen=True)
 class SetpointResult:
@@ -201,8 +291,10 @@ class Commander:
 
     Telemetry properties: :attr:`armed`, :attr:`custom_mode`, :attr:`base_mode`,
     :attr:`system_status`, :attr:`landed_state`, :attr:`mode_name`, :attr:`autopilot`,
-    :attr:`home_position_enu_m`; counters :attr:`rejected_setpoints`,
-    :attr:`ignored_setpoints`, :attr:`rejected_commands`, :attr:`last_reject_reason`.
+    :attr:`home_position_enu_m`, :attr:`failsafe`, :attr:`failsafe_cause`, :attr:`battery`,
+    :attr:`gps_ok`, :attr:`position_valid`; STATUSTEXTs from :meth:`pop_messages`; counters
+    :attr:`rejected_setpoints`, :attr:`ignored_setpoints`, :attr:`rejected_commands`,
+    :attr:`last_reject_reason`. Failsafe inputs: :meth:`on_heartbeat`, :meth:`inject_failure`.
     """
 
     def __init__(self, params: SimParams | None = None, flavour: str | None = None) -> None:
@@ -243,6 +335,7 @@ class Commander:
         self._ap_takeoff_active = False
         self._land_xy = np.zeros(2)
         self._land_yaw = 0.0
+        self._land_z = 0.0
         self._rtl_phase = "climb"
         self._rtl_alt = 0.0
         self._rtl_climb_xy = np.zeros(2)
@@ -250,6 +343,24 @@ class Commander:
 
         self._failsafe = False
         self._failsafe_since: float | None = None
+        self._failsafe_cause: Cause | None = None
+        self._failsafe_action = Action.NONE
+        self._pending: tuple[Action, Cause, float] | None = None  # delayed action, due time
+        self._fallback_from: tuple[Mode, bool, Cause | None, Action] | None = None
+        self._land_pause_until = -math.inf
+
+        # failsafe sources
+        self.battery = SimBattery(params)
+        self._now = 0.0
+        self._bat_reported = BatteryWarning.NONE
+        self._bat_at_arming = BatteryWarning.NONE
+        self._fence_breached = False
+        self._gps_lost_since: float | None = None
+        self._ekf_bad_since: float | None = None
+        self._gcs_heard_t: float | None = None
+        self._gcs_lost = False
+        self._dll_engaged = False
+        self._messages: list[tuple[int, str]] = []
 
         self.rejected_setpoints = 0
         self.ignored_setpoints = 0
@@ -271,6 +382,41 @@ class Commander:
     def failsafe(self) -> bool:
         """True while a failsafe chose the current mode (until a user mode change or disarm)."""
         return self._failsafe
+
+    @property
+    def failsafe_cause(self) -> Cause | None:
+        """What engaged the active failsafe (None without one)."""
+        return self._failsafe_cause if self._failsafe else None
+
+    @property
+    def gps_ok(self) -> bool:
+        """GPS data arrives (False after an injected GPS loss)."""
+        return self._gps_lost_since is None
+
+    @property
+    def position_valid(self) -> bool:
+        """The position estimate is valid at the latest :meth:`update`."""
+        return self.position_valid_at(self._now)
+
+    def position_valid_at(self, t_s: float) -> bool:
+        """Valid until the dead-reckoning time after a GPS loss has passed (PX4
+        ``EKF2_NOAID_TOUT``, ArduPilot ``SIM_POS_LOSS_T``)."""
+        if self._gps_lost_since is None:
+            return True
+        return t_s - self._gps_lost_since < self._dead_reckoning_s()
+
+    def _dead_reckoning_s(self) -> float:
+        if self._px4:
+            return int(self.params["EKF2_NOAID_TOUT"]) * 1e-6
+        return float(self.params["SIM_POS_LOSS_T"])
+
+    def pop_messages(self) -> list[tuple[int, str]]:
+        """STATUSTEXTs queued since the last call: ``(MAV_SEVERITY, text)``."""
+        out, self._messages = self._messages, []
+        return out
+
+    def _say(self, severity: int, text: str) -> None:
+        self._messages.append((int(severity), text))
 
     @property
     def landed(self) -> bool:
@@ -322,7 +468,8 @@ class Commander:
             return LandedState.ON_GROUND
         if (self._px4 and self._mode == Mode.TAKEOFF) or self._ap_takeoff_active:
             return LandedState.TAKEOFF
-        if self._mode == Mode.LAND or (self._mode == Mode.RTL and self._rtl_phase == "land"):
+        if self._mode in (Mode.LAND, Mode.DESCEND) or (
+                self._mode == Mode.RTL and self._rtl_phase == "land"):
             return LandedState.LANDING
         return LandedState.IN_AIR
 
@@ -352,6 +499,31 @@ class Commander:
         return self._sp_t is not None and (t_s - self._sp_t) < float(
             self.params["COM_OF_LOSS_T"])
 
+    def _offboard_available(self, t_s: float) -> bool:
+        """PX4 ``offboardCheck``: a fresh setpoint that the estimate can fly (trajectory
+        setpoints need the position estimate, attitude and rate setpoints do not)."""
+        return self._offboard_fresh(t_s) and self._mode_can_run(t_s, Mode.OFFBOARD)
+
+    def _needs_position(self, mode: Mode) -> bool:
+        if mode == Mode.OFFBOARD:
+            return self._sp is None or self._sp.kind == KIND_TRAJECTORY
+        return mode in (_PX4_POSITION_MODES if self._px4 else _ARDUPILOT_POSITION_MODES)
+
+    def _mode_can_run(self, t_s: float, mode: Mode) -> bool:
+        return self.position_valid_at(t_s) or not self._needs_position(mode)
+
+    def _mode_label(self, mode: Mode) -> str:
+        return (_PX4_MODE_NAMES if self._px4 else _ARDUPILOT_NAMES).get(mode, mode.value)
+
+    def _unavailable(self, t_s: float, mode: Mode) -> AckResult | None:
+        """The rejection of a change into ``mode`` while armed without the estimate it needs
+        (PX4 ``UserModeIntention::change`` -> TEMPORARILY_REJECTED; ArduCopter FAILED)."""
+        if not self._armed or self._mode_can_run(t_s, mode):
+            return None
+        fail = AckResult.TEMPORARILY_REJECTED if self._px4 else AckResult.FAILED
+        return self._ack(fail, f"Switching to {self._mode_label(mode)} is currently not "
+                               "available")
+
     def arm(self, t_s: float, force: bool = False) -> AckResult:
         """MAV_CMD_COMPONENT_ARM_DISARM param1=1 (``force``: param2 = 21196)."""
         if self._armed:
@@ -370,7 +542,13 @@ class Commander:
             elif self._mode not in (Mode.STABILIZE, Mode.GUIDED, Mode.HOLD):
                 return self._ack(AckResult.FAILED,
                                  f"arming denied: mode {self.mode_name} not armable")
+            if not self._mode_can_run(t_s, self._mode):
+                fail = AckResult.TEMPORARILY_REJECTED if self._px4 else AckResult.FAILED
+                return self._ack(fail, "arming denied: no position estimate")
+            if self._px4 and self.battery.level() >= BatteryWarning.CRITICAL:
+                return self._ack(AckResult.TEMPORARILY_REJECTED, "arming denied: low battery")
         self._armed = True
+        self._reset_failsafe_sources()
         self._arm_time = t_s
         self._have_taken_off = not self._landed
         self._landed_since = t_s if self._landed else None
@@ -390,10 +568,26 @@ class Commander:
         self._do_disarm()
         return AckResult.ACCEPTED
 
-    def _do_disarm(self) -> None:
-        self._armed = False
+    def _reset_failsafe_sources(self) -> None:
+        """At arming: every failsafe source starts a new episode (PX4 ``updateArmingState``)."""
+        self._bat_reported = BatteryWarning.NONE
+        self._bat_at_arming = self.battery.level()
+        self._fence_breached = False
+        self._dll_engaged = False
+        self._ekf_bad_since = None
+
+    def _clear_failsafe(self) -> None:
         self._failsafe = False
         self._failsafe_since = None
+        self._failsafe_cause = None
+        self._failsafe_action = Action.NONE
+        self._pending = None
+        self._fallback_from = None
+        self._land_pause_until = -math.inf
+
+    def _do_disarm(self) -> None:
+        self._armed = False
+        self._clear_failsafe()
         self._takeoff_target = None
         self._takeoff_alt_m = None
         self._ap_takeoff_active = False
@@ -408,6 +602,8 @@ class Commander:
         if self._px4:
             if alt is not None and alt <= 0.0:
                 return self._ack(AckResult.DENIED, "takeoff altitude must be above home")
+            if (rejected := self._unavailable(t_s, Mode.TAKEOFF)) is not None:
+                return rejected
             self._takeoff_alt_m = alt
             self._takeoff_target = None
             self._set_mode(Mode.TAKEOFF, user=True)
@@ -427,12 +623,17 @@ class Commander:
         return AckResult.ACCEPTED
 
     def land(self, t_s: float) -> AckResult:
-        """MAV_CMD_NAV_LAND: Land mode at the current position (always accepted)."""
+        """MAV_CMD_NAV_LAND: Land mode at the current position (accepted unless PX4 has no
+        position estimate: then it is already descending blind)."""
+        if (rejected := self._unavailable(t_s, Mode.LAND)) is not None:
+            return rejected
         self._set_mode(Mode.LAND, user=True)
         return AckResult.ACCEPTED
 
     def return_to_launch(self, t_s: float) -> AckResult:
-        """MAV_CMD_NAV_RETURN_TO_LAUNCH: Return mode."""
+        """MAV_CMD_NAV_RETURN_TO_LAUNCH: Return mode (needs the position estimate)."""
+        if (rejected := self._unavailable(t_s, Mode.RTL)) is not None:
+            return rejected
         self._set_mode(Mode.RTL, user=True)
         return AckResult.ACCEPTED
 
@@ -454,6 +655,8 @@ class Commander:
         if self._armed and mode == Mode.OFFBOARD and not self._offboard_fresh(t_s):
             return self._ack(AckResult.TEMPORARILY_REJECTED,
                              "offboard refused: no setpoint younger than COM_OF_LOSS_T")
+        if (rejected := self._unavailable(t_s, mode)) is not None:
+            return rejected
         if mode == Mode.TAKEOFF and self._mode != Mode.TAKEOFF:
             self._takeoff_alt_m = None
             self._takeoff_target = None
@@ -467,13 +670,14 @@ class Commander:
         mode = ARDUPILOT_MODES.get(int(mode_number))
         if mode is None:
             return self._ack(AckResult.FAILED, f"mode {mode_number} not available")
+        if (rejected := self._unavailable(t_s, mode)) is not None:
+            return rejected
         self._set_mode(mode, user=True)
         return AckResult.ACCEPTED
 
     def _set_mode(self, mode: Mode, user: bool = False) -> None:
-        if user:
-            self._failsafe = False
-            self._failsafe_since = None
+        if user:  # the user takes over: the failsafe, its delay and any fallback end
+            self._clear_failsafe()
         if mode == self._mode and not (mode == Mode.TAKEOFF and self._takeoff_target is None):
             return
         self._mode = mode
@@ -573,12 +777,54 @@ class Commander:
         return SetpointResult(True)
 
     # ======================================================================================
+    # failsafe inputs
+    # ======================================================================================
+    def on_heartbeat(self, t_s: float, sysid: int, mav_type: int) -> None:
+        """A client's HEARTBEAT. PX4 takes those of type GCS (6) as the GCS link (any system
+        id); ArduCopter those of system ``SYSID_MYGCS`` (any type)."""
+        if self._px4 and int(mav_type) != MAV_TYPE_GCS:
+            return
+        if not self._px4 and int(sysid) != int(self.params["SYSID_MYGCS"]):
+            return
+        self._gcs_heard_t = t_s
+        if self._gcs_lost:
+            self._gcs_lost = False
+            if self._px4:
+                self._say(INFO, "Data link regained")
+
+    def inject_failure(self, t_s: float, unit: int, failure_type: int,
+                       instance: int = 0) -> AckResult:
+        """MAV_CMD_INJECT_FAILURE of a unit the vehicle simulates (``SYS_FAILURE_EN`` is the
+        MAVLink layer's check). GPS, any instance (PX4 SITL's simulator): OFF stops the GPS
+        (the position estimate dead-reckons, then is lost), OK restores it. Battery, instance
+        0 only (PX4's battery simulator): OFF forces it empty (remaining 0: emergency), OK
+        restores the drain. Anything else: UNSUPPORTED, as PX4 answers a failure it handles but
+        cannot simulate."""
+        unit, failure_type = int(unit), int(failure_type)
+        if unit == FailureUnit.SENSOR_GPS and failure_type == FailureType.OFF:
+            if self._gps_lost_since is None:
+                self._gps_lost_since = t_s
+            return AckResult.ACCEPTED
+        if unit == FailureUnit.SENSOR_GPS and failure_type == FailureType.OK:
+            self._gps_lost_since = None
+            return AckResult.ACCEPTED
+        if unit == FailureUnit.SYSTEM_BATTERY and int(instance) == 0 and failure_type in (
+                FailureType.OK, FailureType.OFF):
+            self.battery.forced_empty = failure_type == FailureType.OFF
+            return AckResult.ACCEPTED
+        return self._ack(AckResult.UNSUPPORTED,
+                         f"failure unit {unit} type {failure_type} is not simulated")
+
+    # ======================================================================================
     # the periodic update
     # ======================================================================================
     def update(self, t_s: float, vehicle: VehicleStateView) -> ControllerSetpoint:
         """Run detectors and transitions at time ``t_s``; return the kernel setpoint."""
+        self._now = t_s
         self._last_state = vehicle
         self._update_land_detector(t_s, vehicle)
+        self.battery.update(t_s, self._armed)
+        self._monitor_gcs_link(t_s)
         if self._armed and self._home is None:
             self._home = vehicle.position_enu_m.copy()
         if self._entry_pending:
@@ -625,9 +871,10 @@ class Commander:
             self._hold_yaw = vehicle.yaw_rad
         elif mode == Mode.TAKEOFF:
             self._start_px4_takeoff(vehicle)
-        elif mode == Mode.LAND:
+        elif mode in (Mode.LAND, Mode.DESCEND):
             self._land_xy = vehicle.position_enu_m[:2].copy()
             self._land_yaw = vehicle.yaw_rad
+            self._land_z = vehicle.position_enu_m[2]
         elif mode == Mode.RTL:
             home = self._home if self._home is not None else vehicle.position_enu_m.copy()
             if self._px4:
@@ -689,10 +936,14 @@ class Commander:
     def _transitions(self, t_s: float, vehicle: VehicleStateView) -> None:
         p = self.params
         pos = vehicle.position_enu_m
+        self._failsafe_checks(t_s, vehicle)
+        if not self._armed:
+            return
         if self._px4:
-            if self._mode == Mode.OFFBOARD and not self._offboard_fresh(t_s):
+            if self._mode == Mode.OFFBOARD and not self._offboard_available(t_s):
                 self._offboard_loss(t_s, vehicle)
-            if self._failsafe and self._mode == Mode.HOLD:
+            if self._failsafe and self._mode == Mode.HOLD and \
+                    self._failsafe_cause == Cause.OFFBOARD_LOSS:
                 land_after = float(p["SIM_OBL_LAND_T"])
                 if land_after >= 0 and self._failsafe_since is not None and \
                         t_s - self._failsafe_since >= land_after:
@@ -725,15 +976,251 @@ class Commander:
 
     def _offboard_loss(self, t_s: float, vehicle: VehicleStateView) -> None:
         act = int(self.params["COM_OBL_RC_ACT"])
-        if act in (6, 7):  # Terminate / Disarm
+        action = {3: Action.RTL, 4: Action.LAND, 6: Action.TERMINATE,
+                  7: Action.DISARM}.get(act, Action.HOLD)
+        if action in (Action.TERMINATE, Action.DISARM):
+            self._say(CRITICAL, failsafe_text(Cause.OFFBOARD_LOSS, action))
             self._do_disarm()
             return
-        mode = {3: Mode.RTL, 4: Mode.LAND}.get(act, Mode.HOLD)
-        self._set_mode(mode)
-        self._enter_mode(t_s, vehicle)
-        self._entry_pending = False
+        self._engage(t_s, vehicle, Cause.OFFBOARD_LOSS, action)
+
+    # --- failsafes -------------------------------------------------------------------------
+    def _failsafe_checks(self, t_s: float, vehicle: VehicleStateView) -> None:
+        """Every failsafe source, then a due delayed action, then the position fallback."""
+        self._check_battery(t_s, vehicle)
+        self._check_geofence(t_s, vehicle)
+        self._check_gcs_loss(t_s, vehicle)
+        self._run_pending(t_s, vehicle)
+        if self._armed:
+            self._check_position(t_s, vehicle)
+
+    def _check_battery(self, t_s: float, vehicle: VehicleStateView) -> None:
+        level = self.battery.warning
+        if level <= self._bat_reported:
+            return
+        self._bat_reported = level
+        cause = _BATTERY_CAUSES[level]
+        if self._px4:
+            # PX4: a level already reached at arming only warns
+            act = int(self.params["COM_LOW_BAT_ACT"]) if level > self._bat_at_arming else 0
+            self._trigger(t_s, vehicle, cause, px4_battery_action(act, level))
+            return
+        v, used = self.battery.voltage_v, self.battery.capacity_mah - self.battery.remaining_mah
+        word = "low" if level == BatteryWarning.LOW else "critical"
+        self._say(WARNING, f"Battery 1 is {word} {v:.2f}V used {used:.0f} mAh")
+        name = "BATT_FS_LOW_ACT" if level == BatteryWarning.LOW else "BATT_FS_CRT_ACT"
+        self._trigger(t_s, vehicle, cause, ardupilot_battery_action(int(self.params[name])))
+
+    def _fence_breach(self, pos: np.ndarray, home: np.ndarray) -> tuple[bool, bool]:
+        p = self.params
+        if self._px4:
+            return geofence_breach(pos, home, float(p["GF_MAX_HOR_DIST"]),
+                                   float(p["GF_MAX_VER_DIST"]))
+        if not int(p["FENCE_ENABLE"]):
+            return False, False
+        kinds = int(p["FENCE_TYPE"])
+        return geofence_breach(pos, home, float(p["FENCE_RADIUS"]) if kinds & 2 else 0.0,
+                               float(p["FENCE_ALT_MAX"]) if kinds & 1 else 0.0)
+
+    def _check_geofence(self, t_s: float, vehicle: VehicleStateView) -> None:
+        """A new breach (home-centred fence, checked on the position estimate) engages the
+        fence action once; back inside, the next breach engages it again."""
+        if self._home is None or not self.position_valid_at(t_s):
+            return
+        horizontal, vertical = self._fence_breach(vehicle.position_enu_m, self._home)
+        breached = horizontal or vertical
+        if breached and not self._fence_breached:
+            p = self.params
+            if self._px4:
+                for text in px4_geofence_texts(horizontal, vertical, float(p["GF_MAX_HOR_DIST"]),
+                                               float(p["GF_MAX_VER_DIST"])):
+                    self._say(CRITICAL, text)
+                action = px4_geofence_action(int(p["GF_ACTION"]))
+            else:
+                self._say(NOTICE, "Fence Breached")
+                action = ardupilot_fence_action(int(p["FENCE_ACTION"]))
+            self._trigger(t_s, vehicle, Cause.GEOFENCE, action)
+        self._fence_breached = breached
+
+    def _monitor_gcs_link(self, t_s: float) -> None:
+        """GCS link lost: no GCS HEARTBEAT for ``COM_DL_LOSS_T`` (``FS_GCS_TIMEOUT``), once a
+        GCS has been heard at all (running without a GCS never loses one)."""
+        if self._gcs_heard_t is None or self._gcs_lost:
+            return
+        timeout = float(self.params["COM_DL_LOSS_T" if self._px4 else "FS_GCS_TIMEOUT"])
+        if t_s - self._gcs_heard_t > timeout:
+            self._gcs_lost = True
+            if self._px4:
+                self._say(INFO, "Connection to ground station lost")
+
+    def _dll_ignored(self) -> bool:
+        """PX4: no GCS-loss action while landing or in a mode ``COM_DLL_EXCEPT`` excepts (bit 1
+        Hold, bit 2 Offboard; bit 0 Mission: the simulator flies no missions)."""
+        if not self._px4:
+            return False
+        bits = int(self.params["COM_DLL_EXCEPT"])
+        return (self._mode in (Mode.LAND, Mode.DESCEND)
+                or (self._mode == Mode.HOLD and bits & 2 != 0)
+                or (self._mode == Mode.OFFBOARD and bits & 4 != 0))
+
+    def _check_gcs_loss(self, t_s: float, vehicle: VehicleStateView) -> None:
+        applies = self._gcs_lost and not self._dll_ignored()
+        if applies and not self._dll_engaged:
+            if self._px4:
+                action = px4_gcs_loss_action(int(self.params["NAV_DLL_ACT"]))
+            else:
+                action = ardupilot_gcs_loss_action(int(self.params["FS_GCS_ENABLE"]))
+            self._trigger(t_s, vehicle, Cause.GCS_LOSS, action)
+        self._dll_engaged = applies
+
+    def _check_position(self, t_s: float, vehicle: VehicleStateView) -> None:
+        if self._px4:
+            self._px4_position_fallback(t_s, vehicle)
+        else:
+            self._ardupilot_ekf_failsafe(t_s, vehicle)
+
+    def _px4_position_fallback(self, t_s: float, vehicle: VehicleStateView) -> None:
+        """PX4's mode fallback: a mode that cannot run without the position estimate becomes
+        Descend, and comes back when the estimate does."""
+        valid = self.position_valid_at(t_s)
+        if not valid and self._needs_position(self._mode):
+            self._fall_back_to_descend(t_s, vehicle, (self._mode, self._failsafe,
+                                                      self._failsafe_cause,
+                                                      self._failsafe_action))
+        elif valid and self._fallback_from is not None and self._mode == Mode.DESCEND:
+            mode, failsafe, cause, action = self._fallback_from
+            self._set_mode(mode)
+            self._enter_mode(t_s, vehicle)
+            self._entry_pending = False
+            self._failsafe, self._failsafe_cause, self._failsafe_action = failsafe, cause, action
+            self._fallback_from = None
+
+    def _fall_back_to_descend(self, t_s: float, vehicle: VehicleStateView,
+                              back_to: tuple[Mode, bool, Cause | None, Action],
+                              cause: Cause = Cause.POSITION_LOSS) -> None:
+        """Descend instead of ``back_to`` (mode, failsafe, cause, action), which comes back
+        with the position estimate."""
+        if self._pending is not None:  # PX4 drops the Hold delay when Hold cannot run
+            action, pending_cause, _ = self._pending
+            back_to = (_ACTION_MODES[action], True, pending_cause, action)
+            self._pending = None
+        self._say(CRITICAL, failsafe_text(cause, Action.DESCEND))
+        self._enter(t_s, vehicle, Mode.DESCEND, cause, Action.DESCEND)
+        self._fallback_from = back_to
+
+    def _ardupilot_ekf_failsafe(self, t_s: float, vehicle: VehicleStateView) -> None:
+        """ArduCopter's EKF check: position lost for ``ARDUPILOT_EKF_CHECK_S`` (variance above a
+        non-zero ``FS_EKF_THRESH``) in a mode that needs it -> ``FS_EKF_ACTION``."""
+        if self.position_valid_at(t_s) or float(self.params["FS_EKF_THRESH"]) <= 0.0:
+            self._ekf_bad_since = None
+            return
+        if self._ekf_bad_since is None:
+            self._ekf_bad_since = t_s
+        if t_s - self._ekf_bad_since >= ARDUPILOT_EKF_CHECK_S - 1e-9 and \
+                self._needs_position(self._mode):
+            action = ardupilot_ekf_action(int(self.params["FS_EKF_ACTION"]))
+            self._trigger(t_s, vehicle, Cause.POSITION_LOSS, action)
+
+    def _run_pending(self, t_s: float, vehicle: VehicleStateView) -> None:
+        """The Hold of ``COM_FAIL_ACT_T`` is over: the delayed action starts."""
+        if self._pending is None or t_s < self._pending[2] - 1e-9:
+            return
+        action, cause, _ = self._pending
+        self._pending = None
+        self._engage(t_s, vehicle, cause, action)
+
+    def _trigger(self, t_s: float, vehicle: VehicleStateView, cause: Cause,
+                 action: Action) -> None:
+        """A failsafe source calls for ``action``: warn, engage, delay or ignore it."""
+        if action == Action.NONE or not self._armed:
+            return
+        if action == Action.WARN or self._redundant(action):
+            self._warn(cause)
+            return
+        if not self._px4 and self._landed:  # ArduCopter: should_disarm_on_failsafe()
+            self._announce_ardupilot(cause)
+            self._do_disarm()
+            return
+        if action in (Action.DISARM, Action.TERMINATE):
+            self._say(CRITICAL, failsafe_text(cause, action))
+            self._do_disarm()
+            return
+        if self._pending is not None and action in DELAYABLE:
+            # PX4 keeps the running delay (it starts only from zero) and flies the worse action
+            # when it ends; the new cause is announced as a warning
+            if action > self._pending[0]:
+                self._pending = (action, cause, self._pending[2])
+            self._warn(cause)
+            return
+        if self._fallback_from is not None:
+            # descending without a position: the failsafe is flown once the estimate is back
+            _, was_failsafe, _, was_action = self._fallback_from
+            if not was_failsafe or action > was_action:
+                self._fallback_from = (_ACTION_MODES[action], True, cause, action)
+                self._say(CRITICAL, failsafe_text(cause, Action.DESCEND))
+            return
+        if self._failsafe and self._failsafe_action >= action:
+            return  # a failsafe at least as severe is active already
+        if self._delay_applies(action):
+            delay = float(self.params["COM_FAIL_ACT_T"])
+            self._say(CRITICAL, delayed_failsafe_text(cause, action, delay))
+            self._enter(t_s, vehicle, Mode.HOLD, cause, Action.HOLD)
+            self._pending = (action, cause, t_s + delay)
+            return
+        self._engage(t_s, vehicle, cause, action)
+
+    def _redundant(self, action: Action) -> bool:
+        """PX4: no Return while landing or returning already (it stays a warning); what counts
+        is the intended mode, not a Descend fallback."""
+        intended = self._fallback_from[0] if self._fallback_from is not None else self._mode
+        return action == Action.RTL and intended in (Mode.LAND, Mode.RTL)
+
+    def _delay_applies(self, action: Action) -> bool:
+        """PX4 ``COM_FAIL_ACT_T``: not when off, for Hold/Disarm/Terminate, when a failsafe
+        beyond Hold is active, or when Hold cannot run."""
+        return (self._px4 and action in DELAYABLE
+                and float(self.params["COM_FAIL_ACT_T"]) > 0.1
+                and not (self._failsafe and self._failsafe_action > Action.HOLD)
+                and self.position_valid_at(self._now))
+
+    def _warn(self, cause: Cause) -> None:
+        if self._px4 and cause in _BATTERY_CAUSES.values():
+            level = {v: k for k, v in _BATTERY_CAUSES.items()}[cause]
+            self._say(*px4_battery_warning_text(level))
+
+    def _engage(self, t_s: float, vehicle: VehicleStateView, cause: Cause,
+                action: Action) -> None:
+        """Fly ``action``'s mode as a failsafe; without a position estimate PX4 descends
+        instead (and flies the action once the estimate is back)."""
+        mode = _ACTION_MODES[action] if self._px4 or action != Action.DESCEND else Mode.LAND
+        if self._px4 and not self._mode_can_run(t_s, mode):
+            self._fall_back_to_descend(t_s, vehicle, (mode, True, cause, action), cause)
+            return
+        if not self._px4 and not self._mode_can_run(t_s, mode):
+            mode, action = Mode.LAND, Action.LAND  # "RTL or Land"
+        if self._px4:
+            self._say(CRITICAL, failsafe_text(cause, action))
+        else:
+            self._announce_ardupilot(cause)
+        self._enter(t_s, vehicle, mode, cause, action)
+        if not self._px4 and mode == Mode.LAND:
+            self._land_pause_until = t_s + ARDUPILOT_LAND_PAUSE_S
+
+    def _announce_ardupilot(self, cause: Cause) -> None:
+        if cause in _ARDUPILOT_KINDS:
+            self._say(WARNING, ardupilot_failsafe_text(_ARDUPILOT_KINDS[cause]))
+
+    def _enter(self, t_s: float, vehicle: VehicleStateView, mode: Mode, cause: Cause,
+               action: Action) -> None:
+        """Switch to ``mode`` by the autopilot's own decision and mark the failsafe."""
+        if mode != self._mode:
+            self._set_mode(mode)
+            self._enter_mode(t_s, vehicle)
+            self._entry_pending = False
         self._failsafe = True
         self._failsafe_since = t_s
+        self._failsafe_cause = cause
+        self._failsafe_action = action
 
     def _rtl_transitions(self, vehicle: VehicleStateView) -> None:
         pos = vehicle.position_enu_m
@@ -768,12 +1255,33 @@ class Commander:
         return float(p["LAND_SPEED"]) / 100.0
 
     def _land_setpoint(self, vehicle: VehicleStateView) -> ControllerSetpoint:
+        paused = self._now < self._land_pause_until  # ArduCopter: LAND after a failsafe waits
+        if not self.position_valid:
+            return self._descend_setpoint(vehicle, hold=paused)
+        if paused:
+            return self._hold_setpoint(np.array([*self._land_xy, self._land_z]), self._land_yaw)
         speed = self._descent_speed(vehicle.position_enu_m[2])
         return ControllerSetpoint.trajectory(
             position_enu_m=[self._land_xy[0], self._land_xy[1], np.nan],
             velocity_enu_mps=[np.nan, np.nan, -speed], yaw_rad=self._land_yaw,
             mask=M_POS_XY | M_VEL_Z | M_YAW,
         ).with_limits(vz_dn_max_mps=speed)
+
+    def _descend_setpoint(self, vehicle: VehicleStateView,
+                          hold: bool = False) -> ControllerSetpoint:
+        """Blind descent: level at the held heading, no horizontal control, down at
+        ``MPC_LAND_SPEED`` (PX4 Descend) or ArduCopter's landing speeds (thrust as climb rate:
+        0 with the descent limit = that speed down; ``hold``: 0.5, no climb)."""
+        half = 0.5 * self._land_yaw
+        q_level = [math.cos(half), 0.0, 0.0, math.sin(half)]
+        if hold:
+            return ControllerSetpoint.attitude(q_level, 0.5, climb_rate_thrust=True)
+        if self._px4:
+            speed = float(self.params["MPC_LAND_SPEED"])
+        else:
+            speed = self._descent_speed(vehicle.position_enu_m[2])
+        return ControllerSetpoint.attitude(q_level, 0.0, climb_rate_thrust=True).with_limits(
+            vz_dn_max_mps=speed)
 
     def _hold_setpoint(self, pos: np.ndarray, yaw: float) -> ControllerSetpoint:
         return ControllerSetpoint.trajectory(position_enu_m=pos, yaw_rad=yaw)
@@ -815,6 +1323,8 @@ class Commander:
             return self._hold_setpoint(self._hold_pos, self._hold_yaw)
         if mode == Mode.LAND:
             return self._land_setpoint(vehicle)
+        if mode == Mode.DESCEND:
+            return self._descend_setpoint(vehicle)
         if mode == Mode.RTL:
             return self._rtl_setpoint(vehicle)
         if mode == Mode.GUIDED:

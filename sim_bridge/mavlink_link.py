@@ -20,6 +20,20 @@ Frames: the simulator is ENU/FLU inside; every conversion to NED/FRD goes throug
 (PX4: where the vehicle booted; see :mod:`sim_bridge.server`), GPS positions come from the
 shared ENU frame through the home :class:`~companion.frames.MapProjection`.
 
+Failsafes and fault injection (:mod:`sim_bridge.failsafe`, :class:`~sim_bridge.commander.
+Commander`): the commander's STATUSTEXTs go out on every link; SYS_STATUS carries the battery
+(remaining %, voltage; current -1 as PX4 SITL) and clears a health bit as PX4's health report
+does: GPS while the GPS is lost, XY_POSITION_CONTROL while the position estimate is invalid,
+BATTERY from the low warning on, PREARM_CHECK in all three cases (from the critical battery
+level on); BATTERY_STATUS adds the cells and ``charge_state`` (OK 1, LOW 2, CRITICAL 3,
+EMERGENCY 4). Without a valid position estimate LOCAL_POSITION_NED and GLOBAL_POSITION_INT
+stop (PX4 streams them only while valid), without GPS GPS_RAW_INT stops. HEARTBEATs of type GCS
+(PX4) or from ``SYSID_MYGCS`` (ArduPilot) feed the GCS-link failsafe. MAV_CMD_INJECT_FAILURE
+(PX4 only; ArduPilot answers UNSUPPORTED as ArduPilot does): DENIED unless ``SYS_FAILURE_EN``
+is 1; GPS and battery as the commander simulates them; MAVLink signal OFF drops every message
+the vehicle receives (except MAV_CMD_INJECT_FAILURE, so that OK can restore it), so offboard
+setpoints and GCS HEARTBEATs stop arriving; RC signal: UNSUPPORTED (the simulator has no RC).
+
 Bad input never stops the simulator: every byte goes through :class:`FrameScanner`
 (resynchronises after garbage, truncated or CRC-broken frames; a valid frame right after
 garbage is still parsed), every decoded message is checked, and each rejection is counted by
@@ -52,7 +66,8 @@ from pymavlink.dialects.v20 import common as mavlink2  # noqa: E402  (after MAVL
 from pymavlink.generator.mavcrc import x25crc  # noqa: E402
 
 from companion import frames  # noqa: E402
-from sim_bridge.commander import AckResult, Commander  # noqa: E402
+from sim_bridge.commander import AckResult, Commander, FailureType, FailureUnit  # noqa: E402
+from sim_bridge.failsafe import CHARGE_STATE, BatteryWarning  # noqa: E402
 from sim_bridge.flight_stack import (  # noqa: E402
     KIND_TRAJECTORY,
     M_ACC_XY,
@@ -115,6 +130,7 @@ CMD_SET_MESSAGE_INTERVAL = 511
 CMD_REQUEST_MESSAGE = 512
 CMD_REQUEST_PROTOCOL_VERSION = 519
 CMD_REQUEST_AUTOPILOT_CAPABILITIES = 520
+CMD_INJECT_FAILURE = 420
 ARM_FORCE_MAGIC = 21196
 
 # --- SYS_STATUS sensor bits (MAV_SYS_STATUS_SENSOR) --------------------------------------
@@ -123,6 +139,7 @@ SENSOR_ACCEL = 0x2
 SENSOR_MAG = 0x4
 SENSOR_ABS_PRESSURE = 0x8
 SENSOR_GPS = 0x20
+SENSOR_XY_POSITION_CONTROL = 0x800
 SENSOR_MOTOR_OUTPUTS = 0x8000
 SENSOR_AHRS = 0x200000
 SENSOR_BATTERY = 0x2000000
@@ -133,6 +150,7 @@ SENSORS_PRESENT = (
     | SENSOR_MAG
     | SENSOR_ABS_PRESSURE
     | SENSOR_GPS
+    | SENSOR_XY_POSITION_CONTROL
     | SENSOR_MOTOR_OUTPUTS
     | SENSOR_AHRS
     | SENSOR_BATTERY
@@ -182,6 +200,8 @@ FRAME_BODY_NED = 8
 FRAME_BODY_OFFSET_NED = 9
 
 SEVERITY_CRITICAL = 2
+#: ArduPilot GUID_OPTIONS bit 3: SET_ATTITUDE_TARGET thrust is thrust, not a climb rate.
+GUID_OPTIONS_THRUST_AS_THRUST = 8
 SEVERITY_WARNING = 4
 SEVERITY_INFO = 6
 
@@ -429,8 +449,9 @@ class TelemetrySnapshot:
 
     ``f``: floats indexed by the ``F_*`` constants (angles rad NED/FRD, local NED position
     relative to the vehicle's local origin m, velocities m/s, altitudes m); ``i``: integers
-    indexed by ``I_*`` (degE7, mm, cm/s, cdeg, %); plus the commander's status and the
-    simulated time (``time_boot_ms``, ``time_usec``, and ``time_unix_usec``: the swarm clock).
+    indexed by ``I_*`` (degE7, mm, cm/s, cdeg, %); plus the commander's status (mode, battery,
+    sensor health, estimate validity) and the simulated time (``time_boot_ms``, ``time_usec``,
+    and ``time_unix_usec``: the swarm clock).
     """
 
     __slots__ = (
@@ -443,6 +464,12 @@ class TelemetrySnapshot:
         "landed_state",
         "autopilot",
         "battery_pct",
+        "battery_mv",
+        "cells_mv",
+        "charge_state",
+        "sensors_health",
+        "position_valid",
+        "gps_ok",
         "time_boot_ms",
         "time_usec",
         "time_unix_usec",
@@ -465,10 +492,32 @@ class TelemetrySnapshot:
         self.system_status = int(commander.system_status)
         self.landed_state = int(commander.landed_state)
         self.autopilot = commander.autopilot
-        self.battery_pct = 100
+        bat = commander.battery
+        self.battery_pct = bat.remaining_pct
+        self.battery_mv = int(round(bat.voltage_v * 1000.0))
+        self.cells_mv = bat.cell_mv
+        self.charge_state = CHARGE_STATE[bat.warning]
+        self.position_valid = commander.position_valid
+        self.gps_ok = commander.gps_ok
+        self.sensors_health = sensors_health(self.gps_ok, self.position_valid, bat.warning)
         self.time_boot_ms = t_ms
         self.time_usec = t_us
         self.time_unix_usec = t_unix_us
+
+
+def sensors_health(gps_ok: bool, position_valid: bool, battery: BatteryWarning) -> int:
+    """SYS_STATUS ``onboard_control_sensors_health``: the present sensors minus those PX4's
+    health report flags (see the module docstring)."""
+    bad = 0
+    if not gps_ok:
+        bad |= SENSOR_GPS | SENSOR_PREARM_CHECK
+    if not position_valid:
+        bad |= SENSOR_XY_POSITION_CONTROL | SENSOR_PREARM_CHECK
+    if battery >= BatteryWarning.LOW:
+        bad |= SENSOR_BATTERY
+    if battery >= BatteryWarning.CRITICAL:
+        bad |= SENSOR_PREARM_CHECK
+    return SENSORS_PRESENT & ~bad
 
 
 def _frames_digest() -> str:
@@ -625,9 +674,9 @@ def _enc_sys_status(mav: MAV.MAVLink, s: TelemetrySnapshot) -> Any:
     return mav.sys_status_encode(
         SENSORS_PRESENT,
         SENSORS_PRESENT,
-        SENSORS_PRESENT,
+        s.sensors_health,
         200,
-        16200,
+        s.battery_mv,
         -1,
         s.battery_pct,
         0,
@@ -658,6 +707,8 @@ def _enc_attitude_quaternion(mav: MAV.MAVLink, s: TelemetrySnapshot) -> Any:
 
 
 def _enc_local_position_ned(mav: MAV.MAVLink, s: TelemetrySnapshot) -> Any:
+    if not s.position_valid:  # PX4 streams it only while xy_valid && v_xy_valid
+        return None
     f = s.f
     return mav.local_position_ned_encode(
         s.time_boot_ms, f[F_X], f[F_Y], f[F_Z], f[F_VX], f[F_VY], f[F_VZ]
@@ -665,6 +716,8 @@ def _enc_local_position_ned(mav: MAV.MAVLink, s: TelemetrySnapshot) -> Any:
 
 
 def _enc_global_position_int(mav: MAV.MAVLink, s: TelemetrySnapshot) -> Any:
+    if not s.position_valid:  # EKF2 publishes a global position only while it is valid
+        return None
     i = s.i
     return mav.global_position_int_encode(
         s.time_boot_ms,
@@ -700,14 +753,15 @@ def _enc_home_position(mav: MAV.MAVLink, s: TelemetrySnapshot) -> Any:
     )
 
 
-_CELLS_MV = (4050, 4050, 4050, 4050) + (65535,) * 6
-
-
 def _enc_battery_status(mav: MAV.MAVLink, s: TelemetrySnapshot) -> Any:
-    return mav.battery_status_encode(0, 1, 3, 32767, _CELLS_MV, -1, -1, -1, s.battery_pct, 0, 1)
+    return mav.battery_status_encode(
+        0, 1, 3, 32767, s.cells_mv, -1, -1, -1, s.battery_pct, 0, s.charge_state
+    )
 
 
 def _enc_gps_raw_int(mav: MAV.MAVLink, s: TelemetrySnapshot) -> Any:
+    if not s.gps_ok:  # no GPS data, no message (PX4 sends one per GPS update)
+        return None
     i = s.i
     return mav.gps_raw_int_encode(
         s.time_usec,
@@ -755,6 +809,7 @@ def _enc_gps_global_origin(mav: MAV.MAVLink, s: TelemetrySnapshot) -> Any:
     )
 
 
+#: Per-message encoders; ``None`` from an encoder means "nothing to send now".
 ENCODERS: dict[int, Callable[[MAV.MAVLink, TelemetrySnapshot], Any]] = {
     ID_HEARTBEAT: _enc_heartbeat,
     ID_SYS_STATUS: _enc_sys_status,
@@ -937,6 +992,7 @@ def attitude_target_to_setpoint(
     thrust: float,
     *,
     flavour: str,
+    thrust_is_thrust: bool = False,
 ) -> tuple[ControllerSetpoint | None, str]:
     """SET_ATTITUDE_TARGET -> an ENU/FLU :class:`ControllerSetpoint`, or ``(None, reason)``.
 
@@ -948,8 +1004,11 @@ def attitude_target_to_setpoint(
     ``thrust_body_not_supported``. Neither attitude nor rates: ``no_setpoint``.
 
     ArduPilot (Copter ``handle_message_set_attitude_target``): thrust is read as climb rate
-    (0.5 = hold); throttle ignored, or body rates only: ``unsupported_type_mask`` (ArduCopter
-    drops to a position hold; the simulator keeps the last good setpoint).
+    (0.5 = hold, 1 = climb at ``WPNAV_SPEED_UP``, 0 = descend at ``WPNAV_SPEED_DN``, linear
+    between), unless ``GUID_OPTIONS`` bit 3 (``thrust_is_thrust``) is set: then it is
+    collective thrust 0..1 as in PX4; throttle ignored, or body rates only:
+    ``unsupported_type_mask`` (ArduCopter drops to a position hold; the simulator keeps the
+    last good setpoint).
     """
     m = int(type_mask)
     px4 = flavour == "px4"
@@ -964,7 +1023,7 @@ def attitude_target_to_setpoint(
         if px4 and not m & ATM_YAW_RATE:
             yaw_rate = -float(body_rates_frd[2])
         sp = ControllerSetpoint.attitude(
-            q_enu, thr, yaw_rate_radps=yaw_rate, climb_rate_thrust=not px4
+            q_enu, thr, yaw_rate_radps=yaw_rate, climb_rate_thrust=not (px4 or thrust_is_thrust)
         )
         return sp, ""
     if not (m & ATM_ROLL_RATE) and not (m & ATM_PITCH_RATE):
@@ -1087,7 +1146,11 @@ class VehicleEndpoint:
             CMD_REQUEST_AUTOPILOT_CAPABILITIES: self._cmd_autopilot_capabilities,
             CMD_REQUEST_PROTOCOL_VERSION: self._cmd_protocol_version,
             CMD_GET_HOME_POSITION: self._cmd_get_home_position,
+            CMD_INJECT_FAILURE: self._cmd_inject_failure,
         }
+        #: MAVLink signal loss injected: every received message but MAV_CMD_INJECT_FAILURE
+        #: is dropped (counted in each link's ``stats["rx_blocked"]``).
+        self.mavlink_blocked = False
 
     # --- links ---------------------------------------------------------------------------
     def add_udp_link(
@@ -1124,8 +1187,15 @@ class VehicleEndpoint:
             lk.poll()
 
     def service(self, t_s: float) -> None:
-        """Send the streams due at ``t_s`` and pending parameter lists, then flush."""
+        """Send the commander's STATUSTEXTs, the streams due at ``t_s`` and pending parameter
+        lists, then flush."""
+        texts = self.commander.pop_messages()
+        for severity, text in texts:
+            level = logging.WARNING if severity <= SEVERITY_WARNING else logging.INFO
+            log.log(level, "vehicle %d: %s", self.sysid, text)
         for lk in list(self.links):
+            for severity, text in texts:
+                lk.send(lk.mav.statustext_encode(severity, text.encode("ascii", "replace")[:50]))
             lk.service(t_s)
             lk.flush()
 
@@ -1149,6 +1219,9 @@ class VehicleEndpoint:
     def handle(self, link: Link, msg: Any) -> None:
         """One decoded message from ``link`` (never raises)."""
         link.stats["rx_messages"] += 1
+        if self.mavlink_blocked and not self._is_inject_failure(msg):
+            link.stats["rx_blocked"] += 1
+            return
         h = self._handlers.get(msg.get_msgId())
         if h is None:
             link.stats["rx_unhandled"] += 1
@@ -1167,6 +1240,18 @@ class VehicleEndpoint:
     # --- simple messages -----------------------------------------------------------------
     def _on_heartbeat(self, link: Link, msg: Any) -> None:
         link.stats["rx_heartbeats"] += 1
+        self.commander.on_heartbeat(self.sim.now_s(), msg.get_srcSystem(), msg.type)
+
+    @staticmethod
+    def _is_inject_failure(msg: Any) -> bool:
+        return (
+            msg.get_msgId()
+            in (
+                MAV.MAVLINK_MSG_ID_COMMAND_LONG,
+                MAV.MAVLINK_MSG_ID_COMMAND_INT,
+            )
+            and getattr(msg, "command", None) == CMD_INJECT_FAILURE
+        )
 
     def _on_timesync(self, link: Link, msg: Any) -> None:
         if msg.tc1 == 0:  # a request: answer with our time, echo theirs
@@ -1363,6 +1448,21 @@ class VehicleEndpoint:
         self.send_message(link, ID_PROTOCOL_VERSION)
         return MAV.MAV_RESULT_ACCEPTED
 
+    def _cmd_inject_failure(self, link: Link, msg: Any, c: _Cmd) -> int:
+        """MAV_CMD_INJECT_FAILURE (param1 FAILURE_UNIT, param2 FAILURE_TYPE, param3 instance),
+        rounded as PX4 does (``param + 0.5``); see the module docstring."""
+        if not self._px4:
+            link.reject("unsupported_command")
+            return MAV.MAV_RESULT_UNSUPPORTED
+        if int(self.params["SYS_FAILURE_EN"]) != 1:
+            link.reject("failure_injection_disabled")
+            return MAV.MAV_RESULT_DENIED
+        unit, ftype, instance = (int(v + 0.5) if _finite(v) else -1 for v in (c.p1, c.p2, c.p3))
+        if unit == FailureUnit.SYSTEM_MAVLINK_SIGNAL and ftype in (FailureType.OK, FailureType.OFF):
+            self.mavlink_blocked = ftype == FailureType.OFF
+            return MAV.MAV_RESULT_ACCEPTED
+        return int(self.commander.inject_failure(self.sim.now_s(), unit, ftype, instance))
+
     def _cmd_get_home_position(self, link: Link, msg: Any, c: _Cmd) -> int:
         self.send_message(link, ID_HOME_POSITION)
         return MAV.MAV_RESULT_ACCEPTED
@@ -1370,7 +1470,10 @@ class VehicleEndpoint:
     def send_message(self, link: Link, msg_id: int) -> bool:
         """Send message ``msg_id`` once on ``link`` (REQUEST_MESSAGE); False if unknown."""
         if msg_id in ENCODERS:
-            link.send(ENCODERS[msg_id](link.mav, self.sim.snapshot(self.index)))
+            msg = ENCODERS[msg_id](link.mav, self.sim.snapshot(self.index))
+            if msg is None:  # e.g. LOCAL_POSITION_NED without a position estimate
+                return False
+            link.send(msg)
             return True
         if msg_id == ID_AUTOPILOT_VERSION:
             link.send(self._autopilot_version(link.mav))
@@ -1493,6 +1596,8 @@ class VehicleEndpoint:
             (msg.body_roll_rate, msg.body_pitch_rate, msg.body_yaw_rate),
             msg.thrust,
             flavour=self.flavour,
+            thrust_is_thrust=not self._px4
+            and bool(int(self.params["GUID_OPTIONS"]) & GUID_OPTIONS_THRUST_AS_THRUST),
         )
         self._apply_setpoint(link, sp, reason, "SET_ATTITUDE_TARGET")
 
@@ -1633,7 +1738,9 @@ class Link:
                 if t_s >= s.next_due - 1e-9:
                     if snap is None:
                         snap = self.endpoint.sim.snapshot(self.endpoint.index)
-                    self.send(ENCODERS[s.msg_id](self.mav, snap))
+                    msg = ENCODERS[s.msg_id](self.mav, snap)
+                    if msg is not None:
+                        self.send(msg)
                     s.next_due += s.interval_s
                     if s.next_due <= t_s:  # fell behind (or just enabled): restart the grid
                         s.next_due = t_s + s.interval_s

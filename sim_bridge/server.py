@@ -39,7 +39,9 @@ Status: one line per vehicle at start and a compact line every ``--status-period
 (sim time, real-time factor, CPU share, per-vehicle mode and rejected-input count).
 
 Run file ``--out DIR`` -> ``DIR/sim_run.npz`` written at shutdown (SIGINT/SIGTERM or
-``--duration``); K records, N vehicles, M obstacles, E collision events:
+``--duration``), atomically (a temporary file in ``DIR``, then renamed); K records (at
+``--record-hz``), N vehicles, M obstacles, E collision events (found at the physics rate: a
+contact starting at any physics step, not only at a record):
 
 ==========================  ============  ==================================================
 field                       shape         meaning
@@ -76,19 +78,24 @@ Detections: with Zenoh on (default; ``--no-zenoh`` disables), each vehicle's sim
 (the companions' ids), ``t_s`` = the swarm time of the measurement
 (:meth:`SimServer.swarm_time`: the autopilots' Unix time, which SYSTEM_TIME reports). Any
 object with ``publish(vehicle_index, vehicle_id, detections)`` and ``close()`` can take its
-place (:class:`DetectionPublisher`).
+place (:class:`DetectionPublisher`). Every vehicle publishes one batch every sensing period,
+an empty one when its sensor sees nothing (also in a scenario without obstacles): the batches
+are the sensor's heartbeat, and a companion takes silence for a lost sensor.
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import dataclasses
 import json
 import logging
 import math
+import os
 import select
 import signal
 import sys
+import tempfile
 import threading
 import time
 from collections import Counter
@@ -113,13 +120,31 @@ from sim_bridge.mavlink_link import (
     VehicleEndpoint,
 )
 from sim_bridge.params import ParamError, SimParams
-from sim_bridge.world import Detections, ObstacleWorld, sense
+from sim_bridge.world import Detections, ObstacleWorld, ellipsoid_surface_distance, sense
 
 log = logging.getLogger("sim_bridge")
 
 #: PX4 SITL's default home (Zurich), lat deg, lon deg, alt AMSL m.
 DEFAULT_HOME = (47.397742, 8.545594, 488.0)
 DEFAULT_SPACING_M = 3.0
+#: Bound on any vehicle's acceleration for the collision pre-check, m/s^2 (thrust to weight
+#: of the simulated airframes stays below 4 g).
+MAX_ACCEL_MPS2 = 50.0
+
+
+def _outside_inflated(point_body: np.ndarray, semi_axes: np.ndarray, margin_m: float) -> bool:
+    """True if ``point_body`` (ellipsoid body axes) is certainly more than ``margin_m`` from
+    the ellipsoid's surface: outside the ellipsoid with every semi-axis grown by ``s``.
+
+    With ``c = a + s`` and the scaled norm ``|x|_c = sqrt(sum (x_k / c_k)^2)``, a point ``p``
+    of the ellipsoid has ``|p|_c <= a_max / (a_max + s)`` and an offset ``u`` with ``|u| <=
+    margin`` has ``|u|_c <= margin / (a_min + s)``; the two add up to at most 1 (the triangle
+    inequality) when ``s^2 + (a_min - margin) s - margin a_max >= 0``, the ``s`` taken here.
+    So every point within ``margin`` of the ellipsoid lies inside the grown one."""
+    a_min, a_max = float(np.min(semi_axes)), float(np.max(semi_axes))
+    b = a_min - margin_m
+    s = 0.5 * (-b + math.sqrt(b * b + 4.0 * margin_m * a_max))
+    return float(np.sum((point_body / (semi_axes + s)) ** 2)) > 1.0
 
 
 class DetectionPublisher(Protocol):
@@ -275,7 +300,11 @@ class SimServer:
         self.sense_period_s = 1.0 / sensing.rate_hz if sensing is not None else 0.05
         self.sense_noise_m = sensing.noise_std_m if sensing is not None else 0.0
         self._next_sense = 0.0
+        #: Detection batches published (one per vehicle per sensing period, empty ones too);
+        #: of them non-empty; and the detections (obstacles) they carried.
         self.detections_published = 0
+        self.detection_batches_nonempty = 0
+        self.detections_reported = 0
 
         self._snapshots: list[TelemetrySnapshot] | None = None
         self._fds: dict[int, object] | None = None
@@ -402,13 +431,15 @@ class SimServer:
                 landed[i],
             )
             self.swarm.setpoints.set(i, c.update(t, view))
-        step_many(self.swarm, self.swarm.setpoints, self.swarm.dt_s, self.chunk_steps)
+        self._advance_physics()
         self._snapshots = None
         t = st.t_s
         for ep in self.endpoints:
             ep.service(t)
-        if len(self.world) and t + 1e-9 >= self._next_sense:
+        if self.publisher is not None and t + 1e-9 >= self._next_sense:
             self._next_sense += self.sense_period_s
+            if self._next_sense <= t:  # fell behind (or just attached): restart the grid
+                self._next_sense = t + self.sense_period_s
             self._sense(t)
         if self.recorder.due(t):
             self._record(t)
@@ -421,6 +452,8 @@ class SimServer:
         return max(t - self.config.obstacle_t0_s, 0.0)
 
     def _sense(self, t: float) -> None:
+        """One batch per vehicle, empty ones too: the batches are the sensor's heartbeat (a
+        companion takes silence for a lost sensor)."""
         vp = self.vehicle_params
         dets = sense(
             self.world,
@@ -434,13 +467,13 @@ class SimServer:
         if self.publisher is None:
             return
         for i, d in enumerate(dets):
-            if d.ids.size == 0:  # nothing in this sensor's cylinder: nothing to send
-                continue
             # Detections carry the companions' ids (0-based vehicle index) and the swarm time
             # of the measurement, the clock the companions' mission time runs on.
             d = dataclasses.replace(d, t_s=self.swarm_time(t))
             self.publisher.publish(i, i, d)
             self.detections_published += 1
+            self.detection_batches_nonempty += int(d.ids.size > 0)
+            self.detections_reported += int(d.ids.size)
 
     def _record(self, t: float) -> None:
         st = self.swarm.state
@@ -454,24 +487,91 @@ class SimServer:
         # measured, not computed from sim time: a loop running up to 0.25 s late is not
         # re-anchored, and the run file's consumers compare it with their own wall clocks
         self.recorder.add(t, time.time(), st, self.commanders, modes, obs)
-        self._check_collisions(t, obs)
 
-    def _check_collisions(self, t: float, obs) -> None:
+    # --- collisions at the physics rate --------------------------------------------------
+    def _advance_physics(self) -> None:
+        """One chunk of physics, collisions checked at every physics step.
+
+        A conservative bound first: over one chunk no pair moves closer than its relative
+        speed times the chunk plus ``MAX_ACCEL_MPS2`` worth of acceleration. A chunk in which
+        no vehicle-vehicle or vehicle-obstacle pair can come into contact is stepped in one
+        compiled call (no contact can start or last in it); otherwise the chunk is stepped one
+        physics step at a time and the candidate pairs are checked after each step. Both paths
+        give the same state and the same ``t_s`` (the steps are the same arithmetic)."""
+        st = self.swarm.state
+        t0, dt, n = st.t_s, self.swarm.dt_s, self.chunk_steps
+        cand_obs, cand_veh = self._contact_candidates(t0, n * dt)
+        if not cand_obs and not cand_veh:
+            step_many(self.swarm, self.swarm.setpoints, dt, n)
+            self._active_contacts = set()
+            return
+        for k in range(n):
+            step_many(self.swarm, self.swarm.setpoints, dt, 1)
+            self._check_collisions(t0 + (k + 1) * dt, cand_obs, cand_veh)
+        st.t_s = t0 + n * dt  # exactly what one n-step call gives
+
+    def _contact_candidates(
+        self, t: float, horizon_s: float
+    ) -> tuple[list[tuple[int, int]], list[tuple[int, int]]]:
+        """(vehicle, obstacle) and (vehicle, vehicle) pairs that may touch within
+        ``horizon_s`` after ``t`` (obstacles: their bounding spheres)."""
+        st = self.swarm.state
+        pos, speed = st.pos, np.linalg.norm(st.vel, axis=1)
+        reach = speed * horizon_s + 0.5 * MAX_ACCEL_MPS2 * horizon_s**2  # (N,)
+        obs: list[tuple[int, int]] = []
+        if len(self.world):
+            ost = self.world.states(self._obstacle_time(t))
+            centre = np.linalg.norm(pos[:, None, :] - ost.position_m[None, :, :], axis=-1)
+            o_reach = np.linalg.norm(ost.velocity_mps, axis=1) * horizon_s
+            gap = centre - self.world.bounding_radius_m[None, :] - self.radius_m
+            near = gap <= reach[:, None] + o_reach[None, :]
+            obs = [(int(i), int(k)) for i, k in zip(*np.nonzero(near), strict=True)]
+        veh: list[tuple[int, int]] = []
+        if self.n > 1:
+            dd = np.linalg.norm(pos[:, None, :] - pos[None, :, :], axis=-1)
+            near = np.triu(dd - self.separation_m <= reach[:, None] + reach[None, :], 1)
+            veh = [(int(i), int(j)) for i, j in zip(*np.nonzero(near), strict=True)]
+        return obs, veh
+
+    def _obstacle_clearance(self, t: float, pairs: list[tuple[int, int]]) -> np.ndarray:
+        """Surface distance (m) of each (vehicle, obstacle) pair; for an ellipsoid that is
+        certainly farther than the vehicle radius, a lower bound above it (see
+        :func:`_outside_inflated`) instead of the exact distance."""
+        st = self.world.states(self._obstacle_time(t))
+        pos = self.swarm.state.pos
+        out = np.empty(len(pairs))
+        for n_pair, (i, k) in enumerate(pairs):
+            d = pos[i] - st.position_m[k]
+            axes = st.semi_axes_m[k]
+            if st.is_sphere[k]:
+                out[n_pair] = float(np.linalg.norm(d)) - float(axes[0])
+                continue
+            body = st.rotation[k].T @ d
+            if _outside_inflated(body, axes, self.radius_m):
+                out[n_pair] = self.radius_m  # no contact (the exact distance is larger)
+                continue
+            out[n_pair] = float(ellipsoid_surface_distance(body[None, :], axes[None, :])[0])
+        return out
+
+    def _check_collisions(
+        self, t: float, cand_obs: list[tuple[int, int]], cand_veh: list[tuple[int, int]]
+    ) -> None:
+        """Contacts among the candidate pairs at ``t``; a contact that was not there at the
+        previous physics step is a collision event."""
         pos = self.swarm.state.pos
         now: set[tuple[str, int, int]] = set()
         dist: dict[tuple[str, int, int], float] = {}
-        if obs is not None:
-            d = self.world.surface_distance(pos, self._obstacle_time(t))
-            for i, k in zip(*np.nonzero(d < self.radius_m), strict=True):
-                key = ("obstacle", int(i), int(k))
-                now.add(key)
-                dist[key] = float(d[i, k])
-        if self.n > 1:
-            dd = np.linalg.norm(pos[:, None, :] - pos[None, :, :], axis=-1)
-            for i, j in zip(*np.nonzero(np.triu(dd < self.separation_m, 1)), strict=True):
-                key = ("vehicle", int(i), int(j))
-                now.add(key)
-                dist[key] = float(dd[i, j])
+        if cand_obs:
+            clearance = self._obstacle_clearance(t, cand_obs)
+            for (i, k), d in zip(cand_obs, clearance, strict=True):
+                if d < self.radius_m:
+                    now.add(("obstacle", i, k))
+                    dist[("obstacle", i, k)] = float(d)
+        for i, j in cand_veh:
+            dd = float(np.linalg.norm(pos[i] - pos[j]))
+            if dd < self.separation_m:
+                now.add(("vehicle", i, j))
+                dist[("vehicle", i, j)] = dd
         for key in sorted(now - self._active_contacts):
             kind, a, b = key
             self.collisions.append((t, kind, a, b, dist[key]))
@@ -632,12 +732,29 @@ class SimServer:
         return out
 
     def write_run_file(self, out_dir: Path) -> Path:
+        """Write ``out_dir/sim_run.npz`` atomically: into a temporary file in the same
+        directory, flushed to disk, then renamed over the old one (a reader never sees half a
+        file, a crash leaves the previous file whole)."""
         out_dir.mkdir(parents=True, exist_ok=True)
         path = out_dir / "sim_run.npz"
+        fd, tmp = tempfile.mkstemp(dir=out_dir, prefix=".sim_run.", suffix=".npz.tmp")
+        try:
+            with os.fdopen(fd, "wb") as f:
+                np.savez_compressed(f, **self._run_arrays())
+                f.flush()
+                os.fsync(f.fileno())
+            os.replace(tmp, path)
+        except BaseException:
+            with contextlib.suppress(OSError):
+                os.unlink(tmp)
+            raise
+        return path
+
+    def _run_arrays(self) -> dict[str, np.ndarray]:
+        """Everything the run file holds (see the module docstring)."""
         rec = self.recorder.arrays()
         col = self.collisions
-        np.savez_compressed(
-            path,
+        return dict(
             **rec,
             mode_names=np.array(self._mode_names, dtype=str),
             obstacle_semi_axes_m=(
@@ -665,7 +782,6 @@ class SimServer:
                 json.dumps(getattr(self, "_final_link_stats", None) or self.link_stats())
             ),
         )
-        return path
 
 
 def start_positions(

@@ -57,12 +57,17 @@ class Rig:
     """One simulated vehicle with its commander; :meth:`tick` = one commander update followed
     by 20 physics steps."""
 
-    def __init__(self, flavour: str = "px4", overrides: dict | None = None,
-                 position=(0.0, 0.0, 0.0)) -> None:
+    def __init__(
+        self, flavour: str = "px4", overrides: dict | None = None, position=(0.0, 0.0, 0.0)
+    ) -> None:
         self.params = SimParams(flavour, overrides)
         self.cmd = Commander(self.params)
-        self.swarm = Swarm(VP, n=1, gains=gains_from_params(self.params),
-                           positions_enu_m=np.array([position], dtype=float))
+        self.swarm = Swarm(
+            VP,
+            n=1,
+            gains=gains_from_params(self.params),
+            positions_enu_m=np.array([position], dtype=float),
+        )
         self.last_sp = SP.off()
 
     @property
@@ -84,8 +89,13 @@ class Rig:
         self.swarm.setpoints.set(0, self.last_sp)
         self.swarm.step(int(round(UPDATE_S / self.swarm.dt_s)))
 
-    def run(self, seconds: float, until=None, stream: ControllerSetpoint | None = None,
-            stream_every: int = 1) -> bool:
+    def run(
+        self,
+        seconds: float,
+        until=None,
+        stream: ControllerSetpoint | None = None,
+        stream_every: int = 1,
+    ) -> bool:
         """Tick for ``seconds`` (streaming ``stream`` every ``stream_every`` ticks); stop early
         and return True when ``until(self)`` holds."""
         for k in range(int(round(seconds / UPDATE_S))):
@@ -355,17 +365,20 @@ def test_px4_nan_setpoint_rejected_counted_last_good_kept():
     assert t_good + 1.0 <= t_update <= t_good + 1.0 + UPDATE_S + 1e-9
 
 
-@pytest.mark.parametrize("bad, why", [
-    (SP.attitude([1.0, 0, 0, 0], 1.5), "thrust"),
-    (SP.attitude([2.0, 0, 0, 0], 0.5), "quaternion"),
-    (SP.attitude([np.inf, 0, 0, 0], 0.5), "quaternion"),
-    (SP.body_rates([0.0, 50.0, 0.0], 0.5), "body rates"),
-    (SP.trajectory(velocity_enu_mps=[100.0, 0, 0]), "velocity"),
-    (SP.trajectory(position_enu_m=[1e7, 0, 0]), "position"),
-    (SP.trajectory(position_enu_m=[0, 0, 1], yaw_rate_radps=np.nan), "yaw rate"),
-    (SP.trajectory(velocity_enu_mps=[1.0, 0, 0], mask=M_VEL_XY), "vertical"),
-    (SP.off(), "kind"),
-])
+@pytest.mark.parametrize(
+    "bad, why",
+    [
+        (SP.attitude([1.0, 0, 0, 0], 1.5), "thrust"),
+        (SP.attitude([2.0, 0, 0, 0], 0.5), "quaternion"),
+        (SP.attitude([np.inf, 0, 0, 0], 0.5), "quaternion"),
+        (SP.body_rates([0.0, 50.0, 0.0], 0.5), "body rates"),
+        (SP.trajectory(velocity_enu_mps=[100.0, 0, 0]), "velocity"),
+        (SP.trajectory(position_enu_m=[1e7, 0, 0]), "position"),
+        (SP.trajectory(position_enu_m=[0, 0, 1], yaw_rate_radps=np.nan), "yaw rate"),
+        (SP.trajectory(velocity_enu_mps=[1.0, 0, 0], mask=M_VEL_XY), "vertical"),
+        (SP.off(), "kind"),
+    ],
+)
 def test_px4_out_of_range_setpoints_rejected(bad, why):
     c = Commander(SimParams("px4"))
     assert c.on_setpoint(0.0, SP.trajectory(position_enu_m=[0, 0, 2])).accepted
@@ -376,16 +389,20 @@ def test_px4_out_of_range_setpoints_rejected(bad, why):
 
 def test_px4_masked_nan_fields_are_fine():
     c = Commander(SimParams("px4"))
-    sp = SP.trajectory(position_enu_m=[np.nan, np.nan, 3.0], velocity_enu_mps=[1.0, 0.5, np.nan],
-                       mask=M_VEL_XY | M_POS_Z)
+    sp = SP.trajectory(
+        position_enu_m=[np.nan, np.nan, 3.0],
+        velocity_enu_mps=[1.0, 0.5, np.nan],
+        mask=M_VEL_XY | M_POS_Z,
+    )
     assert c.on_setpoint(0.0, sp).accepted
 
 
 def test_px4_unsupported_modes_and_flavour_mismatch():
     c = Commander(SimParams("px4"))
     assert c.set_mode_px4(0.0, PX4_MAIN_POSCTL) == AckResult.TEMPORARILY_REJECTED  # needs RC
-    assert c.set_mode_px4(0.0, PX4_MAIN_AUTO, PX4_SUB_AUTO_MISSION) == \
-        AckResult.TEMPORARILY_REJECTED
+    assert (
+        c.set_mode_px4(0.0, PX4_MAIN_AUTO, PX4_SUB_AUTO_MISSION) == AckResult.TEMPORARILY_REJECTED
+    )
     assert c.set_mode_ardupilot(0.0, 4) == AckResult.UNSUPPORTED
     assert c.custom_mode == HOLD and c.rejected_commands == 3
 
@@ -422,8 +439,9 @@ def test_px4_return_mode_climbs_returns_lands_disarms():
 def test_px4_mode_after_disarm_and_hold_entered_in_flight_holds_stopping_point():
     r = Rig()
     r.hover(altitude=4.0)
-    vel = SP.trajectory(position_enu_m=[0, 0, 4.0], velocity_enu_mps=[3.0, 0, 0],
-                        mask=M_VEL_XY | M_POS_Z)
+    vel = SP.trajectory(
+        position_enu_m=[0, 0, 4.0], velocity_enu_mps=[3.0, 0, 0], mask=M_VEL_XY | M_POS_Z
+    )
     r.cmd.on_setpoint(r.t, vel)
     r.cmd.set_mode_px4(r.t, PX4_MAIN_OFFBOARD)
     r.run(4.0, stream=vel)
@@ -479,8 +497,9 @@ def test_ardupilot_guided_takeoff_to_param_altitude():
 def test_ardupilot_guided_velocity_times_out_after_guid_timeout():
     r = Rig("ardupilot")
     r.hover(altitude=4.0)
-    vel = SP.trajectory(position_enu_m=[0, 0, 4.0], velocity_enu_mps=[2.0, 0, 0],
-                        mask=M_VEL_XY | M_POS_Z)
+    vel = SP.trajectory(
+        position_enu_m=[0, 0, 4.0], velocity_enu_mps=[2.0, 0, 0], mask=M_VEL_XY | M_POS_Z
+    )
     assert r.cmd.on_setpoint(r.t, vel).accepted  # no proof of life needed in GUIDED
     t_sp = r.t
     r.run(2.5)
@@ -555,21 +574,35 @@ def test_ardupilot_stabilize_in_air_is_radio_failsafe_land():
 # ==========================================================================================
 def test_params_px4_defaults_types_and_validation():
     p = SimParams("px4")
-    expected = {"MIS_TAKEOFF_ALT": 2.5, "COM_OF_LOSS_T": 1.0, "COM_OBL_RC_ACT": 0,
-                "COM_DISARM_LAND": 2.0, "COM_DISARM_PRFLT": 10.0, "MPC_XY_VEL_MAX": 12.0,
-                "MPC_Z_VEL_MAX_UP": 3.0, "MPC_Z_VEL_MAX_DN": 1.5, "MPC_TILTMAX_AIR": 45.0,
-                "MPC_LAND_SPEED": 0.7, "MPC_TKO_SPEED": 1.5, "MPC_ACC_HOR": 3.0}
+    expected = {
+        "MIS_TAKEOFF_ALT": 2.5,
+        "COM_OF_LOSS_T": 1.0,
+        "COM_OBL_RC_ACT": 0,
+        "COM_DISARM_LAND": 2.0,
+        "COM_DISARM_PRFLT": 10.0,
+        "MPC_XY_VEL_MAX": 12.0,
+        "MPC_Z_VEL_MAX_UP": 3.0,
+        "MPC_Z_VEL_MAX_DN": 1.5,
+        "MPC_TILTMAX_AIR": 45.0,
+        "MPC_LAND_SPEED": 0.7,
+        "MPC_TKO_SPEED": 1.5,
+        "MPC_ACC_HOR": 3.0,
+    }
     for name, value in expected.items():
         assert p[name] == pytest.approx(value)
-    assert p.spec("COM_OBL_RC_ACT").type == ParamType.INT32 and isinstance(p["COM_OBL_RC_ACT"],
-                                                                           int)
+    assert p.spec("COM_OBL_RC_ACT").type == ParamType.INT32 and isinstance(p["COM_OBL_RC_ACT"], int)
     assert p.spec("MIS_TAKEOFF_ALT").type == ParamType.REAL32
     assert all(len(n) <= 16 for n in p.names())
     stored = p.set("MIS_TAKEOFF_ALT", 3.3)
     assert stored == float(np.float32(3.3)) and p["MIS_TAKEOFF_ALT"] == stored
     v0 = p.version
-    for name, value in (("MPC_TILTMAX_AIR", 95.0), ("COM_OBL_RC_ACT", 2.5), ("NOPE", 1.0),
-                        ("COM_OF_LOSS_T", math.nan), ("COM_OBL_RC_ACT", 9)):
+    for name, value in (
+        ("MPC_TILTMAX_AIR", 95.0),
+        ("COM_OBL_RC_ACT", 2.5),
+        ("NOPE", 1.0),
+        ("COM_OF_LOSS_T", math.nan),
+        ("COM_OBL_RC_ACT", 9),
+    ):
         with pytest.raises(ParamError):
             p.set(name, value)
     assert p.version == v0 and p["MPC_TILTMAX_AIR"] == 45.0

@@ -70,8 +70,9 @@ def test_steady_hover_thrust_is_weight():
 
 def test_velocity_step_east_within_promise():
     sw = hovering()
-    sp = SP.trajectory(position_enu_m=[0, 0, 10.0], velocity_enu_mps=[2.0, 0, 0],
-                       mask=M_VEL_XY | M_POS_Z)
+    sp = SP.trajectory(
+        position_enu_m=[0, 0, 10.0], velocity_enu_mps=[2.0, 0, 0], mask=M_VEL_XY | M_POS_Z
+    )
     vx = record(sw, sp, 10.0, lambda s: s.state.vel[0, 0])
     overshoot = (vx.max() - 2.0) / 2.0
     assert 0.0 <= overshoot <= PROMISED_RESPONSE["velocity_step_2mps_overshoot_frac"]
@@ -103,26 +104,40 @@ def test_attitude_thrust_setpoint_holds_commanded_tilt():
 
 def test_tilt_limit_respected():
     sw = hovering()
-    sp = SP.trajectory(position_enu_m=[0, 0, 10.0], acceleration_enu_mps2=[30.0, 0, 0],
-                       mask=M_ACC_XY | M_POS_Z)
+    sp = SP.trajectory(
+        position_enu_m=[0, 0, 10.0], acceleration_enu_mps2=[30.0, 0, 0], mask=M_ACC_XY | M_POS_Z
+    )
     tilt = record(sw, sp, 2.0, lambda s: math.degrees(s.state.tilt_rad()[0]), every=1)
     assert tilt.max() <= 45.0 + 0.5
     assert tilt[-1] == pytest.approx(45.0, abs=0.5)  # it does use the allowed tilt
     g = Gains(tilt_max_rad=math.radians(25.0))
     sw = hovering(gains=g)
-    tilt = record(sw, SP.trajectory(velocity_enu_mps=[12.0, 0, 0]), 3.0,
-                  lambda s: math.degrees(s.state.tilt_rad()[0]), every=1)
+    tilt = record(
+        sw,
+        SP.trajectory(velocity_enu_mps=[12.0, 0, 0]),
+        3.0,
+        lambda s: math.degrees(s.state.tilt_rad()[0]),
+        every=1,
+    )
     assert tilt.max() <= 25.0 + 0.5
 
 
 def test_speed_limits_horizontal_climb_descent():
     sw = hovering()
-    v = record(sw, SP.trajectory(position_enu_m=[200.0, 0, 10.0]), 20.0,
-               lambda s: np.hypot(*s.state.vel[0, :2]))
+    v = record(
+        sw,
+        SP.trajectory(position_enu_m=[200.0, 0, 10.0]),
+        20.0,
+        lambda s: np.hypot(*s.state.vel[0, :2]),
+    )
     assert v.max() <= 12.0 * 1.05 and v.max() > 11.5  # velocity-loop overshoot of the limit
     sw = hovering()
-    out = record(sw, SP.trajectory(position_enu_m=[0, 0, 40.0]), 8.0,
-                 lambda s: (s.state.vel[0, 2], s.velocity_setpoint[0, 2]))
+    out = record(
+        sw,
+        SP.trajectory(position_enu_m=[0, 0, 40.0]),
+        8.0,
+        lambda s: (s.state.vel[0, 2], s.velocity_setpoint[0, 2]),
+    )
     vz, vz_sp = out[:, 0], out[:, 1]
     assert vz_sp.max() == pytest.approx(3.0, abs=1e-12)  # the setpoint is clamped exactly
     # the velocity PI (MPC_Z_VEL_P_ACC 4, I 2) overshoots a step in its setpoint by ~7 %
@@ -139,13 +154,21 @@ def test_speed_limits_horizontal_climb_descent():
 
 def test_yaw_and_yaw_rate_setpoints():
     sw = hovering()
-    yaw = record(sw, SP.trajectory(position_enu_m=[0, 0, 10.0], yaw_rad=1.0), 6.0,
-                 lambda s: s.state.euler_rad()[0, 2])
+    yaw = record(
+        sw,
+        SP.trajectory(position_enu_m=[0, 0, 10.0], yaw_rad=1.0),
+        6.0,
+        lambda s: s.state.euler_rad()[0, 2],
+    )
     assert yaw[-1] == pytest.approx(1.0, abs=0.01)
     assert yaw.max() <= 1.0 + 0.05
     sw = hovering()
-    rate = record(sw, SP.trajectory(position_enu_m=[0, 0, 10.0], yaw_rate_radps=0.5), 4.0,
-                  lambda s: s.state.omega[0, 2])
+    rate = record(
+        sw,
+        SP.trajectory(position_enu_m=[0, 0, 10.0], yaw_rate_radps=0.5),
+        4.0,
+        lambda s: s.state.omega[0, 2],
+    )
     assert np.mean(rate[-100:]) == pytest.approx(0.5, abs=0.01)
 
 
@@ -164,8 +187,9 @@ def test_climb_rate_thrust_attitude_setpoint():
     level = quat_from_euler(0, 0, 0)
     record(sw, SP.attitude(level, 0.5, climb_rate_thrust=True), 3.0, lambda s: 0)
     assert abs(sw.state.vel[0, 2]) < 0.02 and abs(sw.state.pos[0, 2] - 10.0) < 0.05
-    vz = record(sw, SP.attitude(level, 1.0, climb_rate_thrust=True), 4.0,
-                lambda s: s.state.vel[0, 2])
+    vz = record(
+        sw, SP.attitude(level, 1.0, climb_rate_thrust=True), 4.0, lambda s: s.state.vel[0, 2]
+    )
     assert vz[-1] == pytest.approx(3.0, abs=0.05)
 
 
@@ -228,8 +252,15 @@ def test_kernel_matches_reference_on_every_setpoint_kind():
     sw.setpoints.set(3, SP.attitude(quat_from_euler(0.3, 0, 0.5), 0.45))
     sw.setpoints.set(4, SP.body_rates([0.5, 0, 1.0], h))
     sw.setpoints.set(5, SP.attitude(quat_from_euler(0, 0.2, 0), 0.6, climb_rate_thrust=True))
-    sw.setpoints.set(6, SP.trajectory(position_enu_m=[12, 0, 2], velocity_enu_mps=[1, 0, 0],
-                                      acceleration_enu_mps2=[0.5, 0, 0], yaw_rate_radps=0.5))
+    sw.setpoints.set(
+        6,
+        SP.trajectory(
+            position_enu_m=[12, 0, 2],
+            velocity_enu_mps=[1, 0, 0],
+            acceleration_enu_mps2=[0.5, 0, 0],
+            yaw_rate_radps=0.5,
+        ),
+    )
     sw.setpoints.set(7, SP.trajectory(position_enu_m=[14, 0, 2]).with_limits(vz_up_max_mps=1.5))
     ref = sw.copy()
     for _ in range(3):
@@ -252,10 +283,15 @@ def test_kernel_matches_reference_in_mixer_saturation():
     ref = sw.copy()
     sw.step(100)
     step_many_reference(ref, ref.setpoints, DT, 100)
-    np.testing.assert_allclose(sw.state.x[:, :IX_MOTOR], ref.state.x[:, :IX_MOTOR], rtol=1e-9,
-                               atol=1e-9)
-    np.testing.assert_allclose(sw.state.motor_speed**2, ref.state.motor_speed**2, rtol=0,
-                               atol=1e-9 * VP.motor_speed_max_radps**2)
+    np.testing.assert_allclose(
+        sw.state.x[:, :IX_MOTOR], ref.state.x[:, :IX_MOTOR], rtol=1e-9, atol=1e-9
+    )
+    np.testing.assert_allclose(
+        sw.state.motor_speed**2,
+        ref.state.motor_speed**2,
+        rtol=0,
+        atol=1e-9 * VP.motor_speed_max_radps**2,
+    )
     np.testing.assert_allclose(sw.ctrl, ref.ctrl, rtol=1e-9, atol=1e-9)
     assert sw.ctrl[0, C_SAT + 4] == 1.0  # the yaw limit was hit
 

@@ -611,6 +611,41 @@ def test_offboard_proof_of_life_and_loss_failsafe(rigs):
     assert np.allclose(r.server.swarm.state.pos[0], pos, atol=0.3)  # holds where it was
 
 
+def test_gps_failure_injection_and_position_failsafe_over_udp(rigs):
+    """PX4 SITL's failure injection as a pymavlink client does it: DENIED until SYS_FAILURE_EN
+    is set with PARAM_SET (INT32, bytewise), then GPS OFF; the client sees the GPS health bit go,
+    GPS_RAW_INT stop, after EKF2_NOAID_TOUT the Descend failsafe (AUTO.LAND, CRITICAL, a
+    STATUSTEXT) and no more LOCAL_POSITION_NED; GPS OK brings back the position and Hold."""
+    r = rigs()
+    r.hover()
+    assert r.command(420, 4, 1, 0).result == DENIED
+    field = encode_param_value(1, ParamType.INT32, bytewise=True)
+    r.clients[0].mav.param_set_send(1, 1, b"SYS_FAILURE_EN", field, ParamType.INT32)
+    pv = r.wait("PARAM_VALUE", cond=lambda m: m.param_id == "SYS_FAILURE_EN")
+    assert decode_param_value(pv.param_value, ParamType.INT32, bytewise=True) == 1
+    assert r.command(420, 4, 1, 0).result == ACCEPTED
+    t_off = r.t
+    mark = r.mark()
+    r.step(1.0)
+    assert not r.received(since=mark, type="GPS_RAW_INT")
+    ss = r.received(since=mark, type="SYS_STATUS")[-1][1]
+    assert ss.onboard_control_sensors_present & ml.SENSOR_GPS
+    assert not ss.onboard_control_sensors_health & ml.SENSOR_GPS
+    hb = r.wait("HEARTBEAT", timeout=6.0, cond=lambda m: m.custom_mode == LAND)
+    assert hb is not None and hb.system_status == 5
+    assert 5.0 <= r.t - t_off <= 6.2  # EKF2_NOAID_TOUT, then the next 1 Hz HEARTBEAT
+    texts = [m.text for _, m in r.received(since=mark, type="STATUSTEXT")]
+    assert "Failsafe: position lost: Descend" in texts
+    mark = r.mark()
+    r.step(1.0)
+    assert not r.received(since=mark, type="LOCAL_POSITION_NED")
+    assert not r.received(since=mark, type="GLOBAL_POSITION_INT")
+    assert r.received(since=mark, type="ATTITUDE")
+    assert r.command(420, 4, 0, 0).result == ACCEPTED
+    assert r.wait("LOCAL_POSITION_NED", timeout=0.5) is not None
+    assert r.wait("HEARTBEAT", cond=lambda m: m.custom_mode == HOLD) is not None
+
+
 def test_mavsdk_type_masks_and_frames_fly(rigs):
     r = rigs()
     r.hover()
@@ -1012,10 +1047,13 @@ def test_detections_published_on_the_bus(rigs):
         for b in got:
             by_vehicle.setdefault(b.vehicle_id, []).append(b)
         # the companions' ids (0-based vehicle index); vehicle 1 is 30 m away, outside its 10 m
-        # sensor: an empty batch says nothing, so none is sent
-        assert set(by_vehicle) == {0}
+        # sensor: it still publishes, empty batches (the sensor's heartbeat)
+        assert set(by_vehicle) == {0, 1}
+        assert all(len(b) == 0 for b in by_vehicle[1])
         seen = by_vehicle[0]
         assert all(len(b) for b in seen)
+        assert r.server.detections_published >= len(got)
+        assert r.server.detection_batches_nonempty >= len(seen)
         assert np.allclose(seen[-1].position_enu_m[0], [5.0, 0.0, 1.0])
         assert seen[-1].t_s == pytest.approx(r.server.swarm_time(r.t), abs=0.2)  # the swarm clock
     finally:

@@ -11,6 +11,13 @@ the wall clock (``time.time()``, which the simulator's run file carries with eve
 - ``attitude_euler``: within 2 deg, same window;
 - ``armed``, ``flight_mode``, ``in_air``: equal to the truth at some instant of the 1.5 s before
   the sample (HEARTBEAT is 1 Hz; MAVSDK asks for EXTENDED_SYS_STATE at 1 Hz).
+
+A second flight (marked ``live``: like the first it runs the simulator in real time) injects a
+GPS failure with MAVSDK's Failure plugin, as PX4's ``test/mavsdk_tests`` do: refused while
+``SYS_FAILURE_EN`` is 0, enabled through the Param plugin, then GPS OFF in Hold: the health
+loses global and local position, the flight mode leaves Hold for Land (PX4's Descend shows as
+AUTO.LAND), LOCAL_POSITION_NED stops, a STATUSTEXT says why, and the vehicle lands and
+disarms; every step a predicate with a timeout.
 """
 
 from __future__ import annotations
@@ -31,11 +38,19 @@ import pytest
 pytest.importorskip("mavsdk")
 from mavsdk.asyncio import ComponentType, Configuration, Mavsdk  # noqa: E402
 from mavsdk.asyncio.plugins.action import ActionAsync  # noqa: E402
+from mavsdk.asyncio.plugins.failure import (  # noqa: E402
+    FailureAsync,
+    FailureError,
+    FailureResult,
+    FailureType,
+    FailureUnit,
+)
 from mavsdk.asyncio.plugins.offboard import (  # noqa: E402
     OffboardAsync,
     PositionNedYaw,
     VelocityNedYaw,
 )
+from mavsdk.asyncio.plugins.param import ParamAsync  # noqa: E402
 from mavsdk.asyncio.plugins.telemetry import FlightMode, TelemetryAsync  # noqa: E402
 
 from companion import frames  # noqa: E402
@@ -252,3 +267,148 @@ def test_mavsdk_flight_matches_ground_truth(tmp_path):
     assert not bad, (bad, api)
     assert api["stats"]["setpoints"] > 100 and math.isfinite(float(run["t_s"][-1]))
     print("api link:", api)
+
+
+# ==========================================================================================
+# GPS failure injected with MAVSDK's Failure plugin (PX4's failsafe tests)
+# ==========================================================================================
+def simulator_command(port: int, out_dir: Path) -> list[str]:
+    """The simulator as the first flight runs it: one PX4 vehicle, real time, no GCS link."""
+    return [
+        sys.executable,
+        "-m",
+        "sim_bridge",
+        "--vehicles",
+        "1",
+        "--base-port",
+        str(port),
+        "--api-local-port-base",
+        "0",
+        "--gcs-port",
+        "0",
+        "--bind",
+        "127.0.0.1",
+        "--speed",
+        "1",
+        "--no-zenoh",
+        "--status-period",
+        "5",
+        "--out",
+        str(out_dir),
+    ]
+
+
+async def fly_gps_loss(port: int, rec: Samples) -> dict[str, float]:
+    marks: dict[str, float] = {}
+    cfg = Configuration.create_with_component_type(ComponentType.GROUND_STATION)
+    async with Mavsdk(cfg) as mavsdk:
+        await mavsdk.add_any_connection(f"udpin://0.0.0.0:{port}")
+        drone = await mavsdk.first_autopilot(timeout_s=30.0)
+        assert drone is not None, "MAVSDK found no autopilot"
+        action, param, tel = ActionAsync(drone), ParamAsync(drone), TelemetryAsync(drone)
+        tasks = [
+            asyncio.create_task(rec.collect(k, g))
+            for k, g in (
+                ("pv", tel.subscribe_position_velocity_ned()),
+                ("armed", tel.subscribe_armed()),
+                ("mode", tel.subscribe_flight_mode()),
+                ("health", tel.subscribe_health()),
+                ("text", tel.subscribe_status_text()),
+            )
+        ]
+        try:
+            await wait_for(
+                lambda: (
+                    (h := rec.last("health")) is not None
+                    and h.is_global_position_ok
+                    and h.is_home_position_ok
+                    and h.is_armable
+                ),
+                20.0,
+                "health",
+            )
+            # PX4's default SYS_FAILURE_EN 0: MAVSDK reads it and refuses by itself
+            refused = FailureAsync(drone)
+            with pytest.raises(FailureError) as err:
+                await refused.inject(FailureUnit.SENSOR_GPS, FailureType.OFF, 0)
+            # (were the read to fail, MAVSDK would send it and the vehicle would DENY it)
+            assert err.value.result in (FailureResult.DISABLED, FailureResult.DENIED)
+            refused.destroy()
+            await param.set_param_int("SYS_FAILURE_EN", 1)
+            assert await param.get_param_int("SYS_FAILURE_EN") == 1
+            failure = FailureAsync(drone)
+            await action.set_takeoff_altitude(5.0)
+            await action.arm()
+            await action.takeoff()
+            await wait_for(
+                lambda: (p := rec.last("pv")) is not None and p.position.down_m < -4.2,
+                15.0,
+                "takeoff",
+            )
+            await wait_for(lambda: rec.last("mode") == FlightMode.HOLD, 5.0, "Hold")
+            marks["inject"] = time.time()
+            await failure.inject(FailureUnit.SENSOR_GPS, FailureType.OFF, 0)
+            await wait_for(
+                lambda: not rec.last("health").is_global_position_ok, 3.0, "GPS unhealthy"
+            )
+            # the position failsafe after EKF2_NOAID_TOUT (5 s): the mode leaves Hold
+            await wait_for(lambda: rec.last("mode") != FlightMode.HOLD, 10.0, "the failsafe")
+            marks["failsafe"] = time.time()
+            assert rec.last("mode") == FlightMode.LAND
+            await wait_for(
+                lambda: (
+                    not rec.last("health").is_global_position_ok
+                    and not rec.last("health").is_local_position_ok
+                ),
+                3.0,
+                "no global and no local position",
+            )
+            await wait_for(
+                lambda: any(
+                    t.text == "Failsafe: position lost: Descend" for _, t in rec.data["text"]
+                ),
+                3.0,
+                "the failsafe STATUSTEXT",
+            )
+            n_pv = len(rec.data["pv"])
+            await asyncio.sleep(2.0)
+            assert len(rec.data["pv"]) == n_pv, "LOCAL_POSITION_NED without a position"
+            await wait_for(lambda: rec.last("armed") is False, 40.0, "landing and disarm")
+            marks["disarmed"] = time.time()
+        finally:
+            for t in tasks:
+                t.cancel()
+            await asyncio.gather(*tasks, return_exceptions=True)
+    return marks
+
+
+@pytest.mark.live
+def test_mavsdk_gps_failure_injection_triggers_the_position_failsafe(tmp_path):
+    port = free_udp_port()
+    log_path = tmp_path / "sim.log"
+    rec = Samples()
+    with open(log_path, "w") as log:
+        proc = subprocess.Popen(
+            simulator_command(port, tmp_path), cwd=REPO, stdout=log, stderr=subprocess.STDOUT
+        )
+        try:
+            marks = asyncio.run(asyncio.wait_for(fly_gps_loss(port, rec), timeout=120.0))
+        finally:
+            proc.send_signal(signal.SIGINT)  # clean shutdown: the run file is written
+            try:
+                proc.wait(timeout=15)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                proc.wait()
+    sim_log = log_path.read_text()
+    assert proc.returncode == 0, sim_log
+    # the ground truth agrees: Hold until the failsafe, then AUTO.LAND down to the ground
+    run = np.load(tmp_path / "sim_run.npz")
+    tw, modes, z = run["wall_time_s"], run["custom_mode"][:, 0], run["position_enu_m"][:, 0, 2]
+    after = tw > marks["inject"]
+    first_land = int(np.argmax(after & (modes == px4_custom_mode(4, 6))))
+    dead_reckoning = tw[first_land] - marks["inject"]
+    assert 4.5 < dead_reckoning < 7.0, dead_reckoning  # EKF2_NOAID_TOUT, wall vs sim slack
+    assert np.all(modes[after & (tw < tw[first_land])] == px4_custom_mode(4, 3))  # Hold
+    assert z[first_land] > 4.0 and z[-1] < 0.1 and not run["armed"][-1, 0]
+    assert "Failsafe: position lost: Descend" in sim_log
