@@ -203,6 +203,7 @@ class Launch:
         zenoh: str = "peer",
         speed: float = 1.0,
         companion_args: tuple[str, ...] = (),
+        gcs_port: int = 0,
     ):
         """``setpoint_modes``: one mode for every companion, or a mode per vehicle id (the
         others fly the scenario's ``setpoints.mode``); None: the scenario's.
@@ -211,7 +212,11 @@ class Launch:
         (each companion listens on a free port and seeds from the simulator's). ``"router"``:
         the simulator's Zenoh session is a router and every companion a client of it, one link
         each (fewer messages to wake up for; ``make bench``'s "zenoh network alone" rows, 8
-        vehicles at 50 Hz: 45-56 % of a core as peers, 34-37 % through the router)."""
+        vehicles at 50 Hz: 45-56 % of a core as peers, 34-37 % through the router).
+
+        ``gcs_port``: the simulator's GCS link sends every vehicle to UDP 127.0.0.1 on it (as to
+        QGroundControl on 14550); 0 (default): no GCS link."""
+        self.gcs_port = int(gcs_port)
         if not (math.isfinite(speed) and 0.0 < speed <= 10.0):
             raise ValueError(f"speed must be in (0, 10], got {speed}")
         #: simulated seconds per wall second (the simulator's --speed; the companions follow
@@ -273,6 +278,8 @@ class Launch:
             "--api-local-port-base",
             "0",
             "--gcs-port",
+            str(self.gcs_port),
+            "--gcs-local-port-base",
             "0",
             "--out",
             str(self.out),

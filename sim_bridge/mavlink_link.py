@@ -1130,6 +1130,7 @@ class VehicleEndpoint:
             MAV.MAVLINK_MSG_ID_PARAM_SET: self._on_param_set,
             MAV.MAVLINK_MSG_ID_TIMESYNC: self._on_timesync,
             MAV.MAVLINK_MSG_ID_PING: self._on_ping,
+            MAV.MAVLINK_MSG_ID_STATUSTEXT: self._on_statustext,
             MAV.MAVLINK_MSG_ID_MISSION_REQUEST_LIST: self._on_mission_request_list,
             MAV.MAVLINK_MSG_ID_MISSION_CLEAR_ALL: self._on_mission_clear_all,
             MAV.MAVLINK_MSG_ID_MISSION_COUNT: self._on_mission_count,
@@ -1264,6 +1265,17 @@ class VehicleEndpoint:
                     msg.time_usec, msg.seq, msg.get_srcSystem(), msg.get_srcComponent()
                 )
             )
+
+    def _on_statustext(self, link: Link, msg: Any) -> None:
+        """Forward another component's STATUSTEXT (a companion telling the pilot why) to the
+        other links, as PX4 forwards between its links with MAV_x_FORWARD on (SITL's GCS and
+        onboard links) and ArduPilot routes: QGroundControl shows it."""
+        if msg.get_srcSystem() == self.sysid and msg.get_srcComponent() == self.compid:
+            return
+        for other in self.links:
+            if other is not link:
+                other.write(msg.get_msgbuf())
+        link.stats["forwarded"] += 1
 
     def _on_mission_request_list(self, link: Link, msg: Any) -> None:
         if not self._for_me(msg.target_system, msg.target_component):

@@ -55,9 +55,16 @@ def _fly(
     setpoint_modes=None,
     zenoh: str = "peer",
     speed: float = LIVE_SPEED,
+    gcs_port: int = 0,
 ) -> tuple[dict, Launch]:
     with Launch(
-        path, out, autopilot=autopilot, setpoint_modes=setpoint_modes, zenoh=zenoh, speed=speed
+        path,
+        out,
+        autopilot=autopilot,
+        setpoint_modes=setpoint_modes,
+        zenoh=zenoh,
+        speed=speed,
+        gcs_port=gcs_port,
     ) as launch:
         launch.start()
         if during is not None:
@@ -233,3 +240,91 @@ def test_kill_one_companion_then_restart_it(tmp_path):
     # restarted: it flew offboard again before the landing
     back = run["wall_time_s"] > marks["restart_wall"] + 3.0 / LIVE_SPEED
     assert "OFFBOARD" in {names[i] for i in run["mode_index"][back, victim]}
+
+
+#: The modes a GCS selects, as HEARTBEAT custom_mode values and DO_SET_MODE parameters.
+GCS_HOLD = {"px4": (4, 3), "ardupilot": (5, None)}  # AUTO.LOITER / LOITER
+GCS_LAND = {"px4": (4, 6), "ardupilot": (9, None)}  # AUTO.LAND / LAND
+
+
+def _gcs_mode(flavour: str, custom_mode: int) -> tuple:
+    if flavour == "px4":
+        return (custom_mode >> 16) & 0xFF, (custom_mode >> 24) & 0xFF
+    return custom_mode, None
+
+
+@pytest.mark.parametrize("autopilot", ["px4", "ardupilot"])
+def test_the_gcs_has_the_last_word(tmp_path, autopilot):
+    """A ground station on the simulator's GCS link (as QGroundControl on 14550) switches the
+    vehicle to Hold mid-mission: it stays in Hold (the companion yields, tells the GCS why, and
+    requests nothing). The GCS then lands it: it disarms and stays disarmed to the end of the
+    mission (no re-arm, no take-off, no LAND of the companion's)."""
+    from pymavlink import mavutil
+
+    from companion.launcher import free_udp_block
+
+    mission = FAST | {"land_at_s": 42.0}  # the GCS's landing from 5 m: about 10 s
+    low = yaml.safe_load((CONFIG_DIR / "single_figure_eight.yaml").read_text())["trajectory"]
+    low["centre_m"] = [0.0, 0.0, 5.0]
+    path = _scenario(tmp_path, "single_figure_eight", obstacles=[], mission=mission, trajectory=low)
+    port = free_udp_block(1)
+    gcs = mavutil.mavlink_connection(f"udpin:127.0.0.1:{port}", source_system=255)
+    seen: list[tuple[float, bool, tuple]] = []  # (tau, armed, mode) of every vehicle HEARTBEAT
+    texts: list[str] = []
+
+    def drain(launch: Launch) -> None:
+        while (m := gcs.recv_match(blocking=False)) is not None:
+            if m.get_type() == "STATUSTEXT":  # the autopilot's, and the companion's forwarded
+                texts.append(m.text)
+            elif m.get_type() == "HEARTBEAT" and m.get_srcSystem() == m.get_srcComponent() == 1:
+                armed = bool(m.base_mode & mavutil.mavlink.MAV_MODE_FLAG_SAFETY_ARMED)
+                seen.append((launch.tau(), armed, _gcs_mode(autopilot, m.custom_mode)))
+
+    def until(launch: Launch, pred, timeout_s: float) -> bool:
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            drain(launch)
+            if pred():
+                return True
+            time.sleep(0.05)
+        return False
+
+    def select(launch: Launch, mode: tuple) -> bool:
+        """DO_SET_MODE from the GCS, once a second until the vehicle's HEARTBEAT shows it."""
+        main, sub = mode
+        custom = mavutil.mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
+        for _ in range(10):
+            gcs.mav.command_long_send(1, 1, 176, 0, custom, main, sub or 0, 0, 0, 0, 0)
+            if until(launch, lambda: seen[-1][2] == mode, 1.0):
+                return True
+        return False
+
+    marks: dict[str, float] = {}
+
+    def during(launch: Launch) -> None:
+        assert until(launch, lambda: launch.tau() > FAST["trajectory_at_s"] + 2.0, 120.0)
+        assert seen and seen[-1][2] == ({"px4": (6, 0), "ardupilot": (4, None)}[autopilot])
+        marks["hold"] = launch.tau()
+        assert select(launch, GCS_HOLD[autopilot])
+        until(launch, lambda: False, 4.0)  # four seconds of the companion's chance to fight
+        marks["land"] = launch.tau()
+        assert select(launch, GCS_LAND[autopilot])
+        assert until(launch, lambda: not seen[-1][1], 60.0)  # landed and disarmed
+        marks["down"] = launch.tau()
+        assert marks["down"] < mission["land_at_s"] - 1.0, marks
+        until(launch, lambda: launch.tau() > mission["land_at_s"] + 4.0, 60.0)
+
+    try:
+        res, _ = _fly(path, tmp_path / "run", autopilot, during=during, speed=1.0, gcs_port=port)
+    finally:
+        gcs.close()
+    held = [mode for tau, _, mode in seen if marks["hold"] + 1.5 < tau < marks["land"]]
+    assert held and set(held) == {GCS_HOLD[autopilot]}, held  # left in Hold
+    after = [armed for tau, armed, _ in seen if tau > marks["down"] + 0.5]
+    assert after and not any(after), "re-armed after the GCS landed it"
+    assert seen[-1][0] > mission["land_at_s"] + 3.0  # watched into the land phase
+    assert any("flowswarm: yielded to" in t for t in texts), texts  # the GCS was told
+    kinds = [e["event"] for e in _events(tmp_path / "run", 0)]
+    assert "authority_yielded" in kinds and "authority_grounded" in kinds
+    assert kinds.count("takeoff") == 1 and "land" not in kinds
+    assert res["collisions"] == 0
