@@ -548,6 +548,13 @@ class Companion:
         return True
 
     def tick(self) -> None:
+        try:
+            self._tick()
+        finally:
+            with self._lock:  # the batches guidance did not take this tick are old by the next
+                self._detections.clear()
+
+    def _tick(self) -> None:
         self.link.poll(0.0)
         if self.bus is not None:
             self.bus.poll()  # peers' states and detections that arrived since the last tick
