@@ -66,6 +66,7 @@ from pymavlink.dialects.v20 import common as mavlink2  # noqa: E402  (after MAVL
 from pymavlink.generator.mavcrc import x25crc  # noqa: E402
 
 from companion import frames  # noqa: E402
+from companion.mavparam import decode_param_value, encode_param_value  # noqa: E402
 from sim_bridge.commander import AckResult, Commander, FailureType, FailureUnit  # noqa: E402
 from sim_bridge.failsafe import CHARGE_STATE, BatteryWarning  # noqa: E402
 from sim_bridge.flight_stack import (  # noqa: E402
@@ -86,13 +87,7 @@ from sim_bridge.flight_stack import (  # noqa: E402
     SV_YAW_RATE,
     ControllerSetpoint,
 )
-from sim_bridge.params import (  # noqa: E402
-    ParamError,
-    ParamType,
-    SimParams,
-    decode_param_value,
-    encode_param_value,
-)
+from sim_bridge.params import ParamError, ParamType, SimParams  # noqa: E402
 
 log = logging.getLogger(__name__)
 

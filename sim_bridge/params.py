@@ -21,7 +21,6 @@ Parameters named ``SIM_*`` are this simulator's own (PX4 has no equivalent).
 
 from __future__ import annotations
 
-import struct
 from collections.abc import Iterator
 from dataclasses import dataclass
 from enum import IntEnum
@@ -76,8 +75,9 @@ def _f(name: str, default: float, lo: float, hi: float, unit: str, desc: str) ->
     return ParamSpec(name, ParamType.REAL32, default, lo, hi, unit, desc)
 
 
-def _i(name: str, default: int, lo: int, hi: int, unit: str, desc: str,
-       t: ParamType = ParamType.INT32) -> ParamSpec:
+def _i(
+    name: str, default: int, lo: int, hi: int, unit: str, desc: str, t: ParamType = ParamType.INT32
+) -> ParamSpec:
     return ParamSpec(name, t, default, lo, hi, unit, desc)
 
 
@@ -86,50 +86,152 @@ PX4_PARAM_SPECS: tuple[ParamSpec, ...] = (
     _i("MAV_SYS_ID", 1, 1, 250, "", "MAVLink system id (instance i uses i+1)"),
     # --- commander -------------------------------------------------------------------------
     _f("MIS_TAKEOFF_ALT", 2.5, 0.0, 80.0, "m", "Takeoff altitude above home (AUTO.TAKEOFF)"),
-    _f("NAV_MC_ALT_RAD", 0.8, 0.05, 200.0, "m",
-       "Altitude acceptance radius: takeoff counts as reached within it, then Hold"),
-    _f("COM_OF_LOSS_T", 1.0, 0.0, 60.0, "s",
-       "Offboard is available while the newest setpoint is younger than this; loss after it"),
-    _i("COM_OBL_RC_ACT", 0, 0, 7, "",
-       "Offboard loss action: 0 Position (no RC in sim: Hold), 1 Altitude (Hold), "
-       "2 Stabilized (Hold), 3 Return, 4 Land, 5 Hold, 6 Terminate, 7 Disarm"),
-    _f("COM_DISARM_LAND", 2.0, -1.0, 20.0, "s",
-       "Auto-disarm this long after landing (<= 0 disables)"),
-    _f("COM_DISARM_PRFLT", 10.0, -1.0, 20.0, "s",
-       "Auto-disarm this long after arming without taking off (<= 0 disables)"),
-    _f("LNDMC_TRIG_TIME", 1.0, 0.1, 10.0, "s",
-       "Land detector: ground contact held this long counts as landed"),
-    _f("SIM_OBL_LAND_T", -1.0, -1.0, 3600.0, "s",
-       "Sim only: after an offboard-loss Hold failsafe, switch to Land after this long "
-       "(< 0: hold until commanded, as PX4)"),
+    _f(
+        "NAV_MC_ALT_RAD",
+        0.8,
+        0.05,
+        200.0,
+        "m",
+        "Altitude acceptance radius: takeoff counts as reached within it, then Hold",
+    ),
+    _f(
+        "COM_OF_LOSS_T",
+        1.0,
+        0.0,
+        60.0,
+        "s",
+        "Offboard is available while the newest setpoint is younger than this; loss after it",
+    ),
+    _i(
+        "COM_OBL_RC_ACT",
+        0,
+        0,
+        7,
+        "",
+        "Offboard loss action: 0 Position (no RC in sim: Hold), 1 Altitude (Hold), "
+        "2 Stabilized (Hold), 3 Return, 4 Land, 5 Hold, 6 Terminate, 7 Disarm",
+    ),
+    _f(
+        "COM_DISARM_LAND",
+        2.0,
+        -1.0,
+        20.0,
+        "s",
+        "Auto-disarm this long after landing (<= 0 disables)",
+    ),
+    _f(
+        "COM_DISARM_PRFLT",
+        10.0,
+        -1.0,
+        20.0,
+        "s",
+        "Auto-disarm this long after arming without taking off (<= 0 disables)",
+    ),
+    _f(
+        "LNDMC_TRIG_TIME",
+        1.0,
+        0.1,
+        10.0,
+        "s",
+        "Land detector: ground contact held this long counts as landed",
+    ),
+    _f(
+        "SIM_OBL_LAND_T",
+        -1.0,
+        -1.0,
+        3600.0,
+        "s",
+        "Sim only: after an offboard-loss Hold failsafe, switch to Land after this long "
+        "(< 0: hold until commanded, as PX4)",
+    ),
     _f("RTL_RETURN_ALT", 60.0, 0.0, 150.0, "m", "Return mode: climb to this height above home"),
     # --- failsafes (sim_bridge.failsafe) ----------------------------------------------------
-    _f("COM_FAIL_ACT_T", 5.0, 0.0, 25.0, "s",
-       "Hold this long before a delayed failsafe action (Return/Land) starts (0: at once)"),
-    _i("COM_LOW_BAT_ACT", 0, 0, 3, "",
-       "Battery failsafe: 0 Warning, 2 Land at critical, 3 Return at critical and Land at "
-       "emergency (1: legacy Return, which PX4 still maps)"),
+    _f(
+        "COM_FAIL_ACT_T",
+        5.0,
+        0.0,
+        25.0,
+        "s",
+        "Hold this long before a delayed failsafe action (Return/Land) starts (0: at once)",
+    ),
+    _i(
+        "COM_LOW_BAT_ACT",
+        0,
+        0,
+        3,
+        "",
+        "Battery failsafe: 0 Warning, 2 Land at critical, 3 Return at critical and Land at "
+        "emergency (1: legacy Return, which PX4 still maps)",
+    ),
     _f("BAT_LOW_THR", 0.15, 0.12, 0.5, "norm", "Battery low warning below this remaining"),
     _f("BAT_CRIT_THR", 0.07, 0.05, 0.25, "norm", "Battery critical below this remaining"),
     _f("BAT_EMERGEN_THR", 0.05, 0.03, 0.1, "norm", "Battery emergency below this remaining"),
-    _f("SIM_BAT_DRAIN", 60.0, 1.0, 86400.0, "s",
-       "Sim (PX4 SITL battery simulator): armed time to drain from full to empty"),
-    _f("SIM_BAT_MIN_PCT", 50.0, 0.0, 100.0, "%",
-       "Sim (PX4 SITL battery simulator): the drain stops at this remaining charge"),
-    _i("GF_ACTION", 2, 0, 5, "",
-       "Geofence action: 0 None, 1 Warning, 2 Hold, 3 Return, 4 Terminate, 5 Land"),
-    _f("GF_MAX_HOR_DIST", 0.0, 0.0, 10000.0, "m",
-       "Geofence: horizontal distance from home (0: off)"),
+    _f(
+        "SIM_BAT_DRAIN",
+        60.0,
+        1.0,
+        86400.0,
+        "s",
+        "Sim (PX4 SITL battery simulator): armed time to drain from full to empty",
+    ),
+    _f(
+        "SIM_BAT_MIN_PCT",
+        50.0,
+        0.0,
+        100.0,
+        "%",
+        "Sim (PX4 SITL battery simulator): the drain stops at this remaining charge",
+    ),
+    _i(
+        "GF_ACTION",
+        2,
+        0,
+        5,
+        "",
+        "Geofence action: 0 None, 1 Warning, 2 Hold, 3 Return, 4 Terminate, 5 Land",
+    ),
+    _f(
+        "GF_MAX_HOR_DIST",
+        0.0,
+        0.0,
+        10000.0,
+        "m",
+        "Geofence: horizontal distance from home (0: off)",
+    ),
     _f("GF_MAX_VER_DIST", 0.0, 0.0, 10000.0, "m", "Geofence: height above home (0: off)"),
-    _i("NAV_DLL_ACT", 0, 0, 6, "",
-       "GCS link loss action: 0 Disabled, 1 Hold, 2 Return, 3 Land, 5 Terminate, 6 Disarm"),
+    _i(
+        "NAV_DLL_ACT",
+        0,
+        0,
+        6,
+        "",
+        "GCS link loss action: 0 Disabled, 1 Hold, 2 Return, 3 Land, 5 Terminate, 6 Disarm",
+    ),
     _i("COM_DL_LOSS_T", 10, 5, 300, "s", "GCS link lost after this long without a GCS HEARTBEAT"),
-    _i("COM_DLL_EXCEPT", 0, 0, 7, "",
-       "GCS link loss ignored in: bit 0 Mission, bit 1 Hold, bit 2 Offboard"),
-    _i("EKF2_NOAID_TOUT", 5000000, 500000, 10000000, "us",
-       "Dead reckoning after the last GPS fusion before the position estimate is invalid"),
-    _i("SYS_FAILURE_EN", 0, 0, 1, "",
-       "Accept MAV_CMD_INJECT_FAILURE (0: DENIED). PX4 SITL's rcS sets 1; PX4's default is 0"),
+    _i(
+        "COM_DLL_EXCEPT",
+        0,
+        0,
+        7,
+        "",
+        "GCS link loss ignored in: bit 0 Mission, bit 1 Hold, bit 2 Offboard",
+    ),
+    _i(
+        "EKF2_NOAID_TOUT",
+        5000000,
+        500000,
+        10000000,
+        "us",
+        "Dead reckoning after the last GPS fusion before the position estimate is invalid",
+    ),
+    _i(
+        "SYS_FAILURE_EN",
+        0,
+        0,
+        1,
+        "",
+        "Accept MAV_CMD_INJECT_FAILURE (0: DENIED). PX4 SITL's rcS sets 1; PX4's default is 0",
+    ),
     # --- multicopter position control: limits ---------------------------------------------
     _f("MPC_XY_VEL_MAX", 12.0, 0.0, 20.0, "m/s", "Maximum horizontal velocity"),
     _f("MPC_Z_VEL_MAX_UP", 3.0, 0.5, 8.0, "m/s", "Maximum ascent velocity"),
@@ -137,19 +239,43 @@ PX4_PARAM_SPECS: tuple[ParamSpec, ...] = (
     _f("MPC_Z_V_AUTO_UP", 3.0, 0.5, 8.0, "m/s", "Ascent velocity in autonomous modes"),
     _f("MPC_Z_V_AUTO_DN", 1.5, 0.5, 4.0, "m/s", "Descent velocity in autonomous modes"),
     _f("MPC_XY_CRUISE", 5.0, 3.0, 20.0, "m/s", "Horizontal velocity in autonomous modes"),
-    _f("MPC_ACC_HOR", 3.0, 2.0, 15.0, "m/s^2",
-       "Horizontal acceleration in autonomous modes (Hold stopping point)"),
+    _f(
+        "MPC_ACC_HOR",
+        3.0,
+        2.0,
+        15.0,
+        "m/s^2",
+        "Horizontal acceleration in autonomous modes (Hold stopping point)",
+    ),
     _f("MPC_TILTMAX_AIR", 45.0, 20.0, 89.0, "deg", "Maximum tilt angle in air"),
     _f("MPC_LAND_SPEED", 0.7, 0.6, 4.0, "m/s", "Landing descent rate (below MPC_LAND_ALT2)"),
-    _f("MPC_LAND_ALT1", 10.0, 0.0, 122.0, "m",
-       "Above this height landing descends at MPC_Z_V_AUTO_DN"),
-    _f("MPC_LAND_ALT2", 5.0, 0.0, 122.0, "m",
-       "Below this height landing descends at MPC_LAND_SPEED"),
+    _f(
+        "MPC_LAND_ALT1",
+        10.0,
+        0.0,
+        122.0,
+        "m",
+        "Above this height landing descends at MPC_Z_V_AUTO_DN",
+    ),
+    _f(
+        "MPC_LAND_ALT2",
+        5.0,
+        0.0,
+        122.0,
+        "m",
+        "Below this height landing descends at MPC_LAND_SPEED",
+    ),
     _f("MPC_TKO_SPEED", 1.5, 1.0, 5.0, "m/s", "Takeoff climb rate"),
     _f("MPC_THR_MIN", 0.12, 0.05, 0.5, "norm", "Minimum collective thrust in climb-rate modes"),
     _f("MPC_THR_MAX", 1.0, 0.0, 1.0, "norm", "Maximum collective thrust in climb-rate modes"),
-    _f("MPC_THR_XY_MARG", 0.3, 0.0, 0.5, "norm",
-       "Horizontal thrust margin kept when vertical thrust saturates"),
+    _f(
+        "MPC_THR_XY_MARG",
+        0.3,
+        0.0,
+        0.5,
+        "norm",
+        "Horizontal thrust margin kept when vertical thrust saturates",
+    ),
     # --- multicopter position control: gains ----------------------------------------------
     _f("MPC_XY_P", 0.95, 0.0, 2.0, "1/s", "Horizontal position P gain"),
     _f("MPC_Z_P", 1.0, 0.1, 1.5, "1/s", "Vertical position P gain"),
@@ -187,65 +313,174 @@ PX4_PARAM_SPECS: tuple[ParamSpec, ...] = (
     _f("MC_YAWRATE_FF", 0.0, 0.0, 1.5, "", "Yaw rate feed-forward"),
     _f("MC_YR_INT_LIM", 0.3, 0.0, 1.0, "", "Yaw rate integrator limit"),
     _f("IMU_DGYRO_CUTOFF", 30.0, 0.0, 1000.0, "Hz", "Angular-acceleration (D-term) low-pass"),
-    _f("SIM_THR_IDLE", 0.05, 0.0, 0.3, "norm",
-       "Sim only: collective thrust while armed on the ground (motor idle)"),
+    _f(
+        "SIM_THR_IDLE",
+        0.05,
+        0.0,
+        0.3,
+        "norm",
+        "Sim only: collective thrust while armed on the ground (motor idle)",
+    ),
 )
 
 #: ArduCopter flavour: the parameters its commander honours (ArduPilot names, types, units).
 ARDUPILOT_PARAM_SPECS: tuple[ParamSpec, ...] = (
     _i("SYSID_THISMAV", 1, 1, 255, "", "MAVLink system id", ParamType.INT16),
-    _f("GUID_TIMEOUT", 3.0, 0.1, 5.0, "s",
-       "GUIDED: velocity/acceleration/attitude targets time out after this long (then hold)"),
-    _i("DISARM_DELAY", 10, 0, 127, "s",
-       "Auto-disarm after this long on the ground with throttle low (0 disables)",
-       ParamType.INT16),
+    _f(
+        "GUID_TIMEOUT",
+        3.0,
+        0.1,
+        5.0,
+        "s",
+        "GUIDED: velocity/acceleration/attitude targets time out after this long (then hold)",
+    ),
+    _i(
+        "DISARM_DELAY",
+        10,
+        0,
+        127,
+        "s",
+        "Auto-disarm after this long on the ground with throttle low (0 disables)",
+        ParamType.INT16,
+    ),
     _i("RTL_ALT", 1500, 200, 300000, "cm", "RTL: return altitude above home"),
     _i("LAND_SPEED", 50, 30, 200, "cm/s", "LAND: final descent speed", ParamType.INT16),
-    _i("LAND_ALT_LOW", 1000, 100, 10000, "cm",
-       "LAND: above this height descend at WPNAV_SPEED_DN", ParamType.INT16),
+    _i(
+        "LAND_ALT_LOW",
+        1000,
+        100,
+        10000,
+        "cm",
+        "LAND: above this height descend at WPNAV_SPEED_DN",
+        ParamType.INT16,
+    ),
     _i("ANGLE_MAX", 3000, 1000, 8000, "cdeg", "Maximum lean angle", ParamType.INT16),
     _f("WPNAV_SPEED", 1000.0, 10.0, 2000.0, "cm/s", "Horizontal speed in auto modes"),
     _f("WPNAV_SPEED_UP", 250.0, 10.0, 1000.0, "cm/s", "Climb speed in auto modes and takeoff"),
     _f("WPNAV_SPEED_DN", 150.0, 10.0, 500.0, "cm/s", "Descent speed in auto modes"),
     _f("WPNAV_ACCEL", 250.0, 50.0, 500.0, "cm/s^2", "Horizontal acceleration (stopping point)"),
-    _f("LNDMC_TRIG_TIME", 1.0, 0.1, 10.0, "s",
-       "Sim: land detector trigger time (ArduCopter's fixed LAND_DETECTOR_TRIGGER_SEC)"),
-    _i("GUID_OPTIONS", 0, 0, 255, "",
-       "GUIDED options bitmask; bit 3 (8): SET_ATTITUDE_TARGET thrust is thrust, not climb rate"),
+    _f(
+        "LNDMC_TRIG_TIME",
+        1.0,
+        0.1,
+        10.0,
+        "s",
+        "Sim: land detector trigger time (ArduCopter's fixed LAND_DETECTOR_TRIGGER_SEC)",
+    ),
+    _i(
+        "GUID_OPTIONS",
+        0,
+        0,
+        255,
+        "",
+        "GUIDED options bitmask; bit 3 (8): SET_ATTITUDE_TARGET thrust is thrust, not climb rate",
+    ),
     # --- failsafes (sim_bridge.failsafe) ----------------------------------------------------
     _i("BATT_CAPACITY", 3300, 0, 1000000, "mAh", "Battery capacity"),
-    _f("BATT_LOW_MAH", 0.0, 0.0, 1000000.0, "mAh",
-       "Battery low failsafe below this remaining capacity (0: off)"),
-    _f("BATT_CRT_MAH", 0.0, 0.0, 1000000.0, "mAh",
-       "Battery critical failsafe below this remaining capacity (0: off)"),
-    _i("BATT_FS_LOW_ACT", 0, 0, 7, "",
-       "Low battery action: 0 None, 1 Land, 2 RTL, 3 SmartRTL or RTL, 4 SmartRTL or Land, "
-       "5 Terminate, 6 DO_LAND_START or RTL, 7 Brake or Land", ParamType.INT8),
-    _i("BATT_FS_CRT_ACT", 0, 0, 7, "", "Critical battery action (values as BATT_FS_LOW_ACT)",
-       ParamType.INT8),
-    _f("SIM_BAT_DRAIN", 60.0, 1.0, 86400.0, "s",
-       "Sim only: armed time to drain from full to empty (PX4 SITL's battery model)"),
+    _f(
+        "BATT_LOW_MAH",
+        0.0,
+        0.0,
+        1000000.0,
+        "mAh",
+        "Battery low failsafe below this remaining capacity (0: off)",
+    ),
+    _f(
+        "BATT_CRT_MAH",
+        0.0,
+        0.0,
+        1000000.0,
+        "mAh",
+        "Battery critical failsafe below this remaining capacity (0: off)",
+    ),
+    _i(
+        "BATT_FS_LOW_ACT",
+        0,
+        0,
+        7,
+        "",
+        "Low battery action: 0 None, 1 Land, 2 RTL, 3 SmartRTL or RTL, 4 SmartRTL or Land, "
+        "5 Terminate, 6 DO_LAND_START or RTL, 7 Brake or Land",
+        ParamType.INT8,
+    ),
+    _i(
+        "BATT_FS_CRT_ACT",
+        0,
+        0,
+        7,
+        "",
+        "Critical battery action (values as BATT_FS_LOW_ACT)",
+        ParamType.INT8,
+    ),
+    _f(
+        "SIM_BAT_DRAIN",
+        60.0,
+        1.0,
+        86400.0,
+        "s",
+        "Sim only: armed time to drain from full to empty (PX4 SITL's battery model)",
+    ),
     _f("SIM_BAT_MIN_PCT", 50.0, 0.0, 100.0, "%", "Sim only: the drain stops at this charge"),
     _i("FENCE_ENABLE", 0, 0, 1, "", "Fence enabled", ParamType.INT8),
-    _i("FENCE_TYPE", 7, 0, 15, "",
-       "Fence types: bit 0 max altitude, bit 1 circle around home (2, 3: not simulated)",
-       ParamType.INT8),
-    _i("FENCE_ACTION", 1, 0, 5, "",
-       "Fence action: 0 Report only, 1 RTL or Land, 2 Always Land, 3 SmartRTL or RTL or Land, "
-       "4 Brake or Land, 5 SmartRTL or Land", ParamType.INT8),
+    _i(
+        "FENCE_TYPE",
+        7,
+        0,
+        15,
+        "",
+        "Fence types: bit 0 max altitude, bit 1 circle around home (2, 3: not simulated)",
+        ParamType.INT8,
+    ),
+    _i(
+        "FENCE_ACTION",
+        1,
+        0,
+        5,
+        "",
+        "Fence action: 0 Report only, 1 RTL or Land, 2 Always Land, 3 SmartRTL or RTL or Land, "
+        "4 Brake or Land, 5 SmartRTL or Land",
+        ParamType.INT8,
+    ),
     _f("FENCE_ALT_MAX", 100.0, 10.0, 1000.0, "m", "Fence: maximum height above home"),
     _f("FENCE_RADIUS", 300.0, 30.0, 10000.0, "m", "Fence: circle radius around home"),
-    _i("FS_GCS_ENABLE", 0, 0, 7, "",
-       "GCS failsafe: 0 Disabled, 1 RTL, 2 RTL or continue mission, 3 SmartRTL or RTL, "
-       "4 SmartRTL or Land, 5 Land, 6 DO_LAND_START or RTL, 7 Brake or Land", ParamType.INT8),
+    _i(
+        "FS_GCS_ENABLE",
+        0,
+        0,
+        7,
+        "",
+        "GCS failsafe: 0 Disabled, 1 RTL, 2 RTL or continue mission, 3 SmartRTL or RTL, "
+        "4 SmartRTL or Land, 5 Land, 6 DO_LAND_START or RTL, 7 Brake or Land",
+        ParamType.INT8,
+    ),
     _f("FS_GCS_TIMEOUT", 5.0, 2.0, 120.0, "s", "GCS failsafe after this long without SYSID_MYGCS"),
-    _i("SYSID_MYGCS", 255, 1, 255, "", "The GCS's system id (its HEARTBEATs count)",
-       ParamType.INT16),
-    _i("FS_EKF_ACTION", 1, 1, 3, "", "EKF failsafe: 1 Land, 2 AltHold, 3 Land even in Stabilize",
-       ParamType.INT8),
+    _i(
+        "SYSID_MYGCS",
+        255,
+        1,
+        255,
+        "",
+        "The GCS's system id (its HEARTBEATs count)",
+        ParamType.INT16,
+    ),
+    _i(
+        "FS_EKF_ACTION",
+        1,
+        1,
+        3,
+        "",
+        "EKF failsafe: 1 Land, 2 AltHold, 3 Land even in Stabilize",
+        ParamType.INT8,
+    ),
     _f("FS_EKF_THRESH", 0.8, 0.0, 1.0, "", "EKF failsafe variance threshold (0: off)"),
-    _f("SIM_POS_LOSS_T", 5.0, 0.5, 60.0, "s",
-       "Sim only: dead reckoning after GPS loss before the EKF position is lost"),
+    _f(
+        "SIM_POS_LOSS_T",
+        5.0,
+        0.5,
+        60.0,
+        "s",
+        "Sim only: dead reckoning after GPS loss before the EKF position is lost",
+    ),
     _f("SIM_THR_IDLE", 0.05, 0.0, 0.3, "norm", "Sim only: collective thrust at ground idle"),
 )
 
@@ -356,7 +591,8 @@ class SimParams:
         tol = 0.0 if s.is_integer else 1e-6 * max(1.0, abs(s.min), abs(s.max))
         if not (s.min - tol <= float(stored) <= s.max + tol):
             raise ParamError(
-                f"{name}: {float(stored)} outside [{s.min}, {s.max}] {s.unit}".rstrip())
+                f"{name}: {float(stored)} outside [{s.min}, {s.max}] {s.unit}".rstrip()
+            )
         self._values[name] = stored
         self.version += 1
         return stored
@@ -366,31 +602,3 @@ class SimParams:
 
     def as_dict(self) -> dict[str, float | int]:
         return dict(self.items())
-
-
-# --- MAVLink PARAM_VALUE float-field encoding ------------------------------------------------
-def encode_param_value(value: float | int, ptype: ParamType, bytewise: bool) -> float:
-    """The float that goes into PARAM_VALUE/PARAM_SET ``param_value``.
-
-    PX4 sends integers bytewise (the int32's raw bytes reinterpreted as a float32,
-    ``bytewise=True``); ArduPilot casts them (``bytewise=False``). REAL32 is the value itself.
-    """
-    if ptype == ParamType.REAL32 or not bytewise:
-        return _as_float32(float(value))
-    fmt = {ParamType.UINT8: "<B", ParamType.INT8: "<b", ParamType.UINT16: "<H",
-           ParamType.INT16: "<h", ParamType.UINT32: "<I", ParamType.INT32: "<i"}[ptype]
-    raw = struct.pack(fmt, int(value)).ljust(4, b"\x00")
-    return struct.unpack("<f", raw)[0]
-
-
-def decode_param_value(field: float, ptype: ParamType, bytewise: bool) -> float | int:
-    """Inverse of :func:`encode_param_value`."""
-    if ptype == ParamType.REAL32:
-        return _as_float32(field)
-    if not bytewise:
-        return int(round(field))
-    raw = struct.pack("<f", field)
-    fmt = {ParamType.UINT8: "<B", ParamType.INT8: "<b", ParamType.UINT16: "<H",
-           ParamType.INT16: "<h", ParamType.UINT32: "<I", ParamType.INT32: "<i"}[ptype]
-    size = struct.calcsize(fmt)
-    return struct.unpack(fmt, raw[:size])[0]

@@ -78,7 +78,6 @@ import math
 import os
 import random
 import socket
-import struct
 from collections.abc import Callable
 from dataclasses import dataclass
 
@@ -86,6 +85,8 @@ import numpy as np
 
 os.environ.setdefault("MAVLINK20", "1")
 from pymavlink.dialects.v20 import common  # noqa: E402
+
+from companion.mavparam import decode_param_value, encode_param_value  # noqa: E402
 
 M = common
 FORCE_DISARM = 21196
@@ -116,24 +117,6 @@ STREAMED = (  # the messages streamed when SET_MESSAGE_INTERVAL asks
     M.MAVLINK_MSG_ID_ATTITUDE_QUATERNION,
     M.MAVLINK_MSG_ID_EXTENDED_SYS_STATE,
 )
-_INT_FMT = {1: "<B", 2: "<b", 3: "<H", 4: "<h", 5: "<I", 6: "<i"}
-
-
-def encode_param(value: float | int, ptype: int, bytewise: bool) -> float:
-    """The PARAM_VALUE field for ``value`` (what the autopilot sends)."""
-    if ptype == REAL32 or not bytewise:
-        return struct.unpack("<f", struct.pack("<f", float(value)))[0]
-    return struct.unpack("<f", struct.pack(_INT_FMT[ptype], int(value)).ljust(4, b"\0"))[0]
-
-
-def decode_param(field: float, ptype: int, bytewise: bool) -> float | int:
-    """The value a PARAM_SET field means to the autopilot (its own type, its own encoding)."""
-    if ptype == REAL32:
-        return struct.unpack("<f", struct.pack("<f", field))[0]
-    if not bytewise:
-        return int(round(field)) if math.isfinite(field) else 0
-    fmt = _INT_FMT[ptype]
-    return struct.unpack(fmt, struct.pack("<f", field)[: struct.calcsize(fmt)])[0]
 
 
 class ManualClock:
@@ -582,7 +565,7 @@ class ScriptedAutopilot:
     # --- parameters ---------------------------------------------------------------------------
     def _send_param(self, name: str) -> None:
         ptype, value = self.params[name]
-        field = encode_param(value, ptype, bytewise=self._px4)
+        field = encode_param_value(value, ptype, bytewise=self._px4)
         index = list(self.params).index(name)
         self.send(self.mav.param_value_encode(name.encode(), field, ptype, len(self.params), index))
 
@@ -593,7 +576,7 @@ class ScriptedAutopilot:
         ptype = self.params[name][0]
         if self._px4 and msg.param_type != ptype:
             return  # PX4: "param types mismatch", no echo
-        value = decode_param(msg.param_value, ptype, bytewise=self._px4)
+        value = decode_param_value(msg.param_value, ptype, bytewise=self._px4)
         self.params[name][1] = value
         self.param_sets.append((name, float(msg.param_value), value))
         self._send_param(name)

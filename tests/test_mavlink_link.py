@@ -25,6 +25,7 @@ from pymavlink import mavutil  # noqa: E402
 from pymavlink.dialects.v20 import common as mav2  # noqa: E402
 
 from companion import frames  # noqa: E402
+from companion.mavparam import decode_param_value, encode_param_value  # noqa: E402
 from companion.scenario import scenario_from_dict  # noqa: E402
 from sim_bridge import mavlink_link as ml  # noqa: E402
 from sim_bridge.commander import Mode, px4_custom_mode  # noqa: E402
@@ -41,7 +42,7 @@ from sim_bridge.flight_stack import (  # noqa: E402
     M_YAW,
     M_YAW_RATE,
 )
-from sim_bridge.params import ParamType, decode_param_value, encode_param_value  # noqa: E402
+from sim_bridge.params import ParamType  # noqa: E402
 from sim_bridge.server import ServerConfig, SimServer  # noqa: E402
 
 mavutil.set_dialect("common")

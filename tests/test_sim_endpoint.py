@@ -18,6 +18,7 @@ from pymavlink.dialects.v20 import common as mav2  # noqa: E402
 
 from companion import frames  # noqa: E402
 from companion.config import load_vehicle  # noqa: E402
+from companion.mavparam import encode_param_value  # noqa: E402
 from sim_bridge import mavlink_link as ml  # noqa: E402
 from sim_bridge.commander import (  # noqa: E402
     PX4_MAIN_AUTO,
@@ -29,7 +30,7 @@ from sim_bridge.commander import (  # noqa: E402
 )
 from sim_bridge.failsafe import BatteryWarning  # noqa: E402
 from sim_bridge.flight_stack import M_CLIMB_RATE_THRUST, Swarm, gains_from_params  # noqa: E402
-from sim_bridge.params import ParamType, SimParams, encode_param_value  # noqa: E402
+from sim_bridge.params import ParamType, SimParams  # noqa: E402
 from sim_bridge.server import DEFAULT_HOME  # noqa: E402
 
 DT = 0.02
