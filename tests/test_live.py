@@ -306,7 +306,8 @@ def test_the_gcs_has_the_last_word(tmp_path, autopilot):
         assert seen and seen[-1][2] == ({"px4": (6, 0), "ardupilot": (4, None)}[autopilot])
         marks["hold"] = launch.tau()
         assert select(launch, GCS_HOLD[autopilot])
-        until(launch, lambda: False, 4.0)  # four seconds of the companion's chance to fight
+        # four seconds of mission time: the companion's chance to fight
+        until(launch, lambda: launch.tau() > marks["hold"] + 5.0, 30.0)
         marks["land"] = launch.tau()
         assert select(launch, GCS_LAND[autopilot])
         assert until(launch, lambda: not seen[-1][1], 60.0)  # landed and disarmed
@@ -315,7 +316,8 @@ def test_the_gcs_has_the_last_word(tmp_path, autopilot):
         until(launch, lambda: launch.tau() > mission["land_at_s"] + 4.0, 60.0)
 
     try:
-        res, _ = _fly(path, tmp_path / "run", autopilot, during=during, speed=1.0, gcs_port=port)
+        # twice real time: one vehicle needs about half a core so (measured 55 s at speed 1)
+        res, _ = _fly(path, tmp_path / "run", autopilot, during=during, speed=2.0, gcs_port=port)
     finally:
         gcs.close()
     held = [mode for tau, _, mode in seen if marks["hold"] + 1.5 < tau < marks["land"]]
