@@ -333,3 +333,46 @@ def test_a_restarted_companion_keeps_the_latch(rig, tmp_path):
     r.fly(5.0)
     assert all(c.command != DO_SET_MODE for c in r.ap.commands[n:])
     assert r.ap.mode == "AUTO.LOITER"
+
+
+def _batch(r: Rig, ids, positions, radius_m: float) -> wire.DetectionBatch:
+    n = len(ids)
+    return wire.DetectionBatch(
+        0,
+        r.comp.swarm_now(),
+        ids,
+        positions,
+        np.full((n, 3), radius_m),
+        np.tile([1.0, 0.0, 0.0, 0.0], (n, 1)),
+    )
+
+
+def test_a_claimed_1_km_obstacle_is_rejected_and_the_flight_goes_on(rig):
+    r = rig("px4")
+    r.engaged()
+    near = r.ap.position_enu_m + [3.0, 0.0, 0.0]
+    r.fly(0.2, each=lambda: r.comp._on_detections(_batch(r, [5], [near], 1000.0)))
+    assert r.comp.counters.rejected.get("detection_oversized", 0) >= 5
+    assert len(r.comp.tracker) == 0 and r.comp.authority.guiding
+    # a real one next to it is tracked
+    r.fly(0.2, each=lambda: r.comp._on_detections(_batch(r, [6], [near], 1.0)))
+    assert len(r.comp.tracker) == 1
+
+
+def test_ten_thousand_anonymous_detections_in_one_tick_are_bounded(rig):
+    r = rig("px4")
+    r.engaged()
+    rng = np.random.default_rng(0)
+    here = r.ap.position_enu_m
+
+    def flood():
+        for _ in range(10):  # 10 batches of 1,000 (a batch holds at most 1,024)
+            pts = here + rng.uniform([-9, -9, -2], [9, 9, 2], size=(1000, 3))
+            r.comp._on_detections(_batch(r, [-1] * 1000, pts, 0.5))
+
+    n_sp = len(r.ap.setpoints)
+    r.fly(0.1, each=flood)
+    tracker = r.comp.tracker
+    assert len(tracker) <= tracker.config.max_anonymous_tracks
+    assert tracker.rejected["overflow"] + tracker.rejected["track_limit"] > 0
+    assert len(r.ap.setpoints) > n_sp and r.comp.authority.guiding  # still flying
