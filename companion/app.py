@@ -22,7 +22,7 @@ sensing region, a message from another system) is rejected and counted, and the 
 flying.
 
 Outputs in ``--out``: ``vehicle_<id>.tlog`` (MAVLink, both directions),
-``vehicle_<id>.events.jsonl`` (structured events), ``vehicle_<id>.ticks.<n>.npz`` (per-tick
+``vehicle_<id>.events.jsonl`` (structured events), ``vehicle_<id>.ticks/<n>.npz`` (per-tick
 records in 10 s chunks: :func:`companion.records.read_ticks` joins them). All are appended to by a
 restarted process, never truncated.
 """
@@ -271,7 +271,7 @@ class Companion:
         )
         # appended, never truncated: a restarted process adds to its predecessor's records
         self._events = open(f"{stem}.events.jsonl", "a", encoding="utf-8")  # noqa: SIM115
-        self._records = TickRecorder(stem, clock=cfg.clock)  # vehicle_<id>.ticks.<n>.npz
+        self._records = TickRecorder(stem, clock=cfg.clock)  # vehicle_<id>.ticks/<n>.npz
         self.link = AutopilotLink(
             cfg.fc,
             target_system=self.vid + 1,

@@ -3,7 +3,7 @@
 - :func:`write_atomic`: a file appears whole or not at all (a temporary file in the same folder,
   flushed, then renamed over the target), so a crash never leaves a half-written results file.
 - :class:`TickRecorder`: a companion's per-tick records (``recorder["tau"].append(x)``), written
-  every ``chunk_s`` seconds to ``<stem>.ticks.<n>.npz``, each chunk atomically. Memory holds one
+  every ``chunk_s`` seconds to ``<stem>.ticks/<n>.npz``, each chunk atomically. Memory holds one
   chunk; a SIGKILL loses at most the last ``chunk_s``; a restarted process goes on numbering
   after the chunks already there, so nothing is overwritten.
 - :func:`read_ticks`: the chunks of a vehicle joined column by column, in order.
@@ -34,11 +34,15 @@ def write_atomic(path: Path, data: str | bytes) -> None:
     os.replace(tmp, path)
 
 
+def _chunk_dir(stem: Path) -> Path:
+    return stem.parent / f"{stem.name}.ticks"
+
+
 def _chunks(stem: Path) -> list[tuple[int, Path]]:
-    pat = re.compile(re.escape(stem.name) + r"\.ticks\.(\d+)\.npz$")
+    pat = re.compile(r"(\d+)\.npz$")
     found = []
-    for p in stem.parent.glob(f"{stem.name}.ticks.*.npz"):
-        m = pat.match(p.name)
+    for p in _chunk_dir(stem).glob("*.npz"):
+        m = pat.fullmatch(p.name)
         if m:
             found.append((int(m.group(1)), p))
     return sorted(found)
@@ -88,13 +92,14 @@ class TickRecorder:
             return
         buf = io.BytesIO()
         np.savez_compressed(buf, **arrays)
-        name = f"{self.stem.name}.ticks.{self._next}.npz"
-        write_atomic(self.stem.with_name(name), buf.getvalue())
+        folder = _chunk_dir(self.stem)
+        folder.mkdir(parents=True, exist_ok=True)
+        write_atomic(folder / f"{self._next}.npz", buf.getvalue())
         self._next += 1
 
 
 def read_ticks(stem: Path) -> dict[str, np.ndarray]:
-    """Every chunk of ``<stem>.ticks.<n>.npz`` joined per column (empty if there is none)."""
+    """Every chunk of ``<stem>.ticks/<n>.npz`` joined per column (empty if there is none)."""
     parts: dict[str, list[np.ndarray]] = collections.defaultdict(list)
     for _, path in _chunks(Path(stem)):
         with np.load(path) as z:

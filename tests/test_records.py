@@ -46,10 +46,10 @@ def test_a_killed_recorder_loses_at_most_one_chunk_and_a_restart_appends(tmp_pat
     rec2.flush()
     again = read_ticks(stem)
     assert again["tau"].size == saved["tau"].size + 1 and again["tau"][-1] == 1000.0
-    assert not list(tmp_path.glob(".*.tmp"))
+    assert not list(tmp_path.rglob(".*.tmp"))
 
 
 def test_read_ticks_of_nothing_is_empty(tmp_path):
     assert read_ticks(tmp_path / "vehicle_9") == {}
     TickRecorder(tmp_path / "vehicle_9").flush()  # nothing recorded: no file
-    assert list(tmp_path.iterdir()) == []
+    assert list(tmp_path.rglob("*.npz")) == []
