@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 from companion.config import load_vehicle
+from companion.mavparam import decode_param_value, encode_param_value
 from sim_bridge.commander import (
     PX4_MAIN_AUTO,
     PX4_MAIN_OFFBOARD,
@@ -35,13 +36,7 @@ from sim_bridge.flight_stack import (
     Swarm,
     gains_from_params,
 )
-from sim_bridge.params import (
-    ParamError,
-    ParamType,
-    SimParams,
-    decode_param_value,
-    encode_param_value,
-)
+from sim_bridge.params import ParamError, ParamType, SimParams
 
 VP = load_vehicle()
 SP = ControllerSetpoint
