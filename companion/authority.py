@@ -167,7 +167,9 @@ class VehicleAuthority:
                 obs.in_air or self.engage_phase is Phase.TAKEOFF
             ):
                 self._to(Authority.ENGAGING, "engaging", 6, out)
-            elif obs.phase in (Phase.FORM_UP, Phase.TRAJECTORY) and not obs.in_air:
+            elif obs.phase in (Phase.FORM_UP, Phase.TRAJECTORY) and not (
+                obs.in_air or obs.armed  # (armed on the ground: a take-off under way)
+            ):
                 self._to(
                     Authority.GROUNDED, "missed the take-off window: stays on the ground", 4, out
                 )

@@ -92,6 +92,9 @@ def test_a_vehicle_that_landed_and_disarmed_after_flying_stays_down():
 
 def test_a_late_start_on_the_ground_does_not_take_off():
     a = VehicleAuthority(Phase.FORM_UP)
+    # armed on the ground at form-up: a take-off of the window still under way, not a miss
+    assert a.update(0.0, obs(Phase.FORM_UP, ModeKind.TAKEOFF, armed=True, in_air=False)) == []
+    assert a.state is Authority.STANDBY
     [t] = a.update(0.0, obs(Phase.FORM_UP, ModeKind.OTHER, **GROUND))
     assert a.state is Authority.GROUNDED and "missed the take-off window" in t.text
     assert not a.may_take_off(Phase.TAKEOFF)
