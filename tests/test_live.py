@@ -300,6 +300,9 @@ def test_the_gcs_has_the_last_word(tmp_path, autopilot):
         return False
 
     marks: dict[str, float] = {}
+    # ArduCopter flies attitude and thrust here: the companion must set GUID_OPTIONS bit 3
+    # first, or the vehicle would read the thrust as a climb rate and sink
+    modes = "attitude_thrust" if autopilot == "ardupilot" else None
 
     def during(launch: Launch) -> None:
         assert until(launch, lambda: launch.tau() > FAST["trajectory_at_s"] + 2.0, 120.0)
@@ -317,7 +320,15 @@ def test_the_gcs_has_the_last_word(tmp_path, autopilot):
 
     try:
         # twice real time: one vehicle needs about half a core so (measured 55 s at speed 1)
-        res, _ = _fly(path, tmp_path / "run", autopilot, during=during, speed=2.0, gcs_port=port)
+        res, _ = _fly(
+            path,
+            tmp_path / "run",
+            autopilot,
+            during=during,
+            speed=2.0,
+            gcs_port=port,
+            setpoint_modes=modes,
+        )
     finally:
         gcs.close()
     held = [mode for tau, _, mode in seen if marks["hold"] + 1.5 < tau < marks["land"]]
@@ -326,7 +337,15 @@ def test_the_gcs_has_the_last_word(tmp_path, autopilot):
     assert after and not any(after), "re-armed after the GCS landed it"
     assert seen[-1][0] > mission["land_at_s"] + 3.0  # watched into the land phase
     assert any("flowswarm: yielded to" in t for t in texts), texts  # the GCS was told
-    kinds = [e["event"] for e in _events(tmp_path / "run", 0)]
+    events = _events(tmp_path / "run", 0)
+    kinds = [e["event"] for e in events]
     assert "authority_yielded" in kinds and "authority_grounded" in kinds
+    if modes == "attitude_thrust":
+        assert [e["thrust_is_thrust"] for e in events if e["event"] == "guid_options"] == [True]
+        run = np.load(tmp_path / "run" / "sim_run.npz")
+        tau = run["t_s"] - (run["obstacle_t0_s"] - FAST["trajectory_at_s"])
+        flying = (tau > FAST["trajectory_at_s"]) & (tau < marks["hold"])
+        z = run["position_enu_m"][flying, 0, 2]
+        assert z.size and np.all(np.abs(z - 5.0) < 0.5), (z.min(), z.max())  # held, not sinking
     assert kinds.count("takeoff") == 1 and "land" not in kinds
     assert res["collisions"] == 0
