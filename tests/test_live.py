@@ -5,10 +5,11 @@ endpoints, no multicast), started and stopped by the launcher (`flowswarm up`).
 The scenarios are the configs' own, with the mission timeline shortened (written to a temporary
 copy) so the suite stays short. The simulator holds its clock until every companion is up, and the
 companions fly on the simulator's clock, so a flight does not depend on how fast the machine
-starts them. The 8-vehicle flights run at half speed (``LIVE_SPEED``): at real time the whole
-stack needs about 1.7 of the 2 cores of the CI machine, at half speed about 0.9, which leaves
+starts them. The 8-vehicle flights run at 0.6 of real time (``LIVE_SPEED``): at real time the
+whole stack needs about 1.6 of the 2 cores of the CI machine, at 0.6 about 0.95, which leaves
 headroom for the test runner and whatever else the machine does; the single-vehicle flights
-(about a quarter of a core) run in real time and at half speed.
+(about a quarter of a core) run in real time and at half speed, the GCS flights at twice real
+time.
 """
 
 from __future__ import annotations
@@ -29,8 +30,9 @@ from companion.records import read_ticks
 
 pytestmark = pytest.mark.live
 
-#: The speed factor of the 8-vehicle flights (simulated s per wall s).
-LIVE_SPEED = 0.5
+#: The speed factor of the 8-vehicle flights (simulated s per wall s): what ``--speed auto``
+#: chooses for them on an idle 2-core machine (about 0.95 of the 2 cores).
+LIVE_SPEED = 0.6
 # The spread of repeated runs (2-core AMD EPYC VM, speed 0.5): Table 3 in the default mode,
 # clearance 0.574 / 0.692-0.695 m, separation 1.19-1.20 m, RMS after 0.005 m, re-formed in
 # 7.6-7.7 s; with the four setpoint modes mixed, clearance 0.584 / 0.673 m, separation 1.27 m,
@@ -86,6 +88,8 @@ def _events(out: Path, k: int) -> list[dict]:
 
 SETPOINT_MESSAGES = ["SET_ATTITUDE_TARGET", "SET_POSITION_TARGET_LOCAL_NED"]
 FAST = {"takeoff_at_s": 1.0, "offboard_at_s": 5.0, "trajectory_at_s": 18.0}
+#: One vehicle forms up faster than eight (its slot is straight above its take-off point).
+FAST_SINGLE = {"takeoff_at_s": 1.0, "offboard_at_s": 4.0, "trajectory_at_s": 12.0}
 
 
 @pytest.mark.parametrize(("autopilot", "speed"), [("px4", 1.0), ("ardupilot", 0.5)])
@@ -94,7 +98,7 @@ def test_single_vehicle_figure_eight(tmp_path, autopilot, speed):
     speed. Both agree with the batch run of the same file (the trajectory phase, where the
     obstacles are met, does not depend on the flavour), so with each other: the companion flies
     on the simulator's clock whatever its speed."""
-    path = _scenario(tmp_path, "single_figure_eight", duration_s=42.0, mission=FAST)
+    path = _scenario(tmp_path, "single_figure_eight", duration_s=42.0, mission=FAST_SINGLE)
     res, _ = _fly(path, tmp_path / "run", autopilot, speed=speed)
     assert res["mission_completed"], res
     assert res["collisions"] == 0, res["collision_events"]
@@ -154,7 +158,9 @@ def test_table_3_delta_live_every_setpoint_mode(tmp_path):
     paper's scenario against the sim over MAVLink (the batch twin is tests/test_setpoints.py).
     The swarm talks through the simulator's Zenoh router here (``flowswarm up --zenoh
     router``: every companion a client); the kill test flies the default peer mesh."""
-    path = _scenario(tmp_path, "paper_delta_obstacles", mission=FAST)
+    # 40 s of trajectory: the encounter ends at about 22 s, re-formed about 9 s later, and the
+    # "after" figure is the last 5 s before landing
+    path = _scenario(tmp_path, "paper_delta_obstacles", mission=FAST, duration_s=40.0)
     out = tmp_path / "run"
     res, _ = _fly(path, out, setpoint_modes=MIXED_MODES, zenoh="router")
     from pymavlink import mavutil
@@ -231,7 +237,7 @@ def test_kill_one_companion_then_restart_it(tmp_path):
     # the vehicle went to the offboard-loss failsafe in the simulator
     run = np.load(out / "sim_run.npz")
     names = [str(x) for x in run["mode_names"]]
-    # PX4's offboard loss after COM_OF_LOSS_T = 1 s of sim time (2 s of wall at half speed)
+    # PX4's offboard loss after COM_OF_LOSS_T = 1 s of sim time (1.7 s of wall at 0.6)
     after = (run["wall_time_s"] > marks["kill_wall"] + 1.5 / LIVE_SPEED) & (
         run["wall_time_s"] < marks["restart_wall"]
     )
@@ -263,7 +269,7 @@ def test_the_gcs_has_the_last_word(tmp_path, autopilot):
 
     from companion.launcher import free_udp_block
 
-    mission = FAST | {"land_at_s": 42.0}  # the GCS's landing from 5 m: about 10 s
+    mission = FAST_SINGLE | {"land_at_s": 36.0}  # the GCS's landing from 5 m: about 10 s
     low = yaml.safe_load((CONFIG_DIR / "single_figure_eight.yaml").read_text())["trajectory"]
     low["centre_m"] = [0.0, 0.0, 5.0]
     path = _scenario(tmp_path, "single_figure_eight", obstacles=[], mission=mission, trajectory=low)
@@ -305,7 +311,7 @@ def test_the_gcs_has_the_last_word(tmp_path, autopilot):
     modes = "attitude_thrust" if autopilot == "ardupilot" else None
 
     def during(launch: Launch) -> None:
-        assert until(launch, lambda: launch.tau() > FAST["trajectory_at_s"] + 2.0, 120.0)
+        assert until(launch, lambda: launch.tau() > mission["trajectory_at_s"] + 2.0, 120.0)
         assert seen and seen[-1][2] == ({"px4": (6, 0), "ardupilot": (4, None)}[autopilot])
         marks["hold"] = launch.tau()
         assert select(launch, GCS_HOLD[autopilot])
@@ -343,8 +349,8 @@ def test_the_gcs_has_the_last_word(tmp_path, autopilot):
     if modes == "attitude_thrust":
         assert [e["thrust_is_thrust"] for e in events if e["event"] == "guid_options"] == [True]
         run = np.load(tmp_path / "run" / "sim_run.npz")
-        tau = run["t_s"] - (run["obstacle_t0_s"] - FAST["trajectory_at_s"])
-        flying = (tau > FAST["trajectory_at_s"]) & (tau < marks["hold"])
+        tau = run["t_s"] - (run["obstacle_t0_s"] - mission["trajectory_at_s"])
+        flying = (tau > mission["trajectory_at_s"]) & (tau < marks["hold"])
         z = run["position_enu_m"][flying, 0, 2]
         assert z.size and np.all(np.abs(z - 5.0) < 0.5), (z.min(), z.max())  # held, not sinking
     assert kinds.count("takeoff") == 1 and "land" not in kinds
