@@ -619,6 +619,14 @@ def encode_detections(batch: DetectionBatch) -> bytes:
     )
 
 
+_EMPTY_RECORDS = {
+    "ids": _readonly(np.zeros(0, dtype=np.int64)),
+    "position_enu_m": _readonly(np.zeros((0, 3))),
+    "semi_axes_m": _readonly(np.zeros((0, 3))),
+    "quat_wxyz": _readonly(np.zeros((0, 4))),
+}
+
+
 def decode_detections(data: bytes | bytearray | memoryview) -> DetectionBatch:
     """Parse and validate a :class:`DetectionBatch`; any defect raises :class:`WireError`."""
     view = _buffer(data)
@@ -633,6 +641,11 @@ def decode_detections(data: bytes | bytearray | memoryview) -> DetectionBatch:
         raise WireError("short", f"{len(view)} < {expected} bytes for K={k}")
     if len(view) > expected:
         raise WireError("length", f"{len(view)} > {expected} bytes for K={k}")
+    if k == 0 and vid <= VEHICLE_ID_MAX and math.isfinite(t_s) and t_s >= 0.0:
+        # an empty batch, a sensor's heartbeat (every sensor, every period): no records to check
+        batch = object.__new__(DetectionBatch)
+        batch.__dict__.update(vehicle_id=vid, t_s=t_s, **_EMPTY_RECORDS)
+        return batch
     rec = np.frombuffer(view, dtype=_DET_RECORD, count=k, offset=DETECTION_HEADER_SIZE)
     # Fast path (every vehicle's sensor batch reaches every companion): the constructor's
     # checks on the records at once; a batch failing any goes through the constructor, which

@@ -667,3 +667,14 @@ def test_an_empty_batch_feeds_the_tracker_cleanly():
     )
     assert len(tracks) == 0 and tracker.latest_time_s == 3.0
     assert sum(tracker.rejected.values()) == 0
+
+
+def test_an_empty_batch_a_sensor_heartbeat_decodes_as_the_constructor_builds_it():
+    empty = DetectionBatch(7, 12.5, [], np.zeros((0, 3)), np.zeros((0, 3)), np.zeros((0, 4)))
+    got = decode_detections(encode_detections(empty))
+    assert got == empty and got.ids.dtype == np.int64 and got.quat_wxyz.shape == (0, 4)
+    assert not got.position_enu_m.flags.writeable
+    bad = bytearray(encode_detections(empty))
+    struct.pack_into("<d", bad, 8, -1.0)  # a negative time still goes through the checks
+    with pytest.raises(WireError):
+        decode_detections(bytes(bad))
