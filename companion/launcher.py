@@ -15,6 +15,7 @@ import json
 import math
 import os
 import re
+import shutil
 import signal
 import socket
 import subprocess
@@ -177,6 +178,30 @@ class Procs:
         return out + list((self.companions or {}).values())
 
 
+#: What a run leaves in its folder: a new run clears these first (a companion restarted within
+#: a run appends to its own, which is what keeps its records across the restart).
+RUN_FILES = (
+    "vehicle_*.events.jsonl",
+    "vehicle_*.tlog",
+    "vehicle_*.authority.json",
+    "vehicle_*.ticks",
+    "companion_*.log",
+    "sim.log",
+    "sim_run.npz",
+    "results.json",
+)
+
+
+def clear_run(out: Path) -> None:
+    """Remove a previous run's records from ``out`` (nothing else in it)."""
+    for pattern in RUN_FILES:
+        for p in out.glob(pattern):
+            if p.is_dir():
+                shutil.rmtree(p)
+            else:
+                p.unlink()
+
+
 def stop_process(p: subprocess.Popen, timeout_s: float = 10.0) -> int | None:
     """SIGTERM, then SIGKILL after ``timeout_s``; always reaped. Returns the exit code."""
     if p.poll() is None:
@@ -260,6 +285,7 @@ class Launch:
         )
 
     def start(self) -> None:
+        clear_run(self.out)
         warm_up_kernel()
         # The epoch is on the swarm clock (the simulator's, started at about this instant and
         # running at ``speed``): the margin is wall time for the processes to start.

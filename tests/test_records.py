@@ -53,3 +53,15 @@ def test_read_ticks_of_nothing_is_empty(tmp_path):
     assert read_ticks(tmp_path / "vehicle_9") == {}
     TickRecorder(tmp_path / "vehicle_9").flush()  # nothing recorded: no file
     assert list(tmp_path.rglob("*.npz")) == []
+
+
+def test_a_new_run_clears_the_previous_runs_records_and_nothing_else(tmp_path):
+    from companion.launcher import clear_run
+
+    for name in ("vehicle_0.events.jsonl", "vehicle_0.tlog", "sim.log", "results.json", "mine.txt"):
+        (tmp_path / name).write_text("x")
+    rec = TickRecorder(tmp_path / "vehicle_0")
+    rec["tau"].append(1.0)
+    rec.flush()
+    clear_run(tmp_path)
+    assert [p.name for p in tmp_path.iterdir()] == ["mine.txt"]
