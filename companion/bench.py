@@ -4,7 +4,7 @@ bus's latency.
 
 Times are the best of several repeats of a timed loop, per call (each loop at least
 ``min_time_s`` long, after one warm-up call; a slow call gets fewer repeats, never none). Targets
-are the issues' figures for a 2-core machine. Nothing here is asserted in the tests.
+are the project's, for a 2-core machine. Nothing here is asserted in the tests.
 
 ``python -m companion.bench [--quick] [--json PATH]``: ``--quick`` runs fewer and shorter repeats
 (about a minute); ``--json`` also writes every row as ``{group, name, size, value, unit, target}``
@@ -301,7 +301,7 @@ def guidance_rows(cfg: BenchConfig) -> list[Row]:
     if cfg.cold_samples > 0:
         # The same tick as the live loop runs it: once per 20 ms, after sleeping. CPU time of
         # the calling thread, so this is the work of a tick whose caches went cold while it
-        # slept (on this VM, several times the back-to-back figure above).
+        # slept (on a 2-core AMD EPYC VM, several times the back-to-back figure above).
         cold = []
         for _ in range(cfg.cold_samples):
             time.sleep(0.02)

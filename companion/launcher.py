@@ -32,7 +32,7 @@ from companion.mission import MissionTimeline
 from companion.records import read_ticks, write_atomic
 from companion.scenario import Scenario, load_scenario
 
-#: Formation RMS error (m) below which the formation counts as re-formed (issue's criterion).
+#: Formation RMS error (m) below which the formation counts as re-formed.
 REFORM_THRESHOLD_M = 0.15
 
 

@@ -279,7 +279,7 @@ def bench_section(out: Path, quick: bool) -> str:
         "",
         f"Command: `make bench` (here `python -m companion.bench{' --quick' if quick else ''}`): "
         "best of repeated timed loops, per call, on this 2-core machine; the same run measures "
-        "every row, the rivals included. Targets are the issues' figures. Nothing timed is "
+        "every row, the rivals included. Targets are the project's. Nothing timed is "
         "asserted in the tests.",
         "",
     ]

@@ -2,7 +2,7 @@
 # The loader subtracts the centroid, so a formation's centre is its slots' mean.
 delta8:
   # A flat delta (arrowhead) of 8: a leader, two rows of 2 and 3, and two wing tips.
-  # Every vehicle at one altitude: the rigidity matrix is rank-deficient (NOTES.md 10).
+  # Every vehicle at one altitude: the rigidity matrix is rank-deficient (tests/test_vrb.py).
   description: flat 8-vehicle delta, 2.7 m nearest-neighbour spacing
   slots_m:
     - [ 4.5,  0.0, 0.0]

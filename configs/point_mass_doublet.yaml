@@ -15,7 +15,8 @@ trajectory:
   start_m: [-15.0, 0.0, 10.0]
   velocity_mps: [1.5, 0.0, 0.0]
 guidance:
-  # NOTES.md 17: K_h = 0.3 (Table 3) is too soft for a point mass; the point-mass cases use 3.0.
+  # K_h = 0.3 (Table 3) is too soft for a point mass: it collides at 2 m/s (the README's
+  # "What the paper gets wrong"); the point-mass cases use 3.0.
   k_h: 3.0
   buffer_m: 1.0
   freestream: reference          # reference | vehicle (Algorithm 1 literally)

@@ -26,7 +26,7 @@ def test_table_2_vehicle():
     assert v.moment_coefficient == pytest.approx(2.9250e-9)
     np.testing.assert_allclose(v.inertia_kgm2, [0.0095, 0.0095, 0.0186])
     assert (v.sensing.radius_m, v.sensing.half_height_m, v.sensing.noise_std_m) == (10, 3, 0.05)
-    # NOTES.md 15: hover needs ~4,100 rad/s per motor; the chosen limit leaves margin.
+    # hover needs ~4,100 rad/s per motor; the chosen limit (6,500) leaves margin
     assert v.hover_motor_speed_radps == pytest.approx(4108.3, abs=0.5)
     assert v.max_thrust_n / (v.mass_kg * v.gravity_mps2) > 2.0
 
@@ -69,7 +69,7 @@ def test_table_3_values():
 
 def test_formations_are_centred_and_named():
     delta = load_formation("delta8")
-    assert delta.shape == (8, 3) and np.ptp(delta[:, 2]) == 0.0  # flat (NOTES.md 10)
+    assert delta.shape == (8, 3) and np.ptp(delta[:, 2]) == 0.0  # flat: rank-deficient rigidity
     with pytest.raises(ConfigError, match="unknown formation"):
         load_formation("hexagon99")
 

@@ -539,7 +539,7 @@ def cbf_field(
     """Control-barrier-function safety filter (Ames et al.), single-integrator model ``r' = v``.
 
     Barrier of obstacle ``j`` for vehicle ``i`` (the proper ellipsoidal one; for a sphere it is
-    the brief's ``|d|^2 - R^2`` divided by ``R^2``, and a positive factor changes no constraint)::
+    the usual ``|d|^2 - R^2`` divided by ``R^2``, and a positive factor changes no constraint)::
 
         h = d^T A d - 1,   A = Rot diag(1 / (a + eps)^2) Rot^T,   d = r_i - r_o,
         grad h = 2 A d                 (spheres: a + eps = b + eps, the flow's radius)

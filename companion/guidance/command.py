@@ -409,8 +409,8 @@ def velocity_setpoint(
     - ``v_d + kp_v (r_d - r)``: slot tracking, ``kp_v`` [1/s] (scalar, (N,) or (N, 3)); the
       autopilot's velocity loop closes the rest.
     - ``v_h - v_inf``: the deflection of the flow field, the flow velocity ``v_h`` minus the
-      freestream ``v_inf`` it was computed from (default: ``ref_velocities``, NOTES.md 17's
-      recommended freestream). Zero where no obstacle acts (then pass ``v_h = v_inf`` or None).
+      freestream ``v_inf`` it was computed from (default: ``ref_velocities``, the
+      reference freestream). Zero where no obstacle acts (then pass ``v_h = v_inf`` or None).
 
     Near an obstacle ``v_sp = v_h + kp_v (r_d - r)``: the position term can pull a vehicle back
     towards its (blocked) slot; callers may lower ``kp_v`` for vehicles that are avoiding.

@@ -2,7 +2,8 @@
 
 Implements section II.A of Sato & Subbarao ("Three Dimensional Hydrodynamic Flow-Based Collision
 Avoidance for UAV Formations Facing Emergent Dynamic Obstacles") and the flow part of their
-Algorithm 1, with the corrections of ``/work/shared/paper/NOTES.md`` (points 1-8 and 17).
+Algorithm 1, with the paper's errors corrected (the README's "What the paper gets wrong": the
+doublet's ``r^3``, the frame angles from inertial components with ``atan2``, the freestream).
 
 Frames and units: the paper's z-up inertial frame (ENU); metres, seconds, m/s, newtons. Every
 function is pure (no I/O, no clocks, no module state) and broadcasts over leading axes.

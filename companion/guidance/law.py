@@ -6,7 +6,8 @@ obstacle estimates to the commanded force of every vehicle.
 * ``f_s``: slot tracking towards ``r_i,d = r_f + T_L^I s_i`` (:func:`command.slot_force`);
 * ``f_h = K_h (v_h - v_i)``: tracking of the flow induced by the obstacles
   (:func:`flow.induced_velocity`); the freestream is the reference velocity ``v_i,d`` by default
-  (NOTES.md 17; ``freestream: vehicle`` gives Algorithm 1 literally, ``v_inf = v_i``);
+  (the paper's own velocity as freestream collides: README, "What the paper gets wrong";
+  ``freestream: vehicle`` gives Algorithm 1 literally, ``v_inf = v_i``);
 * ``f_g = [0, 0, m g]``: gravity compensation;
 * ``f_c``: the VRB constraint force (:func:`vrb.constraint_forces`) computed from the applied force
   ``f_e = f_u - f_g = f_h + f_s`` (Algorithm 1; gravity cancels, see ``vrb``).

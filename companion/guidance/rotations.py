@@ -9,7 +9,7 @@ Conventions (used by every guidance module; convert to NED/FRD only at the MAVLi
   attitude of B relative to I: it rotates body-frame vectors into the inertial frame,
   ``v_I = q (x) [0, v_B] (x) q*``.
 - ``T_B^I`` (body -> inertial) is what :func:`quat_to_dcm` returns; ``v_I = T_B^I v_B``.
-  ``T_I^B = (T_B^I)^T`` is the paper's matrix (sec. II.D) with NOTES.md point 13's fix
+  ``T_I^B = (T_B^I)^T`` is the paper's matrix (sec. II.D) with its misprint fixed
   (row 3, column 1 is ``2(q1 q3 + q0 q2)``); see :func:`quat_to_dcm_i2b`.
 - Euler angles: the 3-2-1 (yaw-pitch-roll) sequence, ``T_B^I = R_z(psi) R_y(theta) R_x(phi)``,
   stored as ``[roll phi, pitch theta, yaw psi]`` in radians along the last axis. Yaw is measured
@@ -177,7 +177,7 @@ def quat_to_dcm_i2b(q: ArrayLike) -> Array:
     """``T_I^B`` (inertial -> body), written entry by entry as the paper's matrix (sec. II.D).
 
     Row 3, column 1 is ``2 (q1 q3 + q0 q2)``: the paper prints ``2 (q1 q4 + q0 q2)``, but a
-    scalar-first quaternion has no ``q4`` (NOTES.md point 13). Equals ``quat_to_dcm(q)^T``.
+    scalar-first quaternion has no ``q4``. Equals ``quat_to_dcm(q)^T``.
     """
     q = quat_normalize(q)
     q0, q1, q2, q3 = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
@@ -233,7 +233,7 @@ def dcm_to_quat(dcm_b2i: ArrayLike) -> Array:
 def dcm_i2b_to_euler(dcm_i2b: ArrayLike) -> Array:
     """3-2-1 Euler angles ``[roll, pitch, yaw]`` [rad] from ``T_I^B`` (inertial -> body).
 
-    The paper's formulas (sec. II.D) corrected as in NOTES.md point 14 (1-based indices)::
+    The paper's formulas (sec. II.D), whose ratios are inverted, corrected (1-based indices)::
 
         phi   = atan2(T_I^B[2,3], T_I^B[3,3])
         theta = -asin(T_I^B[1,3])

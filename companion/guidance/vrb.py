@@ -1,8 +1,9 @@
 """Virtual Rigid Body (VRB) formation: distance constraints and stabilised constraint forces.
 
-Paper section II.B, eq. (fc_final), NOTES.md points 9, 10 and 12. All vectors are in the paper's
-z-up inertial frame (ENU), SI units (m, m/s, kg, N, s). Everything here is a pure function of numpy
-arrays: no I/O, no clocks, no module state.
+Paper section II.B, eq. (fc_final), with its singular inverse replaced by damped least squares
+and its rigidity claim checked per geometry (README, "What the paper gets wrong"). All vectors
+are in the paper's z-up inertial frame (ENU), SI units (m, m/s, kg, N, s). Everything here is a
+pure function of numpy arrays: no I/O, no clocks, no module state.
 
 Notation (N vehicles, m edges):
 
