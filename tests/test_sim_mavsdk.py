@@ -99,6 +99,20 @@ async def wait_for(pred, timeout_s: float, what: str) -> None:
         await asyncio.sleep(0.05)
 
 
+async def wait_armable(rec: Samples) -> None:
+    """Until MAVSDK's health says global position, home and armable (as PX4's tests wait)."""
+    await wait_for(
+        lambda: (
+            (h := rec.last("health")) is not None
+            and h.is_global_position_ok
+            and h.is_home_position_ok
+            and h.is_armable
+        ),
+        20.0,
+        "health",
+    )
+
+
 async def fly(port: int, rec: Samples) -> dict[str, float]:
     marks: dict[str, float] = {}
     cfg = Configuration.create_with_component_type(ComponentType.GROUND_STATION)
@@ -119,16 +133,7 @@ async def fly(port: int, rec: Samples) -> dict[str, float]:
             )
         ]
         try:
-            await wait_for(
-                lambda: (
-                    (h := rec.last("health")) is not None
-                    and h.is_global_position_ok
-                    and h.is_home_position_ok
-                    and h.is_armable
-                ),
-                20.0,
-                "health",
-            )
+            await wait_armable(rec)
             await action.set_takeoff_altitude(5.0)  # PARAM_SET MIS_TAKEOFF_ALT, REAL32
             assert await action.get_takeoff_altitude() == pytest.approx(5.0)
             await action.arm()
@@ -317,16 +322,7 @@ async def fly_gps_loss(port: int, rec: Samples) -> dict[str, float]:
             )
         ]
         try:
-            await wait_for(
-                lambda: (
-                    (h := rec.last("health")) is not None
-                    and h.is_global_position_ok
-                    and h.is_home_position_ok
-                    and h.is_armable
-                ),
-                20.0,
-                "health",
-            )
+            await wait_armable(rec)
             # PX4's default SYS_FAILURE_EN 0: MAVSDK reads it and refuses by itself
             refused = FailureAsync(drone)
             with pytest.raises(FailureError) as err:
