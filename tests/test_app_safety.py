@@ -251,7 +251,7 @@ def test_stale_telemetry_resumes_by_itself_while_still_in_offboard(rig):
     assert len(r.ap.setpoints) - n_sp >= round(0.9 / r.tick_s)
 
 
-def test_a_lost_link_publishes_nothing_and_commands_nothing(rig):
+def test_a_lost_link_commands_nothing_and_the_failsafe_keeps_the_vehicle(rig):
     r = rig("px4")
     r.engaged()
     r.ap.silence(True)
