@@ -6,11 +6,15 @@ altitude (PARAM_SET REAL32, exact echo), arm, take off, offboard position to a p
 delivered is then checked against the simulator's ground truth from its run file, matched by
 the wall clock (``time.time()``, which the simulator's run file carries with every row):
 
-- ``position_velocity_ned``: within 0.10 m and 0.15 m/s of the truth at some instant of the
-  150 ms before the sample (LOCAL_POSITION_NED is 30 Hz, the record 50 Hz);
-- ``attitude_euler``: within 2 deg, same window;
-- ``armed``, ``flight_mode``, ``in_air``: equal to the truth at some instant of the 1.5 s before
-  the sample (HEARTBEAT is 1 Hz; MAVSDK asks for EXTENDED_SYS_STATE at 1 Hz).
+- ``position_velocity_ned``: within 0.10 m and 0.15 m/s of the truth at one instant;
+- ``attitude_euler``: within 2 deg of the truth at one instant;
+- ``armed``, ``flight_mode``, ``in_air``: equal to the truth at one instant.
+
+"One instant" is a row of the truth (recorded at 50 Hz; LOCAL_POSITION_NED is 30 Hz, HEARTBEAT
+1 Hz) no later than the sample's arrival and no earlier than the row matched by the previous
+sample: what MAVSDK delivered is the true flight, in order, never ahead of it. How late a
+sample arrives depends on how loaded the machine is, so it is not asserted, except that no
+sample may be older than ``MAX_AGE_S`` (a frozen stream fails).
 
 A second flight (marked ``live``: like the first it runs the simulator in real time) injects a
 GPS failure with MAVSDK's Failure plugin, as PX4's ``test/mavsdk_tests`` do: refused while
@@ -58,7 +62,12 @@ from sim_bridge.commander import px4_custom_mode  # noqa: E402
 
 REPO = Path(__file__).resolve().parent.parent
 POS_TOL_M, VEL_TOL_MPS, ATT_TOL_DEG = 0.10, 0.15, 2.0
-FAST_WINDOW_S, STATE_WINDOW_S = 0.15, 1.5
+#: The oldest a delivered sample may be: three HEARTBEAT periods (the 30-50 Hz streams arrive
+#: within tens of milliseconds on an idle machine, later on a saturated one).
+MAX_AGE_S = 3.0
+#: A sample may arrive this much after the truth row it matches was written (the run file's
+#: wall clock is read once a record, the arrival time once a sample).
+CLOCK_SLACK_S = 0.02
 #: Rejections a correct client can cause (asking for something the simulator does not have).
 BENIGN_REJECTIONS = {"unsupported_command", "unsupported_stream", "unknown_param"}
 FLIGHT_MODES = {
@@ -176,9 +185,17 @@ async def fly(port: int, rec: Samples) -> dict[str, float]:
     return marks
 
 
-def window_ok(t_truth: np.ndarray, ok: np.ndarray, t: float, before: float) -> bool:
-    sel = (t_truth >= t - before) & (t_truth <= t + 0.02)
-    return bool(np.any(ok[sel]))
+def match_in_order(t_truth: np.ndarray, samples, ok_of, what: str) -> None:
+    """The truth row each sample equals (``ok_of(sample)``: a boolean per row), in order: no
+    row after the sample's arrival, none before the previous sample's row, none older than
+    ``MAX_AGE_S``."""
+    first = 0
+    for t, sample in samples:
+        ok = ok_of(sample)
+        ok[:first] = False
+        ok &= (t_truth <= t + CLOCK_SLACK_S) & (t_truth >= t - MAX_AGE_S)
+        assert ok.any(), (what, t - t_truth[0], sample)
+        first = int(np.argmax(ok))  # the earliest fitting row keeps every later one possible
 
 
 def test_mavsdk_flight_matches_ground_truth(tmp_path):
@@ -242,29 +259,26 @@ def test_mavsdk_flight_matches_ground_truth(tmp_path):
 
     pv = rec.data["pv"]
     assert len(pv) > 300
-    for t, s in pv:
+
+    def pv_ok(s) -> np.ndarray:
         p = np.array([s.position.north_m, s.position.east_m, s.position.down_m])
         v = np.array([s.velocity.north_m_s, s.velocity.east_m_s, s.velocity.down_m_s])
-        ok = (np.linalg.norm(pos_ned - p, axis=1) < POS_TOL_M) & (
-            np.linalg.norm(vel_ned - v, axis=1) < VEL_TOL_MPS
-        )
-        assert window_ok(tw, ok, t, FAST_WINDOW_S), (t - tw[0], p, v)
-    eu = rec.data["euler"]
-    assert len(eu) > 300
-    for t, s in eu:
+        dp, dv = np.linalg.norm(pos_ned - p, axis=1), np.linalg.norm(vel_ned - v, axis=1)
+        return (dp < POS_TOL_M) & (dv < VEL_TOL_MPS)
+
+    def euler_ok(s) -> np.ndarray:
         d = np.array([s.roll_deg, s.pitch_deg, s.yaw_deg]) - eul
-        d = (d + 180.0) % 360.0 - 180.0
-        ok = np.max(np.abs(d), axis=1) < ATT_TOL_DEG
-        assert window_ok(tw, ok, t, FAST_WINDOW_S), (t - tw[0], s.roll_deg, s.pitch_deg, s.yaw_deg)
+        return np.max(np.abs((d + 180.0) % 360.0 - 180.0), axis=1) < ATT_TOL_DEG
+
+    match_in_order(tw, pv, pv_ok, "position_velocity_ned")
+    assert len(rec.data["euler"]) > 300
+    match_in_order(tw, rec.data["euler"], euler_ok, "attitude_euler")
     for key, truth in (("armed", armed), ("in_air", in_air)):
         assert rec.data.get(key)
-        for t, value in rec.data[key]:
-            assert window_ok(tw, truth == value, t, STATE_WINDOW_S), (key, t - tw[0], value)
-    seen_modes = set()
-    for t, value in rec.data["mode"]:
-        seen_modes.add(value)
-        ok = np.array([m == value for m in modes])
-        assert window_ok(tw, ok, t, STATE_WINDOW_S), ("mode", t - tw[0], value)
+        match_in_order(tw, rec.data[key], lambda v, tr=truth: tr == v, key)
+    modes_arr = np.array([-1 if m is None else int(m.value) for m in modes])
+    match_in_order(tw, rec.data["mode"], lambda v: modes_arr == int(v.value), "flight_mode")
+    seen_modes = {value for _, value in rec.data["mode"]}
     assert {FlightMode.HOLD, FlightMode.TAKEOFF, FlightMode.OFFBOARD, FlightMode.LAND} <= seen_modes
     # MAVSDK's traffic was all well-formed: nothing it sent was dropped as bad input
     api = json.loads(str(run["link_stats_json"]))[0]["api"]
@@ -403,8 +417,9 @@ def test_mavsdk_gps_failure_injection_triggers_the_position_failsafe(tmp_path):
     tw, modes, z = run["wall_time_s"], run["custom_mode"][:, 0], run["position_enu_m"][:, 0, 2]
     after = tw > marks["inject"]
     first_land = int(np.argmax(after & (modes == px4_custom_mode(4, 6))))
-    dead_reckoning = tw[first_land] - marks["inject"]
-    assert 4.5 < dead_reckoning < 7.0, dead_reckoning  # EKF2_NOAID_TOUT, wall vs sim slack
+    # EKF2_NOAID_TOUT (5 s) of the simulator's clock, from the request (plus its delivery)
+    dead_reckoning = run["t_s"][first_land] - np.interp(marks["inject"], tw, run["t_s"])
+    assert 4.95 < dead_reckoning < 7.0, dead_reckoning
     assert np.all(modes[after & (tw < tw[first_land])] == px4_custom_mode(4, 3))  # Hold
     assert z[first_land] > 4.0 and z[-1] < 0.1 and not run["armed"][-1, 0]
     assert "Failsafe: position lost: Descend" in sim_log
