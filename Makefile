@@ -31,12 +31,18 @@ batch: venv
 lint: venv
 	$(VENV)/bin/ruff check .
 
-test: venv lint
-	MPLBACKEND=Agg $(PY) -m pytest -q
+# The tests that are not real-time flights run on two workers (a test file stays on one); the
+# real-time flights of the whole system (marked "live") then run one at a time, so that each has
+# the machine's spare CPU to itself.
+FAST_TESTS := -m "not live" -n 2 --dist loadfile
 
-# Everything but the real-time flights of the whole system (tests marked "live").
+test: venv lint
+	MPLBACKEND=Agg $(PY) -m pytest -q $(FAST_TESTS)
+	MPLBACKEND=Agg $(PY) -m pytest -q -m live
+
+# Everything but the real-time flights of the whole system.
 test-fast: venv lint
-	MPLBACKEND=Agg $(PY) -m pytest -q -m "not live"
+	MPLBACKEND=Agg $(PY) -m pytest -q $(FAST_TESTS)
 
 bench: venv
 	$(PY) -m companion.bench

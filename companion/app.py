@@ -111,6 +111,11 @@ _WIRE_MODE = {
 }
 #: Detection batches kept between two ticks (the oldest are dropped beyond it).
 DETECTION_QUEUE = 64
+#: The deceleration of a sensor-loss hold (m/s^2, PX4's MPC_ACC_HOR default): the setpoint
+#: brakes along the vehicle's path and holds where it stops, as PX4's Hold does, not where the
+#: vehicle was when the sensor went quiet (a position step there, flying at 1.7 m/s, overshot
+#: by 0.7 m and flew back in the live test).
+HOLD_BRAKE_MPS2 = 3.0
 #: MAV_STATE (HEARTBEAT system_status) values with which PX4 reports an active failsafe.
 MAV_STATE_CRITICAL, MAV_STATE_EMERGENCY = 5, 6
 #: A departed peer is assumed to hold its last position (PX4's offboard-loss failsafe) and is
@@ -130,6 +135,21 @@ EXTRAPOLATION_PERIODS = 3.0
 #: A peer is flown forward with at most this acceleration (m/s^2; PX4's tilt limit of 35 deg at
 #: 1 g is 6.9): no peer's claim is believed beyond what a quadcopter can do.
 MAX_PEER_ACCEL_MPS2 = 7.0
+
+
+def braking(
+    p0: np.ndarray, v0: np.ndarray, t_s: float, decel_mps2: float
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Position, velocity and acceleration ``t_s`` after braking began at ``p0``, ``v0`` with a
+    constant deceleration along ``v0``: at the stopping point ``p0 + v0 |v0| / (2 a)``, still,
+    from ``|v0| / a`` on."""
+    speed = float(np.linalg.norm(v0))
+    t_stop = speed / decel_mps2
+    if t_s >= t_stop:
+        return p0 + v0 * (0.5 * t_stop), np.zeros(3), np.zeros(3)
+    t = max(t_s, 0.0)
+    a = v0 * (-decel_mps2 / speed)
+    return p0 + v0 * t + 0.5 * a * t * t, v0 + a * t, a
 
 
 def state_rate_hz(sc: Scenario, override: float | None = None) -> float:
@@ -254,7 +274,8 @@ class Companion:
         )
         self._own_batch_s = -math.inf  # swarm time of the newest own sensor batch
         self._sensor_lost = False
-        self._hold_here: np.ndarray | None = None  # on sensor loss ("hold"): where it stops
+        #: on sensor loss ("hold"): (swarm time, position, velocity) when braking began
+        self._hold_here: tuple[float, np.ndarray, np.ndarray] | None = None
         self._land_pending = False
         self._outsiders: dict[int, tuple[np.ndarray, np.ndarray]] = {}  # non-member peers
         cfg.out_dir.mkdir(parents=True, exist_ok=True)
@@ -653,9 +674,11 @@ class Companion:
         if action == "land":
             self._land()
             return True
-        if self._hold_here is None:  # "hold": stop where the vehicle is
-            self._hold_here = st.position_m.copy()
-        self.link.send_position_hold(self._hold_here, yaw_from_quat(st.quaternion_wxyz))
+        now = self.swarm_now()
+        if self._hold_here is None:  # "hold": brake to a stop, then hold there
+            self._hold_here = (now, st.position_m.copy(), st.velocity_mps.copy())
+        p, v, a = braking(*self._hold_here[1:], now - self._hold_here[0], HOLD_BRAKE_MPS2)
+        self.link.send_position_hold(p, yaw_from_quat(st.quaternion_wxyz), v, a)
         return True
 
     def _land(self) -> None:

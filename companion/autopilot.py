@@ -740,23 +740,30 @@ class AutopilotLink:
         self.sent_setpoints += 1
         return True
 
-    def send_position_hold(self, position_enu_m: np.ndarray, yaw_enu_rad: float) -> None:
-        """A plain position setpoint (proof of life before OFFBOARD, or holding still)."""
+    def send_position_hold(
+        self,
+        position_enu_m: np.ndarray,
+        yaw_enu_rad: float,
+        velocity_enu_mps: np.ndarray | None = None,
+        acceleration_enu_mps2: np.ndarray | None = None,
+    ) -> None:
+        """A plain position setpoint (proof of life before OFFBOARD, or holding still); with a
+        velocity and an acceleration, the three (a vehicle braking to a hold)."""
         pos = frames.enu_to_ned(np.asarray(position_enu_m) - self._offset())
+        braking = velocity_enu_mps is not None and acceleration_enu_mps2 is not None
+        vel = frames.enu_to_ned(velocity_enu_mps) if braking else np.zeros(3)
+        acc = frames.enu_to_ned(acceleration_enu_mps2) if braking else np.zeros(3)
+        mask = TYPE_MASK["position_velocity" if braking else "position"]
         t_ms = int((self.clock() - self._t0) * 1000) & 0xFFFFFFFF
         self.master.mav.set_position_target_local_ned_send(
             t_ms,
             self.target_system,
             MAV.MAV_COMP_ID_AUTOPILOT1,
             MAV.MAV_FRAME_LOCAL_NED,
-            TYPE_MASK["position"],
+            mask,
             *(float(x) for x in pos),
-            0.0,
-            0.0,
-            0.0,
-            0.0,
-            0.0,
-            0.0,
+            *(float(x) for x in vel),
+            *(float(x) for x in acc),
             float(frames.yaw_enu_to_ned(yaw_enu_rad)),
             0.0,
         )

@@ -313,6 +313,31 @@ def guidance_rows(cfg: BenchConfig) -> list[Row]:
     return rows
 
 
+def wire_rows(cfg: BenchConfig) -> list[Row]:
+    """The swarm's wire formats: a state encoded and decoded, a batch of 10 detections
+    decoded (a companion decodes its peers' states at their rate and their sensors' batches at
+    20 Hz each)."""
+    from companion import wire
+
+    g = "wire format"
+    state = wire.VehicleState(7, 42, 1.7e9, (1.0, 2.0, 3.0), (0.5, -0.5, 0.1))
+    rng = np.random.default_rng(0)
+    batch = wire.DetectionBatch(
+        2, 12.5, np.arange(10), rng.normal(0.0, 10.0, (10, 3)), np.ones((10, 3)),
+        np.tile([1.0, 0.0, 0.0, 0.0], (10, 1)),
+    )  # fmt: skip
+    data, det = wire.encode_state(state), wire.encode_detections(batch)
+    size = f"{len(data)} B"
+    return [
+        Row(g, "encode_state", size, _time(lambda: wire.encode_state(state), cfg), UNIT_S),
+        Row(g, "decode_state", size, _time(lambda: wire.decode_state(data), cfg), UNIT_S),
+        Row(
+            g, "decode_detections", "10 obstacles",
+            _time(lambda: wire.decode_detections(det), cfg), UNIT_S,
+        ),  # fmt: skip
+    ]
+
+
 def formation_rows(cfg: BenchConfig) -> list[Row]:
     """Algorithm 1 for the whole formation (``formation_command``) on an N-vehicle 3-D lattice
     with a few obstacles in range (``Formation.from_slots`` outside the timed loop)."""
@@ -880,6 +905,7 @@ def mesh_floor_rows(
 def _builders(cfg: BenchConfig) -> list[tuple[str, Callable[[], list[Row]]]]:
     out: list[tuple[str, Callable[[], list[Row]]]] = [
         ("guidance kernels", lambda: guidance_rows(cfg)),
+        ("wire format", lambda: wire_rows(cfg)),
         ("formation_command scaling", lambda: formation_rows(cfg)),
         ("VRB solve", lambda: vrb_rows(cfg)),
         ("slot allocation", lambda: slot_rows(cfg)),

@@ -24,6 +24,7 @@ from companion.guidance.reference import trajectory_from_dict
 from companion.guidance.setpoints import SetpointShaper
 from companion.guidance.vrb import formation_rms_error
 from companion.scenario import Scenario
+from sim_bridge.contacts import Collision, ContactMonitor
 from sim_bridge.pointmass import PointMassSwarm
 from sim_bridge.world import ObstacleStates, ObstacleWorld, sense
 
@@ -50,6 +51,8 @@ class RunRecord:
     vehicle_radius_m: float = 0.0
     wall_time_s: float = 0.0
     model: str = "point_mass"
+    #: collision events found at the physics rate (:mod:`sim_bridge.contacts`)
+    collision_events: list[Collision] = field(default_factory=list)
 
     @property
     def min_clearance_m(self) -> np.ndarray:
@@ -60,13 +63,10 @@ class RunRecord:
 
     @property
     def collisions(self) -> int:
-        """Vehicle-obstacle contacts (vehicle radius reaching the surface) counted as events:
-        rising edges of the per-pair "in contact" signal; plus vehicle-vehicle contacts."""
-        contact = self.clearance_m < self.vehicle_radius_m  # (T, N, M)
-        rising = np.sum(contact[0]) + np.sum(contact[1:] & ~contact[:-1])
-        close = self.separation_m < 2.0 * self.vehicle_radius_m
-        rising_vv = int(close[0]) + int(np.sum(close[1:] & ~close[:-1]))
-        return int(rising) + rising_vv
+        """Vehicle-obstacle and vehicle-vehicle contacts, each counted when it begins, found at
+        the physics rate (1 kHz for quadcopters, every tick for point masses), not only at the
+        record instants."""
+        return len(self.collision_events)
 
 
 def _obstacle_set(states: ObstacleStates) -> ObstacleSet:
@@ -109,8 +109,20 @@ class _PointMasses:
     def attitudes(self) -> np.ndarray:
         return np.tile([1.0, 0.0, 0.0, 0.0], (self.swarm.position_m.shape[0], 1))
 
-    def apply(self, f_cmd: np.ndarray, yaw: float) -> None:
-        self.swarm.step(f_cmd, self.tick_s)
+    def apply(self, f_cmd: np.ndarray, yaw: float, contacts: ContactMonitor, t: float) -> None:
+        """One tick of the paper's integration (the point mass's physics step), contacts
+        checked at its end if one is possible."""
+        sw = self.swarm
+        a_max = float(np.max(np.linalg.norm(f_cmd, axis=1) / self.masses)) + sw.gravity_mps2
+        contacts.advance(
+            t,
+            lambda: sw.position_m,
+            sw.velocity_mps,
+            self.tick_s,
+            1,
+            lambda _k: sw.step(f_cmd, self.tick_s),
+            max_accel_mps2=a_max,
+        )
 
 
 class _Quadcopters:
@@ -148,7 +160,9 @@ class _Quadcopters:
     def attitudes(self) -> np.ndarray:
         return self.swarm.state.quat.copy()
 
-    def apply(self, f_cmd: np.ndarray, yaw: float) -> None:
+    def apply(self, f_cmd: np.ndarray, yaw: float, contacts: ContactMonitor, t: float) -> None:
+        """One setpoint period of the 1 kHz kernel, contacts checked at every physics step in
+        which one is possible."""
         from sim_bridge.flight_stack import ControllerSetpoint
 
         sp = self.shaper.setpoints(
@@ -171,7 +185,10 @@ class _Quadcopters:
                     yaw_rad=float(sp.yaw_rad[i]),
                 )
             self.swarm.setpoints.set(i, csp)
-        self.swarm.step(self.steps_per_tick)
+        st = self.swarm.state
+        contacts.advance(
+            t, lambda: st.pos, st.vel, self.swarm.dt_s, self.steps_per_tick, self.swarm.step
+        )
 
 
 def _tracks_to_obstacles(tracks) -> ObstacleSet:
@@ -293,6 +310,8 @@ def run_batch(
     else:
         raise ValueError(f"unknown vehicle model {model!r} (point_mass | quadcopter)")
     masses = vehicles.masses
+    contacts = ContactMonitor(world, vp.radius_m, 2.0 * vp.arm_length_m)
+    contacts.check(0.0, vehicles.positions)
     formation = Formation.allocate(sc.slots_local_m, vehicles.positions, ref0)
     law_state = None
 
@@ -385,7 +404,7 @@ def run_batch(
             k_rec += 1
         if k == steps:
             break
-        vehicles.apply(f_cmd, float(ref.yaw))
+        vehicles.apply(f_cmd, float(ref.yaw), contacts, t)
         if progress and time.perf_counter() - last_print > 0.5:
             last_print = time.perf_counter()
             sys.stderr.write(f"\r  {sc.name} ({model}): t = {t:6.1f} / {sc.duration_s:.0f} s")
@@ -413,6 +432,7 @@ def run_batch(
         vehicle_radius_m=vp.radius_m,
         wall_time_s=time.perf_counter() - t0,
         model=model,
+        collision_events=contacts.collisions,
     )
 
 

@@ -174,6 +174,7 @@ class FailureUnit(IntEnum):
     """MAVLink FAILURE_UNIT (MAV_CMD_INJECT_FAILURE param1), the units the simulator knows."""
 
     SENSOR_GPS = 4
+    SENSOR_DISTANCE_SENSOR = 7
     SYSTEM_BATTERY = 100
     SYSTEM_RC_SIGNAL = 104
     SYSTEM_MAVLINK_SIGNAL = 105
@@ -356,6 +357,8 @@ class Commander:
         self._bat_at_arming = BatteryWarning.NONE
         self._fence_breached = False
         self._gps_lost_since: float | None = None
+        #: the obstacle sensor (the simulator's detections of this vehicle) switched off
+        self.obstacle_sensor_off = False
         self._ekf_bad_since: float | None = None
         self._gcs_heard_t: float | None = None
         self._gcs_lost = False
@@ -796,11 +799,17 @@ class Commander:
                        instance: int = 0) -> AckResult:
         """MAV_CMD_INJECT_FAILURE of a unit the vehicle simulates (``SYS_FAILURE_EN`` is the
         MAVLink layer's check). GPS, any instance (PX4 SITL's simulator): OFF stops the GPS
-        (the position estimate dead-reckons, then is lost), OK restores it. Battery, instance
-        0 only (PX4's battery simulator): OFF forces it empty (remaining 0: emergency), OK
-        restores the drain. Anything else: UNSUPPORTED, as PX4 answers a failure it handles but
-        cannot simulate."""
+        (the position estimate dead-reckons, then is lost), OK restores it. Distance sensor,
+        any instance: the simulator's obstacle sensor of this vehicle (OFF: it publishes no
+        detection batch, not even the empty heartbeat ones; OK: it publishes again). Battery,
+        instance 0 only (PX4's battery simulator): OFF forces it empty (remaining 0:
+        emergency), OK restores the drain. Anything else: UNSUPPORTED, as PX4 answers a failure
+        it handles but cannot simulate."""
         unit, failure_type = int(unit), int(failure_type)
+        if unit == FailureUnit.SENSOR_DISTANCE_SENSOR and failure_type in (
+                FailureType.OK, FailureType.OFF):
+            self.obstacle_sensor_off = failure_type == FailureType.OFF
+            return AckResult.ACCEPTED
         if unit == FailureUnit.SENSOR_GPS and failure_type == FailureType.OFF:
             if self._gps_lost_since is None:
                 self._gps_lost_since = t_s

@@ -30,9 +30,13 @@ EMERGENCY 4). Without a valid position estimate LOCAL_POSITION_NED and GLOBAL_PO
 stop (PX4 streams them only while valid), without GPS GPS_RAW_INT stops. HEARTBEATs of type GCS
 (PX4) or from ``SYSID_MYGCS`` (ArduPilot) feed the GCS-link failsafe. MAV_CMD_INJECT_FAILURE
 (PX4 only; ArduPilot answers UNSUPPORTED as ArduPilot does): DENIED unless ``SYS_FAILURE_EN``
-is 1; GPS and battery as the commander simulates them; MAVLink signal OFF drops every message
-the vehicle receives (except MAV_CMD_INJECT_FAILURE, so that OK can restore it), so offboard
-setpoints and GCS HEARTBEATs stop arriving; RC signal: UNSUPPORTED (the simulator has no RC).
+is 1; GPS, distance sensor (the obstacle sensor) and battery as the commander simulates them;
+MAVLink signal OFF, instance 0 (all): drops every message the vehicle receives (except
+MAV_CMD_INJECT_FAILURE, so that OK can restore it), so offboard setpoints and GCS HEARTBEATs
+stop arriving; instance k >= 1 (the simulator's own reading of PX4's instance number): the
+vehicle's k-th link (1 the companion's, 2 the GCS's, in the order the simulator opens them)
+goes silent both ways, as a radio out of range, until OK (sent over another link); RC signal:
+UNSUPPORTED (the simulator has no RC).
 
 Bad input never stops the simulator: every byte goes through :class:`FrameScanner`
 (resynchronises after garbage, truncated or CRC-broken frames; a valid frame right after
@@ -1215,7 +1219,7 @@ class VehicleEndpoint:
     def handle(self, link: Link, msg: Any) -> None:
         """One decoded message from ``link`` (never raises)."""
         link.stats["rx_messages"] += 1
-        if self.mavlink_blocked and not self._is_inject_failure(msg):
+        if link.cut or (self.mavlink_blocked and not self._is_inject_failure(msg)):
             link.stats["rx_blocked"] += 1
             return
         h = self._handlers.get(msg.get_msgId())
@@ -1466,7 +1470,14 @@ class VehicleEndpoint:
             return MAV.MAV_RESULT_DENIED
         unit, ftype, instance = (int(v + 0.5) if _finite(v) else -1 for v in (c.p1, c.p2, c.p3))
         if unit == FailureUnit.SYSTEM_MAVLINK_SIGNAL and ftype in (FailureType.OK, FailureType.OFF):
-            self.mavlink_blocked = ftype == FailureType.OFF
+            off = ftype == FailureType.OFF
+            if instance == 0:
+                self.mavlink_blocked = off
+            elif 1 <= instance <= len(self.links):
+                self.links[instance - 1].cut = off
+            else:
+                link.reject("unknown_link_instance", str(instance))
+                return MAV.MAV_RESULT_DENIED
             return MAV.MAV_RESULT_ACCEPTED
         return int(self.commander.inject_failure(self.sim.now_s(), unit, ftype, instance))
 
@@ -1672,6 +1683,9 @@ class Link:
         self.param_queue: list[int] = []
         self._pending: list[bytes] = []
         self._last_text: dict[str, float] = {}
+        #: MAVLink signal loss of this link injected (MAV_CMD_INJECT_FAILURE, instance >= 1):
+        #: nothing is received or sent (counted in ``stats["rx_blocked"]`` / ``["tx_blocked"]``)
+        self.cut = False
         self.sock: socket.socket
 
     # --- output --------------------------------------------------------------------------
@@ -1716,6 +1730,9 @@ class Link:
         if not self._pending:
             return
         pending, self._pending = self._pending, []
+        if self.cut:
+            self.stats["tx_blocked"] += len(pending)
+            return
         if not self.datagram:
             self._transmit(b"".join(pending))
             return

@@ -110,6 +110,7 @@ from companion import frames
 from companion.config import VehicleParams, load_vehicle
 from companion.scenario import Scenario, load_scenario
 from sim_bridge.commander import Commander
+from sim_bridge.contacts import Collision, ContactMonitor
 from sim_bridge.dynamics import IX_MOTOR, IX_OMEGA, IX_POS, IX_QUAT, IX_VEL, VehicleStateView
 from sim_bridge.flight_stack import Swarm, gains_from_params, step_many
 from sim_bridge.mavlink_link import (
@@ -120,33 +121,13 @@ from sim_bridge.mavlink_link import (
     VehicleEndpoint,
 )
 from sim_bridge.params import ParamError, SimParams
-from sim_bridge.world import Detections, ObstacleWorld, ellipsoid_surface_distance, sense
+from sim_bridge.world import Detections, ObstacleWorld, sense
 
 log = logging.getLogger("sim_bridge")
 
 #: PX4 SITL's default home (Zurich), lat deg, lon deg, alt AMSL m.
 DEFAULT_HOME = (47.397742, 8.545594, 488.0)
 DEFAULT_SPACING_M = 3.0
-#: Bound on any vehicle's acceleration for the collision pre-check, m/s^2 (thrust to weight
-#: of the simulated airframes stays below 4 g).
-MAX_ACCEL_MPS2 = 50.0
-
-
-def _outside_inflated(point_body: np.ndarray, semi_axes: np.ndarray, margin_m: float) -> bool:
-    """True if ``point_body`` (ellipsoid body axes) is certainly more than ``margin_m`` from
-    the ellipsoid's surface: outside the ellipsoid with every semi-axis grown by ``s``.
-
-    With ``c = a + s`` and the scaled norm ``|x|_c = sqrt(sum (x_k / c_k)^2)``, a point ``p``
-    of the ellipsoid has ``|p|_c <= a_max / (a_max + s)`` and an offset ``u`` with ``|u| <=
-    margin`` has ``|u|_c <= margin / (a_min + s)``; the two add up to at most 1 (the triangle
-    inequality) when ``s^2 + (a_min - margin) s - margin a_max >= 0``, the ``s`` taken here.
-    So every point within ``margin`` of the ellipsoid lies inside the grown one."""
-    a_min, a_max = float(np.min(semi_axes)), float(np.max(semi_axes))
-    b = a_min - margin_m
-    s = 0.5 * (-b + math.sqrt(b * b + 4.0 * margin_m * a_max))
-    return float(np.sum((point_body / (semi_axes + s)) ** 2)) > 1.0
-
-
 class DetectionPublisher(Protocol):
     """Where the simulated sensor's detections go (Zenoh by default)."""
 
@@ -319,10 +300,12 @@ class SimServer:
             raise
 
         self.recorder = Recorder(n, len(self.world), 1.0 / cfg.record_hz)
-        self.radius_m = float(self.vehicle_params.radius_m)
-        self.separation_m = 2.0 * float(self.vehicle_params.arm_length_m)
-        self.collisions: list[tuple[float, str, int, int, float]] = []
-        self._active_contacts: set[tuple[str, int, int]] = set()
+        self.contacts = ContactMonitor(
+            self.world,
+            self.vehicle_params.radius_m,
+            2.0 * self.vehicle_params.arm_length_m,
+            self._obstacle_time,
+        )
         self._mode_names: list[str] = []
         self._closed = False
         self.overruns = 0
@@ -467,6 +450,8 @@ class SimServer:
         if self.publisher is None:
             return
         for i, d in enumerate(dets):
+            if self.commanders[i].obstacle_sensor_off:  # MAV_CMD_INJECT_FAILURE (distance)
+                continue
             # Detections carry the companions' ids (0-based vehicle index) and the swarm time
             # of the measurement, the clock the companions' mission time runs on.
             d = dataclasses.replace(d, t_s=self.swarm_time(t))
@@ -489,97 +474,19 @@ class SimServer:
         self.recorder.add(t, time.time(), st, self.commanders, modes, obs)
 
     # --- collisions at the physics rate --------------------------------------------------
+    @property
+    def collisions(self) -> list[Collision]:
+        return self.contacts.collisions
+
     def _advance_physics(self) -> None:
-        """One chunk of physics, collisions checked at every physics step.
-
-        A conservative bound first: over one chunk no pair moves closer than its relative
-        speed times the chunk plus ``MAX_ACCEL_MPS2`` worth of acceleration. A chunk in which
-        no vehicle-vehicle or vehicle-obstacle pair can come into contact is stepped in one
-        compiled call (no contact can start or last in it); otherwise the chunk is stepped one
-        physics step at a time and the candidate pairs are checked after each step. Both paths
-        give the same state and the same ``t_s`` (the steps are the same arithmetic)."""
-        st = self.swarm.state
-        t0, dt, n = st.t_s, self.swarm.dt_s, self.chunk_steps
-        cand_obs, cand_veh = self._contact_candidates(t0, n * dt)
-        if not cand_obs and not cand_veh:
-            step_many(self.swarm, self.swarm.setpoints, dt, n)
-            self._active_contacts = set()
-            return
-        for k in range(n):
-            step_many(self.swarm, self.swarm.setpoints, dt, 1)
-            self._check_collisions(t0 + (k + 1) * dt, cand_obs, cand_veh)
+        """One chunk of physics, collisions checked at every physics step
+        (:class:`sim_bridge.contacts.ContactMonitor`)."""
+        st, sw = self.swarm.state, self.swarm
+        t0, dt, n = st.t_s, sw.dt_s, self.chunk_steps
+        self.contacts.advance(
+            t0, lambda: st.pos, st.vel, dt, n, lambda k: step_many(sw, sw.setpoints, dt, k)
+        )
         st.t_s = t0 + n * dt  # exactly what one n-step call gives
-
-    def _contact_candidates(
-        self, t: float, horizon_s: float
-    ) -> tuple[list[tuple[int, int]], list[tuple[int, int]]]:
-        """(vehicle, obstacle) and (vehicle, vehicle) pairs that may touch within
-        ``horizon_s`` after ``t`` (obstacles: their bounding spheres)."""
-        st = self.swarm.state
-        pos, speed = st.pos, np.linalg.norm(st.vel, axis=1)
-        reach = speed * horizon_s + 0.5 * MAX_ACCEL_MPS2 * horizon_s**2  # (N,)
-        obs: list[tuple[int, int]] = []
-        if len(self.world):
-            ost = self.world.states(self._obstacle_time(t))
-            centre = np.linalg.norm(pos[:, None, :] - ost.position_m[None, :, :], axis=-1)
-            o_reach = np.linalg.norm(ost.velocity_mps, axis=1) * horizon_s
-            gap = centre - self.world.bounding_radius_m[None, :] - self.radius_m
-            near = gap <= reach[:, None] + o_reach[None, :]
-            obs = [(int(i), int(k)) for i, k in zip(*np.nonzero(near), strict=True)]
-        veh: list[tuple[int, int]] = []
-        if self.n > 1:
-            dd = np.linalg.norm(pos[:, None, :] - pos[None, :, :], axis=-1)
-            near = np.triu(dd - self.separation_m <= reach[:, None] + reach[None, :], 1)
-            veh = [(int(i), int(j)) for i, j in zip(*np.nonzero(near), strict=True)]
-        return obs, veh
-
-    def _obstacle_clearance(self, t: float, pairs: list[tuple[int, int]]) -> np.ndarray:
-        """Surface distance (m) of each (vehicle, obstacle) pair; for an ellipsoid that is
-        certainly farther than the vehicle radius, a lower bound above it (see
-        :func:`_outside_inflated`) instead of the exact distance."""
-        st = self.world.states(self._obstacle_time(t))
-        pos = self.swarm.state.pos
-        out = np.empty(len(pairs))
-        for n_pair, (i, k) in enumerate(pairs):
-            d = pos[i] - st.position_m[k]
-            axes = st.semi_axes_m[k]
-            if st.is_sphere[k]:
-                out[n_pair] = float(np.linalg.norm(d)) - float(axes[0])
-                continue
-            body = st.rotation[k].T @ d
-            if _outside_inflated(body, axes, self.radius_m):
-                out[n_pair] = self.radius_m  # no contact (the exact distance is larger)
-                continue
-            out[n_pair] = float(ellipsoid_surface_distance(body[None, :], axes[None, :])[0])
-        return out
-
-    def _check_collisions(
-        self, t: float, cand_obs: list[tuple[int, int]], cand_veh: list[tuple[int, int]]
-    ) -> None:
-        """Contacts among the candidate pairs at ``t``; a contact that was not there at the
-        previous physics step is a collision event."""
-        pos = self.swarm.state.pos
-        now: set[tuple[str, int, int]] = set()
-        dist: dict[tuple[str, int, int], float] = {}
-        if cand_obs:
-            clearance = self._obstacle_clearance(t, cand_obs)
-            for (i, k), d in zip(cand_obs, clearance, strict=True):
-                if d < self.radius_m:
-                    now.add(("obstacle", i, k))
-                    dist[("obstacle", i, k)] = float(d)
-        for i, j in cand_veh:
-            dd = float(np.linalg.norm(pos[i] - pos[j]))
-            if dd < self.separation_m:
-                now.add(("vehicle", i, j))
-                dist[("vehicle", i, j)] = dd
-        for key in sorted(now - self._active_contacts):
-            kind, a, b = key
-            self.collisions.append((t, kind, a, b, dist[key]))
-            what = f"obstacle {b}" if kind == "obstacle" else f"vehicle {b + 1}"
-            log.warning(
-                "t=%.2f s COLLISION: vehicle %d with %s (%.2f m)", t, a + 1, what, dist[key]
-            )
-        self._active_contacts = now
 
     # --- real-time loop ------------------------------------------------------------------
     def clients_heard(self) -> int:
@@ -771,8 +678,8 @@ class SimServer:
             home_lat_lon_alt=np.array(self.config.home, dtype=float),
             autopilot=np.array(self.config.autopilot),
             scenario=np.array(self.config.scenario.name if self.config.scenario else ""),
-            vehicle_radius_m=np.array(self.radius_m),
-            vehicle_separation_m=np.array(self.separation_m),
+            vehicle_radius_m=np.array(self.contacts.radius_m),
+            vehicle_separation_m=np.array(self.contacts.separation_m),
             # the obstacles' clock is t_s - obstacle_t0_s (sim time: it pauses with the physics
             # when the loop stalls and re-anchors, while wall_time_s runs on)
             obstacle_t0_s=np.array(self.config.obstacle_t0_s),

@@ -9,7 +9,7 @@ import pytest
 # ============================================================================ Zenoh swarm bus
 # Zenoh callback threads keep the interpreter alive at exit while a session is open (the run
 # would hang after the last test), so every test session is opened through companion.bus
-# (registered) and closed by its fixture; the hook below is the safety net for leaks.
+# (registered) and closed by its fixture; a module that leaks one fails.
 
 
 @pytest.fixture
@@ -25,10 +25,14 @@ def bus_factory():
         factory.close()
 
 
-def pytest_sessionfinish(session, exitstatus):
-    """Close any zenoh session a test leaked (only if the bus module was used at all)."""
+@pytest.fixture(autouse=True, scope="module")
+def no_leaked_zenoh_sessions(request):
+    """A test module that leaves a zenoh session open fails (its last test errors in
+    teardown); the sessions are closed first, so the run goes on and exits. Module scope: the
+    module's own fixtures, torn down before this one, may share sessions between its tests."""
+    yield
     bus = sys.modules.get("companion.bus")
     if bus is not None:
         leaked = bus.close_all_sessions()
         if leaked:
-            print(f"\nconftest: closed {leaked} leaked zenoh session(s)", file=sys.stderr)
+            pytest.fail(f"{request.module.__name__} leaked {leaked} zenoh session(s)")

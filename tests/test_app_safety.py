@@ -13,8 +13,8 @@ import numpy as np
 import pytest
 from scripted_autopilot import ScriptedAutopilot
 
-from companion import wire
-from companion.app import Companion, CompanionConfig
+from companion import frames, wire
+from companion.app import HOLD_BRAKE_MPS2, Companion, CompanionConfig, braking
 from companion.authority import Authority
 from companion.scenario import load_scenario, scenario_from_dict
 
@@ -295,9 +295,26 @@ def test_sensor_loss_holds_where_the_vehicle_is_and_resumes(rig):
     r.fly_to(MISSION["trajectory_at_s"] + 1.0, each=heartbeat)
     assert r.comp.authority.guiding and not r.comp._sensor_lost
     beating = False
-    r.fly(0.6, each=heartbeat)
+    at_loss: dict = {}
+
+    def lost() -> bool:  # the state the companion held on: the one of the tick that lost it
+        if r.comp._sensor_lost and not at_loss:
+            st = r.comp.link.state
+            at_loss.update(p=st.position_m.copy(), v=st.velocity_mps.copy())
+        return bool(at_loss)
+
+    assert r.fly(1.0, until=lost, each=heartbeat)
+    r.fly(1.0, each=heartbeat)
     assert r.events("sensor_lost") and any("sensor lost: hold" in t for t in r.ap.statustexts)
     held = r.ap.setpoints[-1]
+    # it braked (at HOLD_BRAKE_MPS2 along its path, as PX4's Hold) to a stop and holds there,
+    # not where it was: a position step there would overshoot and fly back
+    p, v = at_loss["p"], at_loss["v"]
+    assert np.linalg.norm(v) > 0.5  # it was flying the figure-eight
+    stop = p + v * np.linalg.norm(v) / (2.0 * HOLD_BRAKE_MPS2)
+    held_enu = frames.ned_to_enu(np.array([held.x, held.y, held.z])) + r.comp.link._offset()
+    np.testing.assert_allclose(held_enu, stop, atol=1e-3)
+    assert (held.vx, held.vy, held.vz) == (0.0, 0.0, 0.0)
     r.fly(1.0, each=heartbeat)
     last = r.ap.setpoints[-1]
     assert (last.x, last.y, last.z) == (held.x, held.y, held.z)  # one fixed position
@@ -305,6 +322,23 @@ def test_sensor_loss_holds_where_the_vehicle_is_and_resumes(rig):
     r.fly(0.5, each=heartbeat)
     assert r.events("sensor_back")
     assert (r.ap.setpoints[-1].x, r.ap.setpoints[-1].y) != (held.x, held.y)
+
+
+def test_braking_is_a_constant_deceleration_to_the_stopping_point():
+    p0, v0, a = np.array([1.0, 2.0, 5.0]), np.array([1.2, -0.9, 0.0]), 3.0
+    speed = np.linalg.norm(v0)
+    p, v, acc = braking(p0, v0, 0.0, a)
+    assert np.allclose(p, p0) and np.allclose(v, v0)
+    assert np.allclose(acc, -a * v0 / speed)  # along the path, backwards
+    half = speed / a / 2
+    p, v, _ = braking(p0, v0, half, a)
+    assert np.allclose(v, v0 / 2) and np.allclose(p, p0 + v0 * half * 0.75)
+    stop = p0 + v0 * speed / (2 * a)
+    for t in (speed / a, 10.0):
+        p, v, acc = braking(p0, v0, t, a)
+        assert np.allclose(p, stop) and np.allclose(v, 0.0) and np.allclose(acc, 0.0)
+    p, v, acc = braking(p0, np.zeros(3), 0.0, a)  # standing still: holds where it is
+    assert np.allclose(p, p0) and np.allclose(v, 0.0) and np.allclose(acc, 0.0)
 
 
 def test_ardupilot_attitude_thrust_sets_guid_options_first(rig):

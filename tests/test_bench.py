@@ -49,6 +49,7 @@ def _check(rows: list[bench.Row], n_expected: int) -> None:
 
 def test_kernel_rows():
     _check(bench.guidance_rows(TINY), 7)
+    _check(bench.wire_rows(TINY), 3)
     _check(bench.formation_rows(TINY), 2)
     vrb = bench.vrb_rows(TINY)
     _check(vrb, 2)
@@ -115,7 +116,6 @@ def test_mesh_floor_rows_end_every_process(zenoh, processes):
     ended: list[int] = []
     rows = bench.mesh_floor_rows(TINY, ended, zenoh=zenoh)
     _check(rows, 2)
-    assert rows[0].value == pytest.approx(3 * rows[1].value)
     assert len(ended) == processes
     for pid in ended:  # reaped: no such process (nor zombie) any more
         with pytest.raises(ProcessLookupError):

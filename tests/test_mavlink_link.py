@@ -1014,7 +1014,6 @@ def test_run_file_and_collisions(tmp_path, rigs):
 
 def test_detections_published_on_the_bus(rigs):
     """The simulated sensor's detections reach a SwarmBus subscriber (vehicle_id = index)."""
-    pytest.importorskip("zenoh")
     from companion.bus import BusConfig, SwarmBus
     from sim_bridge.server import ZenohDetectionPublisher
 

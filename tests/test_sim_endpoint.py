@@ -36,7 +36,7 @@ from sim_bridge.server import DEFAULT_HOME  # noqa: E402
 DT = 0.02
 ACCEPTED, TEMP_REJECTED, DENIED, UNSUPPORTED = 0, 1, 2, 3
 INJECT = 420
-GPS, BATTERY, RC, MAVLINK_SIGNAL = 4, 100, 104, 105
+GPS, DISTANCE_SENSOR, BATTERY, RC, MAVLINK_SIGNAL = 4, 7, 100, 104, 105
 OK, OFF, STUCK = 0, 1, 2
 LAND_MODE = px4_custom_mode(PX4_MAIN_AUTO, PX4_SUB_AUTO_LAND)
 
@@ -191,6 +191,44 @@ def test_mavlink_signal_loss_drops_everything_but_the_injection():
     assert v.command(INJECT, MAVLINK_SIGNAL, OK, 0) == ACCEPTED
     v.send(v.client.param_request_read_encode(1, 1, b"MIS_TAKEOFF_ALT", -1))
     assert v.received("PARAM_VALUE", mark)
+
+
+def test_mavlink_signal_loss_of_one_link_silences_it_both_ways():
+    # given a vehicle with a companion link (instance 1) and a GCS link (instance 2)
+    v = Vehicle(overrides={"SYS_FAILURE_EN": 1})
+    gcs = MemoryLink(v.ep)
+    v.ep.links.append(gcs)
+
+    def over_gcs(msg) -> None:
+        gcs._handle_bytes(msg.pack(v.client))
+        gcs.flush()
+
+    # when the GCS injects MAVLink signal loss on instance 1
+    over_gcs(v.client.command_long_encode(1, 1, INJECT, 0, MAVLINK_SIGNAL, OFF, 1, 0, 0, 0, 0))
+    assert [m.result for m in gcs.sent if m.get_type() == "COMMAND_ACK"] == [ACCEPTED]
+    assert v.link.cut and not gcs.cut
+    # then the companion link receives nothing and sends nothing, the GCS link goes on
+    mark, gcs_mark = len(v.link.sent), len(gcs.sent)
+    v.send(v.client.param_request_read_encode(1, 1, b"MIS_TAKEOFF_ALT", -1))
+    v.run(1.0)
+    assert v.link.sent[mark:] == [] and v.link.stats["rx_blocked"] == 1
+    assert v.link.stats["tx_blocked"] > 0
+    assert any(m.get_type() == "HEARTBEAT" for m in gcs.sent[gcs_mark:])
+    # when the GCS restores it, both directions work again
+    over_gcs(v.client.command_long_encode(1, 1, INJECT, 0, MAVLINK_SIGNAL, OK, 1, 0, 0, 0, 0))
+    v.send(v.client.param_request_read_encode(1, 1, b"MIS_TAKEOFF_ALT", -1))
+    assert v.received("PARAM_VALUE", mark)
+    # an instance the vehicle does not have is denied
+    over_gcs(v.client.command_long_encode(1, 1, INJECT, 0, MAVLINK_SIGNAL, OFF, 3, 0, 0, 0, 0))
+    assert [m.result for m in gcs.sent if m.get_type() == "COMMAND_ACK"][-1] == DENIED
+
+
+def test_a_distance_sensor_failure_switches_the_obstacle_sensor_off_and_on():
+    v = Vehicle(overrides={"SYS_FAILURE_EN": 1})
+    assert v.command(INJECT, DISTANCE_SENSOR, OFF, 0) == ACCEPTED
+    assert v.cmd.obstacle_sensor_off
+    assert v.command(INJECT, DISTANCE_SENSOR, OK, 0) == ACCEPTED
+    assert not v.cmd.obstacle_sensor_off
 
 
 # ==========================================================================================

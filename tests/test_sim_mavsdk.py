@@ -16,7 +16,7 @@ sample: what MAVSDK delivered is the true flight, in order, never ahead of it. H
 sample arrives depends on how loaded the machine is, so it is not asserted, except that no
 sample may be older than ``MAX_AGE_S`` (a frozen stream fails).
 
-A second flight (marked ``live``: like the first it runs the simulator in real time) injects a
+Both flights are marked ``live``: each runs the simulator in real time. The second injects a
 GPS failure with MAVSDK's Failure plugin, as PX4's ``test/mavsdk_tests`` do: refused while
 ``SYS_FAILURE_EN`` is 0, enabled through the Param plugin, then GPS OFF in Hold: the health
 loses global and local position, the flight mode leaves Hold for Land (PX4's Descend shows as
@@ -38,27 +38,25 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-
-pytest.importorskip("mavsdk")
-from mavsdk.asyncio import ComponentType, Configuration, Mavsdk  # noqa: E402
-from mavsdk.asyncio.plugins.action import ActionAsync  # noqa: E402
-from mavsdk.asyncio.plugins.failure import (  # noqa: E402
+from mavsdk.asyncio import ComponentType, Configuration, Mavsdk
+from mavsdk.asyncio.plugins.action import ActionAsync
+from mavsdk.asyncio.plugins.failure import (
     FailureAsync,
     FailureError,
     FailureResult,
     FailureType,
     FailureUnit,
 )
-from mavsdk.asyncio.plugins.offboard import (  # noqa: E402
+from mavsdk.asyncio.plugins.offboard import (
     OffboardAsync,
     PositionNedYaw,
     VelocityNedYaw,
 )
-from mavsdk.asyncio.plugins.param import ParamAsync  # noqa: E402
-from mavsdk.asyncio.plugins.telemetry import FlightMode, TelemetryAsync  # noqa: E402
+from mavsdk.asyncio.plugins.param import ParamAsync
+from mavsdk.asyncio.plugins.telemetry import FlightMode, TelemetryAsync
 
-from companion import frames  # noqa: E402
-from sim_bridge.commander import px4_custom_mode  # noqa: E402
+from companion import frames
+from sim_bridge.commander import px4_custom_mode
 
 REPO = Path(__file__).resolve().parent.parent
 POS_TOL_M, VEL_TOL_MPS, ATT_TOL_DEG = 0.10, 0.15, 2.0
@@ -198,6 +196,7 @@ def match_in_order(t_truth: np.ndarray, samples, ok_of, what: str) -> None:
         first = int(np.argmax(ok))  # the earliest fitting row keeps every later one possible
 
 
+@pytest.mark.live
 def test_mavsdk_flight_matches_ground_truth(tmp_path):
     port = free_udp_port()
     log_path = tmp_path / "sim.log"

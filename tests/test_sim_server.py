@@ -17,8 +17,7 @@ from companion.config import load_vehicle
 from companion.scenario import scenario_from_dict
 from sim_bridge import server as server_module
 from sim_bridge.commander import AckResult
-from sim_bridge.server import ServerConfig, SimServer, _outside_inflated
-from sim_bridge.world import ellipsoid_surface_distance
+from sim_bridge.server import ServerConfig, SimServer
 
 VP = load_vehicle()
 
@@ -123,6 +122,25 @@ def test_without_obstacles_the_sensors_still_beat(servers):
     assert srv.detection_batches_nonempty == 0 and srv.detections_reported == 0
 
 
+def test_an_injected_distance_sensor_failure_silences_that_vehicles_sensor(servers):
+    # given three vehicles whose sensors beat at 20 Hz
+    pub = Recorder()
+    srv = servers(pub, n_vehicles=3)
+    step_for(srv, 0.5)
+    # when vehicle 1's obstacle sensor is failed (MAV_CMD_INJECT_FAILURE, distance sensor, OFF)
+    srv.commanders[1].inject_failure(srv.now_s(), 7, 1)
+    mark = len(pub.batches)
+    step_for(srv, 1.0)
+    # then it publishes nothing, not even the empty heartbeat batches; the others go on
+    counts = [sum(1 for j, _, _ in pub.batches[mark:] if j == i) for i in range(3)]
+    assert counts == [pytest.approx(20, abs=1), 0, pytest.approx(20, abs=1)]
+    # and when it is restored (OK), it beats again
+    srv.commanders[1].inject_failure(srv.now_s(), 7, 0)
+    mark = len(pub.batches)
+    step_for(srv, 1.0)
+    assert sum(1 for j, _, _ in pub.batches[mark:] if j == 1) == pytest.approx(20, abs=1)
+
+
 # ==========================================================================================
 # collisions at the physics rate
 # ==========================================================================================
@@ -173,25 +191,15 @@ def test_stepping_one_physics_step_at_a_time_changes_nothing(servers):
         srv.step()
         assert srv.commanders[0].arm(srv.now_s()) == AckResult.ACCEPTED
         assert srv.commanders[0].takeoff(srv.now_s()) == AckResult.ACCEPTED
-    assert a._contact_candidates(0.0, a.chunk_s)[0] == [(0, 0)]
-    assert b._contact_candidates(0.0, b.chunk_s) == ([], [])
+    for srv, want in ((a, ([(0, 0)], [])), (b, ([], []))):
+        st = srv.swarm.state
+        assert srv.contacts.candidates(0.0, st.pos, st.vel, srv.chunk_s) == want
     step_for(a, 2.0)
     step_for(b, 2.0)
     # then the same state, bit for bit, at the same time
     assert a.now_s() == b.now_s()
     assert np.array_equal(a.swarm.state.x, b.swarm.state.x)
     assert a.swarm.state.pos[0, 2] > 1.0 and a.collisions == []
-
-
-def test_outside_the_grown_ellipsoid_is_farther_than_the_margin():
-    rng = np.random.default_rng(3)
-    for _ in range(300):
-        axes = rng.uniform(0.2, 4.0, 3)
-        margin = float(rng.uniform(0.05, 1.0))
-        p = rng.uniform(-6.0, 6.0, 3)
-        if _outside_inflated(p, axes, margin):
-            d = ellipsoid_surface_distance(p[None, :], axes[None, :])[0]
-            assert d >= margin - 1e-9
 
 
 # ==========================================================================================

@@ -7,7 +7,6 @@ from __future__ import annotations
 
 import math
 import struct
-import time
 import warnings
 
 import numpy as np
@@ -614,27 +613,6 @@ def test_world_sense_output_round_trips():
         np.testing.assert_array_equal(back.ids, det.ids)
         np.testing.assert_array_equal(back.position_m, det.position_m)
         np.testing.assert_allclose(back.rotation, det.rotation, atol=1e-6)
-
-
-# ----------------------------------------------------------------------------- speed
-def test_codec_speed():
-    """Encode/decode cost (a generous bound: the companion decodes ~N x 50 states per s)."""
-    s, b = a_state(), a_batch(10)
-    ds, db = encode_state(s), encode_detections(b)
-    n = 2000
-    t0 = time.perf_counter()
-    for _ in range(n):
-        decode_state(ds)
-    t_dec = (time.perf_counter() - t0) / n
-    t0 = time.perf_counter()
-    for _ in range(n):
-        encode_state(s)
-    t_enc = (time.perf_counter() - t0) / n
-    t0 = time.perf_counter()
-    for _ in range(200):
-        decode_detections(db)
-    t_det = (time.perf_counter() - t0) / 200
-    assert t_dec < 500e-6 and t_enc < 100e-6 and t_det < 2e-3, (t_enc, t_dec, t_det)
 
 
 # ----------------------------------------------------------------------------- batch bounds
