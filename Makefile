@@ -22,11 +22,11 @@ $(STAMP): pyproject.toml
 # The main job: the simulator plus one companion process per vehicle on the paper's 8-vehicle
 # delta through Table 3's two obstacles (MAVLink + Zenoh on loopback), results table + figures.
 demo: venv
-	MPLBACKEND=Agg $(PY) -m companion.launcher up paper_delta_obstacles --out $(OUT)
+	MPLBACKEND=Agg $(PY) -m flowswarm_lab.launcher up paper_delta_obstacles --out $(OUT)
 
 # In-process batch runs of the paper's cases (point mass and quadcopter), no sockets.
 batch: venv
-	MPLBACKEND=Agg $(PY) -m companion.demo --out runs/batch
+	MPLBACKEND=Agg $(PY) -m flowswarm_lab.demo --out runs/batch
 
 lint: venv
 	$(VENV)/bin/ruff check .
@@ -45,12 +45,12 @@ test-fast: venv lint
 	MPLBACKEND=Agg $(PY) -m pytest -q $(FAST_TESTS)
 
 bench: venv
-	$(PY) -m companion.bench
+	$(PY) -m flowswarm_lab.bench
 
 # docs/results.md and its figures: the paper's cases, the avoidance-law campaign, the benchmarks
 # (about 10 minutes on 2 cores).
 report: venv
-	MPLBACKEND=Agg $(PY) -m companion.report --out docs
+	MPLBACKEND=Agg $(PY) -m flowswarm_lab.report --out docs
 
 clean:
 	rm -rf $(VENV) runs .pytest_cache .ruff_cache

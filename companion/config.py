@@ -14,12 +14,10 @@ from typing import Any
 import numpy as np
 import yaml
 
+from companion.guidance.errors import ConfigError
+
 REPO_ROOT = Path(__file__).resolve().parent.parent
 CONFIG_DIR = REPO_ROOT / "configs"
-
-
-class ConfigError(ValueError):
-    """A config file is missing a key, has a value of the wrong type, or a value out of range."""
 
 
 def _require(d: dict[str, Any], key: str, where: str) -> Any:
@@ -129,8 +127,6 @@ def vehicle_from_dict(d: dict[str, Any], where: str = "vehicle") -> VehicleParam
 
 def load_yaml(path: str | Path) -> dict[str, Any]:
     p = Path(path)
-    if not p.is_absolute() and not p.exists():
-        p = REPO_ROOT / p
     try:
         with open(p, encoding="utf-8") as fh:
             data = yaml.safe_load(fh)

@@ -225,8 +225,7 @@ def _initial_positions(
 
 def scenario_from_dict(d: dict[str, Any], path: Path | None = None) -> Scenario:
     where = str(path) if path else "scenario"
-    vehicle_file = d.get("vehicle", "vehicles/quad_table2.yaml")
-    vehicle = load_vehicle(CONFIG_DIR / vehicle_file)
+    vehicle = load_vehicle(_vehicle_path(d.get("vehicle"), path))
     fd = d.get("formation") or {}
     vd = d.get("vehicles") or {}
     if "shape" in fd:
@@ -306,11 +305,24 @@ def scenario_from_dict(d: dict[str, Any], path: Path | None = None) -> Scenario:
     )
 
 
+def _vehicle_path(vehicle: str | None, scenario_path: Path | None) -> Path:
+    """The scenario's ``vehicle:`` file: relative to the scenario file (to ``configs/`` for a
+    scenario without a file); absent, the paper's Table 2 quadcopter that ships with flowswarm."""
+    if vehicle is None:
+        return CONFIG_DIR / "vehicles" / "quad_table2.yaml"
+    p = Path(vehicle)
+    if p.is_absolute():
+        return p
+    return (scenario_path.parent if scenario_path is not None else CONFIG_DIR) / p
+
+
 def load_scenario(path: str | Path) -> Scenario:
-    """Load ``configs/<name>.yaml`` (a bare name such as ``paper_delta_obstacles`` works too)."""
+    """Load a scenario file, or one of ``configs/`` by its bare name (``paper_delta_obstacles``:
+    no directory, no suffix). A path that does not exist is an error, never a substitute."""
     p = Path(path)
-    if not p.suffix:
+    if not p.suffix and p.parent == Path("."):
         p = CONFIG_DIR / f"{p.name}.yaml"
-    elif not p.exists() and (CONFIG_DIR / p.name).exists():
-        p = CONFIG_DIR / p.name
+    if not p.exists():
+        known = ", ".join(sorted(q.stem for q in CONFIG_DIR.glob("*.yaml")))
+        raise ConfigError(f"scenario file not found: {path} (names in configs/: {known})")
     return scenario_from_dict(load_yaml(p), path=p)

@@ -56,15 +56,24 @@ import math
 import re
 import struct
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Any
+from typing import Any, Protocol
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from companion.guidance.rotations import dcm_to_quat, quat_to_dcm
 
-if TYPE_CHECKING:  # imported lazily: the simulator's module pulls scipy and the scenario loader
-    from sim_bridge.world import Detections
+
+class SensedObstacles(Protocol):
+    """What a sensor reports (the simulator's :class:`sim_bridge.world.Detections` is one):
+    measurement time, ids (-1: anonymous), centres (K, 3), semi-axes (K, 3), body -> ENU
+    rotation matrices (K, 3, 3)."""
+
+    t_s: float
+    ids: Any
+    position_m: Any
+    semi_axes_m: Any
+    rotation: Any
 
 __all__ = [
     "DETECTION_HEADER_SIZE",
@@ -562,9 +571,9 @@ class DetectionBatch:
         return quat_to_dcm(self.quat_wxyz)
 
     @classmethod
-    def from_detections(cls, vehicle_id: int, detections: Detections) -> DetectionBatch:
-        """From the simulator's :class:`sim_bridge.world.Detections` (rotation matrices ->
-        quaternions)."""
+    def from_detections(cls, vehicle_id: int, detections: SensedObstacles) -> DetectionBatch:
+        """From a sensor's detections (the simulator's :class:`sim_bridge.world.Detections`, or
+        any object with the same fields; rotation matrices -> quaternions)."""
         rot = np.asarray(detections.rotation, dtype=float).reshape(-1, 3, 3)
         quat = dcm_to_quat(rot) if rot.shape[0] else np.zeros((0, 4))
         return cls(
@@ -574,23 +583,6 @@ class DetectionBatch:
             position_enu_m=np.asarray(detections.position_m, dtype=float).reshape(-1, 3),
             semi_axes_m=np.asarray(detections.semi_axes_m, dtype=float).reshape(-1, 3),
             quat_wxyz=quat,
-        )
-
-    def to_detections(self) -> Detections:
-        """As the simulator's :class:`sim_bridge.world.Detections` (quaternions -> matrices).
-
-        Feed the tracker with ``tracker.update(b.t_s - epoch_s, b.position_enu_m, ids=b.ids,
-        semi_axes=b.semi_axes_m, rotations=b.rotations(), now=swarm_now - epoch_s)`` (mission
-        time; an empty batch, a sensor's heartbeat, just advances the tracker's time).
-        """
-        from sim_bridge.world import Detections
-
-        return Detections(
-            t_s=self.t_s,
-            ids=self.ids.copy(),
-            position_m=self.position_enu_m.copy(),
-            semi_axes_m=self.semi_axes_m.copy(),
-            rotation=self.rotations(),
         )
 
 

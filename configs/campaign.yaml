@@ -1,4 +1,4 @@
-# Monte-Carlo campaign of the avoidance laws (python -m companion.campaign). Every law of
+# Monte-Carlo campaign of the avoidance laws (python -m flowswarm_lab.campaign). Every law of
 # companion.guidance.avoidance.AVOIDANCE_LAWS flies the same randomised encounters (same seeds,
 # same sensing noise) plus the named adversarial cases. ENU (z up), SI units.
 name: avoidance_campaign

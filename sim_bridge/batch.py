@@ -439,39 +439,3 @@ def run_batch(
 def run_point_mass(sc: Scenario, seed: int = 0, progress: bool = False) -> RunRecord:
     """:func:`run_batch` with the paper's point masses."""
     return run_batch(sc, "point_mass", seed, progress)
-
-
-def encounter_metrics(rec: RunRecord, buffer_m: float) -> dict:
-    """The live evaluation's encounter results (:func:`companion.launcher.evaluate_run`) from a
-    batch run (time zero = trajectory start, the end = landing): collisions, min clearance per
-    obstacle, min separation, the max formation RMS before / during / after (the last 5 s) the
-    encounter (any vehicle within ``2 (buffer_m + 1)`` of an obstacle surface), and the time from
-    the encounter's end until the RMS stays below the re-form threshold (None: never)."""
-    from companion.launcher import REFORM_THRESHOLD_M
-
-    t, rms = rec.t_s, rec.formation_rms_m
-    near = (rec.clearance_m < 2.0 * (buffer_m + 1.0)).any(axis=(1, 2))
-    out = {
-        "collisions": rec.collisions,
-        "min_clearance_m": [round(float(c), 3) for c in rec.min_clearance_m],
-        "min_separation_m": round(float(rec.separation_m.min()), 3),
-        "rms_before_m": None,
-        "rms_during_m": None,
-        "rms_after_m": None,
-        "reform_time_s": None,
-    }
-    if not near.any():
-        return out
-    idx = np.flatnonzero(near)
-    t0, t1 = t[idx[0]], t[idx[-1]]
-    before, after = t < t0, t > t1
-    out["rms_before_m"] = round(float(rms[before].max()), 4) if before.any() else None
-    out["rms_during_m"] = round(float(rms[~before & ~after].max()), 4)
-    if after.any():
-        tail = after & (t >= t[-1] - 5.0)
-        out["rms_after_m"] = round(float(rms[tail if tail.any() else after].max()), 4)
-        bad = np.flatnonzero(after & (rms >= REFORM_THRESHOLD_M))
-        ok = np.flatnonzero(after & (np.arange(t.size) > (bad[-1] if bad.size else -1)))
-        if ok.size:
-            out["reform_time_s"] = round(float(t[ok[0]] - t1), 2)
-    return out

@@ -77,7 +77,7 @@ def bench_physics(
 
 
 def bench_rows(sizes: tuple[int, ...] = (1, 8, 64), steps: int = 10_000) -> list[dict]:
-    """Rows for ``companion.bench``'s table, as dicts ``name, size, value, unit, target``: for
+    """Rows for ``flowswarm_lab.bench``'s table, as dicts ``name, size, value, unit, target``: for
     each size, one kernel step (all vehicles) at 1 kHz (``value`` in seconds) and the multiple of
     real time (need >= 100x for 8 vehicles). ``steps`` kernel steps up to 8 vehicles, a fifth of
     them above."""

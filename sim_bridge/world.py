@@ -13,6 +13,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from companion.scenario import ObstacleSpec
+from companion.wire import DetectionBatch
 
 
 @dataclass(frozen=True)
@@ -36,6 +37,18 @@ class Detections:
     position_m: np.ndarray  # (K, 3) noisy measured centre
     semi_axes_m: np.ndarray  # (K, 3)
     rotation: np.ndarray  # (K, 3, 3)
+
+    @classmethod
+    def from_batch(cls, batch: DetectionBatch) -> Detections:
+        """A batch off the swarm bus (:class:`companion.wire.DetectionBatch`, quaternions) as
+        detections (rotation matrices)."""
+        return cls(
+            t_s=batch.t_s,
+            ids=batch.ids.copy(),
+            position_m=batch.position_enu_m.copy(),
+            semi_axes_m=batch.semi_axes_m.copy(),
+            rotation=batch.rotations(),
+        )
 
 
 class ObstacleWorld:

@@ -1,4 +1,4 @@
-"""``companion.bench``'s row builders at tiny sizes: every row gets a finite positive value.
+"""``flowswarm_lab.bench``'s row builders at tiny sizes: every row gets a finite positive value.
 
 Nothing timed is asserted (the machine is shared); only that each builder runs and fills its rows.
 """
@@ -11,7 +11,7 @@ import os
 
 import pytest
 
-from companion import bench
+from flowswarm_lab import bench
 
 TINY = bench.BenchConfig(
     repeat=1,

@@ -1,4 +1,4 @@
-"""The Monte-Carlo avoidance campaign (companion.campaign): encounter generator, metrics, the
+"""The Monte-Carlo avoidance campaign (flowswarm_lab.campaign): encounter generator, metrics, the
 vectorised tracker against ObstacleTracker, and a small campaign of every law."""
 
 from __future__ import annotations
@@ -8,7 +8,10 @@ import dataclasses
 import numpy as np
 import pytest
 
-from companion.campaign import (
+from companion.config import CONFIG_DIR, load_yaml
+from companion.guidance.avoidance import AVOIDANCE_LAWS
+from companion.guidance.tracking import ObstacleTracker, TrackerConfig
+from flowswarm_lab.campaign import (
     METRICS,
     Batch,
     Setup,
@@ -29,9 +32,6 @@ from companion.campaign import (
     rms_jerk,
     run_campaign,
 )
-from companion.config import CONFIG_DIR, load_yaml
-from companion.guidance.avoidance import AVOIDANCE_LAWS
-from companion.guidance.tracking import ObstacleTracker, TrackerConfig
 from sim_bridge.world import ellipsoid_surface_distance, in_sensing_region
 
 CONFIG = CONFIG_DIR / "campaign.yaml"

@@ -37,8 +37,9 @@ from live_flights import (
 
 from companion import wire
 from companion.guidance.setpoints import SETPOINT_MODES
-from companion.launcher import REFORM_THRESHOLD_M, Launch
 from companion.records import read_ticks
+from flowswarm_lab.launcher import Launch
+from flowswarm_lab.metrics import REFORM_THRESHOLD_M
 
 pytestmark = pytest.mark.live
 

@@ -34,8 +34,8 @@ from live_flights import (
 )
 from pymavlink import mavutil
 
-from companion.launcher import Launch
 from companion.wire import Health
+from flowswarm_lab.launcher import Launch
 
 pytestmark = pytest.mark.live
 

@@ -11,7 +11,8 @@ import pytest
 
 from companion.guidance.peers import extrapolate_peers
 from companion.scenario import load_scenario
-from sim_bridge.batch import encounter_metrics, run_batch
+from flowswarm_lab.metrics import encounter_metrics
+from sim_bridge.batch import run_batch
 
 RNG = np.random.default_rng(7)
 P = RNG.normal(size=(5, 3)) * 10.0

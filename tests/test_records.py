@@ -56,7 +56,7 @@ def test_read_ticks_of_nothing_is_empty(tmp_path):
 
 
 def test_a_new_run_clears_the_previous_runs_records_and_nothing_else(tmp_path):
-    from companion.launcher import clear_run
+    from flowswarm_lab.launcher import clear_run
 
     for name in ("vehicle_0.events.jsonl", "vehicle_0.tlog", "sim.log", "results.json", "mine.txt"):
         (tmp_path / name).write_text("x")

@@ -1,9 +1,9 @@
-"""The report generator's own logic (companion.report): the generated verdicts, the scenario
+"""The report generator's own logic (flowswarm_lab.report): the generated verdicts, the scenario
 notes and the value formatting. The full report is `make report` (minutes), not a test."""
 
 from __future__ import annotations
 
-from companion.report import _bench_value, scenario_notes, verdicts
+from flowswarm_lab.report import _bench_value, scenario_notes, verdicts
 
 
 def _summary(values: dict[str, dict[str, float]]) -> dict:

@@ -93,8 +93,31 @@ def test_bad_scenarios_fail_clearly(tmp_path: Path):
         load_scenario(tmp_path / "broken.yaml")
 
 
+def test_a_scenario_path_is_taken_as_it_is(tmp_path: Path, monkeypatch):
+    # given a copy of a shipped scenario elsewhere, with its own vehicle file next to it
+    d = yaml.safe_load((CONFIG_DIR / "single_figure_eight.yaml").read_text())
+    vehicle = yaml.safe_load((CONFIG_DIR / "vehicles" / "quad_table2.yaml").read_text())
+    vehicle["mass_kg"] = 2.0
+    (tmp_path / "heavy.yaml").write_text(yaml.safe_dump(vehicle))
+    d["vehicle"] = "heavy.yaml"
+    (tmp_path / "mine.yaml").write_text(yaml.safe_dump(d))
+    # then its vehicle path resolves against the scenario file, wherever the process runs
+    monkeypatch.chdir("/")
+    assert load_scenario(tmp_path / "mine.yaml").vehicle.mass_kg == 2.0
+    # and a path that does not exist is an error naming it, not the shipped file of that name
+    with pytest.raises(ConfigError, match="not found: .*single_figure_eight.yaml"):
+        load_scenario(tmp_path / "single_figure_eight.yaml")
+    with pytest.raises(ConfigError, match="not found"):
+        load_scenario("configs/nothing_like_this")
+    # a bare name is one of configs/ (and no vehicle key means the shipped Table 2 vehicle)
+    del d["vehicle"]
+    (tmp_path / "plain.yaml").write_text(yaml.safe_dump(d))
+    assert load_scenario(tmp_path / "plain.yaml").vehicle.mass_kg == load_vehicle().mass_kg
+    assert load_scenario("single_figure_eight").name == "single_figure_eight"
+
+
 def test_demo_writes_figures_and_results(tmp_path: Path, capsys):
-    from companion import demo
+    from flowswarm_lab import demo
 
     code = demo.main(["--out", str(tmp_path), "--scenario", "point_mass_doublet"])
     assert code == 0

@@ -20,8 +20,8 @@ import pytest
 from pymavlink import mavutil
 from test_mavlink_link import free_port_block, rigs  # noqa: F401  (rigs: a fixture)
 
-from companion.launcher import Launch
 from companion.scenario import scenario_from_dict
+from flowswarm_lab.launcher import Launch
 from sim_bridge.server import ServerConfig, SimServer
 
 #: A swarm-clock origin with microsecond digits, as time.time() gives (2024-04-05 UTC).

@@ -1,4 +1,4 @@
-"""The launcher's speed factor and clock (companion.launcher) and the companions' state rate
+"""The launcher's speed factor and clock (flowswarm_lab.launcher) and the companions' state rate
 (companion.app.state_rate_hz): no processes are started.
 
 :func:`choose_speed` is tested on a made-up machine (``busy_cores``, ``machine_factor`` and the
@@ -17,9 +17,10 @@ import types
 
 import pytest
 
-from companion import launcher
 from companion.app import STATE_RATE_HZ, state_rate_hz
-from companion.launcher import (
+from companion.scenario import CONFIG_DIR, scenario_from_dict
+from flowswarm_lab import launcher
+from flowswarm_lab.launcher import (
     AUTO_SPEED_BUDGET,
     SPEED_STEPS,
     Launch,
@@ -28,7 +29,6 @@ from companion.launcher import (
     choose_speed,
     estimated_cores,
 )
-from companion.scenario import CONFIG_DIR, scenario_from_dict
 
 # ==========================================================================================
 # choose_speed
@@ -190,6 +190,7 @@ def launch(tmp_path):
     log only once the simulator exists)."""
     scenario = tmp_path / "tiny.yaml"
     shutil.copy(CONFIG_DIR / "single_figure_eight.yaml", scenario)
+    shutil.copytree(CONFIG_DIR / "vehicles", tmp_path / "vehicles")  # its vehicle: beside it
     la = Launch(scenario, tmp_path / "out", speed=0.5, companion_args=("--no-guidance",))
     la._t_launch = 1_700_000_000.0
     la.epoch = la._t_launch + la.startup_margin_s

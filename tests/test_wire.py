@@ -566,7 +566,7 @@ def test_detections_from_and_to_the_simulator_and_into_the_tracker():
         rotation=rot,
     )
     batch = decode_detections(encode_detections(DetectionBatch.from_detections(3, det)))
-    back = batch.to_detections()
+    back = Detections.from_batch(batch)
     assert batch.vehicle_id == 3 and back.t_s == 3.25
     np.testing.assert_array_equal(back.ids, det.ids)
     np.testing.assert_array_equal(back.position_m, det.position_m)  # float64: exact
@@ -593,14 +593,14 @@ def test_empty_detections_convert():
     )
     batch = DetectionBatch.from_detections(0, empty)
     assert len(encode_detections(batch)) == 16
-    back = decode_detections(encode_detections(batch)).to_detections()
+    back = Detections.from_batch(decode_detections(encode_detections(batch)))
     assert back.rotation.shape == (0, 3, 3) and back.position_m.shape == (0, 3)
 
 
 def test_world_sense_output_round_trips():
     """Every vehicle's simulated detections (scenario paper_delta_obstacles) survive the wire."""
     from companion.scenario import load_scenario
-    from sim_bridge.world import ObstacleWorld, sense
+    from sim_bridge.world import Detections, ObstacleWorld, sense
 
     world = ObstacleWorld(load_scenario("paper_delta_obstacles").obstacles)
     pos = np.array([[14.0, 30.0, 20.0], [16.0, 14.0, 20.0], [-500.0, 0.0, 0.0]])
@@ -609,7 +609,7 @@ def test_world_sense_output_round_trips():
     assert dets[2].ids.size == 0
     for vid, det in enumerate(dets):
         batch = decode_detections(encode_detections(DetectionBatch.from_detections(vid, det)))
-        back = batch.to_detections()
+        back = Detections.from_batch(batch)
         np.testing.assert_array_equal(back.ids, det.ids)
         np.testing.assert_array_equal(back.position_m, det.position_m)
         np.testing.assert_allclose(back.rotation, det.rotation, atol=1e-6)

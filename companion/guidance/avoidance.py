@@ -37,7 +37,6 @@ from __future__ import annotations
 from dataclasses import dataclass, fields
 
 import numpy as np
-import rvo23d
 import scipy.sparse as sp
 from numpy.typing import ArrayLike
 
@@ -346,6 +345,7 @@ def _orca_solve(
         pos[:n] += _tie_break_shift(pos, vel, n, neighbor_dist, prm.orca_tie_break_rad)
     tau, r_v = prm.orca_time_horizon_s, prm.vehicle_radius_m
     max_nb = max(n - 1 + m, 1)
+    rvo23d = _rival_library("rvo23d", "ORCA")  # a companion flying the flow law never loads it
     sim = rvo23d.PyRVOSimulator(
         prm.orca_time_step_s, neighbor_dist, max_nb, tau, r_v, prm.max_speed_mps, (0.0, 0.0, 0.0)
     )
@@ -493,6 +493,18 @@ def _csc(rows: np.ndarray, cols: np.ndarray, vals: np.ndarray, shape: tuple[int,
     return sp.csc_matrix((vals[order], rows[order], indptr), shape=shape)
 
 
+def _rival_library(name: str, law: str):
+    """A rival law's library, imported when that law first flies (the laboratory's extra)."""
+    import importlib
+
+    try:
+        return importlib.import_module(name)
+    except ImportError as exc:
+        raise ImportError(
+            f"the {law} avoidance law needs {name}: pip install 'flowswarm[lab]'"
+        ) from exc
+
+
 def _osqp(
     P: sp.csc_matrix,
     q: np.ndarray,
@@ -502,7 +514,7 @@ def _osqp(
     prm: RivalParams,
 ) -> tuple[np.ndarray | None, np.ndarray | None]:
     """Solve with OSQP; ``(x, y)`` or ``(None, None)`` unless solved with a finite solution."""
-    import osqp  # here, not at the top: a companion flying the flow law never pays its import
+    osqp = _rival_library("osqp", "CBF")  # a companion flying the flow law never loads it
 
     solver = osqp.OSQP()
     solver.setup(

@@ -48,7 +48,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 from scipy.interpolate import CubicSpline
 
-from companion.config import ConfigError
+from companion.guidance.errors import ConfigError
 from companion.guidance.rotations import rotation_from_yaw, wrap_angle
 
 Array = NDArray[np.float64]

@@ -6,10 +6,10 @@ Times are the best of several repeats of a timed loop, per call (each loop at le
 ``min_time_s`` long, after one warm-up call; a slow call gets fewer repeats, never none). Targets
 are the project's, for a 2-core machine. Nothing here is asserted in the tests.
 
-``python -m companion.bench [--quick] [--json PATH]``: ``--quick`` runs fewer and shorter repeats
-(about a minute); ``--json`` also writes every row as ``{group, name, size, value, unit, target}``
-(``value`` in SI: seconds for times; ``null`` when a row could not be measured). Progress goes to
-stderr, one line per group.
+``python -m flowswarm_lab.bench [--quick] [--json PATH]``: ``--quick`` runs fewer and shorter
+repeats (about a minute); ``--json`` also writes every row as
+``{group, name, size, value, unit, target}`` (``value`` in SI: seconds for times; ``null`` when a
+row could not be measured). Progress goes to stderr, one line per group.
 """
 
 from __future__ import annotations
@@ -34,7 +34,7 @@ from typing import Any
 
 import numpy as np
 
-REPO_ROOT = Path(__file__).resolve().parent.parent
+from companion.config import REPO_ROOT
 
 # ------------------------------------------------------------------------------------------------
 # Rows, settings, timing
@@ -532,7 +532,7 @@ def sim_cpu_row(cfg: BenchConfig) -> Row:
     subprocess with no clients connected (telemetry streaming, physics at 1 kHz)."""
     import re
 
-    from companion.launcher import free_udp_block
+    from flowswarm_lab.launcher import free_udp_block
 
     seconds = cfg.sim_cpu_s
     base = free_udp_block(8)
@@ -578,7 +578,8 @@ def sim_cpu_row(cfg: BenchConfig) -> Row:
 # ------------------------------------------------------------------------------------------------
 
 _PUBLISHER_CODE = (
-    "import sys; from companion.bench import zenoh_publisher_main as m; sys.exit(m(sys.argv[1:]))"
+    "import sys; from flowswarm_lab.bench import zenoh_publisher_main as m; "
+    "sys.exit(m(sys.argv[1:]))"
 )
 
 
@@ -768,8 +769,8 @@ def _stack_shares(
     import yaml
 
     from companion.config import CONFIG_DIR
-    from companion.launcher import Launch
     from companion.records import read_ticks
+    from flowswarm_lab.launcher import Launch
 
     d = yaml.safe_load((CONFIG_DIR / "paper_delta_obstacles.yaml").read_text())
     d["vehicle"] = str(CONFIG_DIR / d.get("vehicle", "vehicles/quad_table2.yaml"))

@@ -1,7 +1,7 @@
 """Monte-Carlo campaign: every avoidance law on the same randomised encounters.
 
-``python -m companion.campaign --config configs/campaign.yaml --out runs/campaign`` flies each law
-of :data:`companion.guidance.avoidance.AVOIDANCE_LAWS` (read at run time) through the same
+``python -m flowswarm_lab.campaign --config configs/campaign.yaml --out runs/campaign`` flies each
+law of :data:`companion.guidance.avoidance.AVOIDANCE_LAWS` (read at run time) through the same
 encounters: the same per-encounter seeds, obstacles and sensing-noise realisations. Algorithm 1
 (:func:`companion.guidance.law.formation_command`) with the gains of the scenario named in the
 campaign file (``guidance`` section of ``configs/paper_delta_obstacles.yaml``: Table 3's
@@ -1445,7 +1445,7 @@ def markdown_report(res: dict[str, Any]) -> str:
         "## Encounters with a collision",
         "",
         "Replay one: `fly_batch(Batch([generate_encounter(cfg, setup, index, seed)]), law, cfg, "
-        "setup)` (companion.campaign; index and seed from campaign.json).",
+        "setup)` (flowswarm_lab.campaign; index and seed from campaign.json).",
         "",
     ]
     enc = {e["index"]: e for e in res["encounters"]}
@@ -1627,7 +1627,7 @@ def write_outputs(res: dict[str, Any], out_dir: Path) -> list[Path]:
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(
-        prog="python -m companion.campaign", description=__doc__.split("\n")[0]
+        prog="python -m flowswarm_lab.campaign", description=__doc__.split("\n")[0]
     )
     ap.add_argument("--config", default=str(CONFIG_DIR / "campaign.yaml"))
     ap.add_argument("--out", default=str(REPO_ROOT / "runs" / "campaign"))

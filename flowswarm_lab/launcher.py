@@ -31,9 +31,7 @@ from companion.guidance.setpoints import SETPOINT_MODES
 from companion.mission import MissionTimeline
 from companion.records import read_ticks, write_atomic
 from companion.scenario import Scenario, load_scenario
-
-#: Formation RMS error (m) below which the formation counts as re-formed.
-REFORM_THRESHOLD_M = 0.15
+from flowswarm_lab.metrics import REFORM_THRESHOLD_M
 
 
 def free_tcp_port() -> int:
@@ -588,8 +586,13 @@ def evaluate_run(sc: Scenario, out: Path, epoch: float, timeline: MissionTimelin
 
 
 def _figures(sc, out, tau, pos, run, clearance, separation, edges, lengths, dist, rms) -> None:
+    from flowswarm_lab.plots import (
+        plot_attitudes,
+        plot_clearance,
+        plot_distances,
+        plot_trajectories,
+    )
     from sim_bridge.batch import RunRecord
-    from sim_bridge.plots import plot_attitudes, plot_clearance, plot_distances, plot_trajectories
 
     rec = RunRecord(
         scenario=sc.name,

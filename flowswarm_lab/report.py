@@ -2,13 +2,14 @@
 
 One command runs, in this order, and writes everything under ``--out`` (default ``docs``):
 
-1. the paper's section III cases in the fast batch mode (:mod:`companion.demo`): figures in
+1. the paper's section III cases in the fast batch mode (:mod:`flowswarm_lab.demo`): figures in
    ``OUT/figures/paper/``, the results table, and what the scenario files chose where the paper
    is silent (their header comments);
 2. the Monte-Carlo campaign of the avoidance laws on the same randomised encounters
-   (:mod:`companion.campaign`): ``OUT/figures/campaign/``, the per-law tables, and a section that
-   says, metric by metric, which law does best (so a loss of the flow field is stated, not hidden);
-3. the benchmark table (:mod:`companion.bench`), which includes the live stack's CPU.
+   (:mod:`flowswarm_lab.campaign`): ``OUT/figures/campaign/``, the per-law tables, and a section
+   that says, metric by metric, which law does best (so a loss of the flow field is stated, not
+   hidden);
+3. the benchmark table (:mod:`flowswarm_lab.bench`), which includes the live stack's CPU.
 
 The live system's own results table is ``make demo``'s.
 
@@ -91,7 +92,7 @@ def _rel(path: Path, base: Path) -> str:
 
 # ---------------------------------------------------------------------------------- sections
 def paper_section(out: Path, seed: int = 0) -> str:
-    from companion import demo
+    from flowswarm_lab import demo
 
     fig_dir = out / "figures" / "paper"
     if fig_dir.exists():
@@ -130,8 +131,8 @@ def paper_section(out: Path, seed: int = 0) -> str:
     parts = [
         "## 1. The paper's section III, reproduced",
         "",
-        "Command: `make batch` (or `python -m companion.demo --out DIR`), the fast batch mode: the "
-        "companion's guidance code and the simulator's vehicle models in one process, no "
+        "Command: `make batch` (or `python -m flowswarm_lab.demo --out DIR`), the fast batch mode: "
+        "the companion's guidance code and the simulator's vehicle models in one process, no "
         "sockets. Point masses as in the paper; the quadcopter runs use Table 2's vehicle under "
         "the emulated PX4-style flight stack of `sim_bridge` (the same code the live simulator "
         f"runs). Sensing-noise seed {seed}; {wall:.0f} s of wall time for all runs.",
@@ -169,7 +170,7 @@ def _fmt(x: Any, digits: int = 3) -> str:
 def campaign_section(
     out: Path, n_encounters: int | None, workers: int, seed: int | None
 ) -> tuple[str, dict]:
-    from companion import campaign
+    from flowswarm_lab import campaign
 
     cdir = out / "figures" / "campaign"
     if cdir.exists():
@@ -186,7 +187,7 @@ def campaign_section(
     md = campaign.markdown_report(result)
     # the campaign's own title becomes a sub-heading here
     md = "\n".join("###" + ln[1:] if ln.startswith("# ") else ln for ln in md.splitlines())
-    cmd = f"python -m companion.campaign --config configs/campaign.yaml --workers {workers}"
+    cmd = f"python -m flowswarm_lab.campaign --config configs/campaign.yaml --workers {workers}"
     if n_encounters:
         cmd += f" --encounters {n_encounters}"
     parts = [
@@ -253,7 +254,7 @@ def verdicts(result: dict) -> str:
 
 def _bench_value(r: dict) -> str:
     """A bench row's value exactly as ``make bench`` prints it (:meth:`bench.Row.shown`)."""
-    from companion.bench import Row
+    from flowswarm_lab.bench import Row
 
     fields = {k: r.get(k, "") for k in ("group", "name", "size", "unit", "target")}
     value = float("nan") if r.get("value") is None else float(r["value"])
@@ -264,12 +265,12 @@ def bench_section(out: Path, quick: bool) -> str:
     _log("benchmarks ...")
     path = out / "figures" / "bench.json"
     path.parent.mkdir(parents=True, exist_ok=True)
-    args = [sys.executable, "-m", "companion.bench", "--json", str(path)]
+    args = [sys.executable, "-m", "flowswarm_lab.bench", "--json", str(path)]
     if quick:
         args.append("--quick")
     proc = subprocess.run(args, capture_output=True, text=True, timeout=1800)
     if proc.returncode != 0:
-        raise RuntimeError(f"companion.bench failed:\n{proc.stderr[-2000:]}")
+        raise RuntimeError(f"flowswarm_lab.bench failed:\n{proc.stderr[-2000:]}")
     rows = json.loads(path.read_text())
     groups: dict[str, list] = {}
     for r in rows:
@@ -277,7 +278,8 @@ def bench_section(out: Path, quick: bool) -> str:
     parts = [
         "## 3. Benchmarks and scaling",
         "",
-        f"Command: `make bench` (here `python -m companion.bench{' --quick' if quick else ''}`): "
+        "Command: `make bench` "
+        f"(here `python -m flowswarm_lab.bench{' --quick' if quick else ''}`): "
         "best of repeated timed loops, per call, on this 2-core machine; the same run measures "
         "every row, the rivals included. Targets are the project's. Nothing timed is "
         "asserted in the tests.",
@@ -341,7 +343,7 @@ def write_report(
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(
-        prog="python -m companion.report", description=__doc__.split("\n")[0]
+        prog="python -m flowswarm_lab.report", description=__doc__.split("\n")[0]
     )
     ap.add_argument("--out", default="docs", help="output folder (default docs)")
     ap.add_argument("--encounters", type=int, help="campaign encounters (default: the config's)")

@@ -77,7 +77,7 @@ def print_table(rows: list[dict], out=sys.stdout) -> None:
 def run(out_dir: str | Path = "runs/demo", runs=DEMO_RUNS, seed: int = 0) -> list[dict]:
     """Fly ``runs`` ((scenario, model) pairs), write figures and results.json into ``out_dir``;
     returns the rows."""
-    from sim_bridge.plots import (
+    from flowswarm_lab.plots import (
         plot_attitudes,
         plot_clearance,
         plot_distances,
