@@ -44,6 +44,7 @@ UNIT_S = "s"  # seconds per call (or per sample)
 UNIT_RT = "x real time"  # simulated seconds per wall second
 UNIT_CORE = "% core"
 UNIT_RATIO = "x"  # one measured value over another
+UNIT_MB = "MB"  # resident memory
 
 
 @dataclass(frozen=True)
@@ -66,6 +67,8 @@ class Row:
             return f"{self.value:.1f}x"
         if self.unit == UNIT_CORE:
             return f"{self.value:.1f} % core"
+        if self.unit == UNIT_MB:
+            return f"{self.value:.0f} MB"
         return f"{self.value:.4g} {self.unit}"
 
     def as_dict(self) -> dict[str, Any]:
@@ -758,12 +761,34 @@ def _cpu_ticks(pid: int) -> int:
     return int(fields[11]) + int(fields[12])
 
 
+def _resident_mb(pid: int) -> float:
+    """Resident memory of process ``pid`` now (VmRSS, Linux /proc), MB."""
+    with open(f"/proc/{pid}/status") as f:
+        for line in f:
+            if line.startswith("VmRSS:"):
+                return int(line.split()[1]) / 1024.0
+    return float("nan")
+
+
+def _startup_s(out: Path, k: int, spawned_wall_s: float) -> float:
+    """From companion ``k``'s process start to its clock fitted to the autopilot's (its
+    ``clock`` event: imports done, autopilot heard, streams set; ready to fly), s."""
+    import json
+
+    for line in (out / f"vehicle_{k}.events.jsonl").read_text().splitlines():
+        e = json.loads(line)
+        if e["event"] == "clock":
+            return e["wall_s"] - spawned_wall_s
+    return float("nan")
+
+
 def _stack_shares(
     cfg: BenchConfig, zenoh: str, companion_args: tuple[str, ...] = ()
 ) -> tuple[dict[str, float], list[np.ndarray]]:
     """One live Table 3 flight (speed 1, the trajectory phase): CPU share (% of a core) of the
-    simulator and of the companions together over ``stack_cpu_s`` (from /proc), and each
-    companion's tick lateness records (ms of mission time) after they stopped."""
+    simulator and of the companions together over ``stack_cpu_s`` (from /proc), each
+    companion's resident memory (``rss_mb``, the mean) and start-up time (``startup_s``, the
+    mean), and each companion's tick lateness records (ms of mission time) after they stopped."""
     import tempfile
 
     import yaml
@@ -782,6 +807,7 @@ def _stack_shares(
         path.write_text(yaml.safe_dump(d))
         out = Path(tmp) / "run"
         with Launch(path, out, zenoh=zenoh, companion_args=companion_args) as launch:
+            spawned = time.time()
             launch.start()
             while launch.tau() < 20.0:  # trajectory phase, 2 s in
                 if launch.procs.sim.poll() is not None:
@@ -796,12 +822,15 @@ def _stack_shares(
             time.sleep(cfg.stack_cpu_s)
             b = {k: sum(_cpu_ticks(p) for p in v) for k, v in pids.items()}
             span = time.monotonic() - t0
+            rss = float(np.mean([_resident_mb(p) for p in pids["companions"]]))
+        startup = float(np.mean([_startup_s(out, k, spawned) for k in range(8)]))
         lates = []
         for k in range(8):
             rec = read_ticks(out / f"vehicle_{k}")
             if "late_ms" in rec:
                 lates.append(rec["late_ms"])
-    return {k: 100.0 * (b[k] - a[k]) / hz / span for k in a}, lates
+    shares = {k: 100.0 * (b[k] - a[k]) / hz / span for k in a}
+    return shares | {"rss_mb": rss, "startup_s": startup}, lates
 
 
 def stack_cpu_rows(cfg: BenchConfig, zenoh: str = "peer") -> list[Row]:
@@ -837,6 +866,17 @@ def stack_cpu_rows(cfg: BenchConfig, zenoh: str = "peer") -> list[Row]:
             share["sim"] + share["companions"],
             UNIT_CORE,
             "< 100 % (one core)",
+        ),
+        Row(
+            group, "companion resident memory", "each (mean)", share["rss_mb"], UNIT_MB,
+            "< 150 MB",
+        ),  # fmt: skip
+        Row(
+            group,
+            "companion start-up (to the autopilot's clock)",
+            "8 at once on the machine",
+            share["startup_s"],
+            UNIT_S,
         ),
         Row(group, "tick lateness p50", "mission time", np.percentile(late, 50) * 1e-3, UNIT_S),
         Row(group, "tick lateness p99", "mission time", np.percentile(late, 99) * 1e-3, UNIT_S),
