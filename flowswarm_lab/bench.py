@@ -20,7 +20,6 @@ import json
 import math
 import os
 import signal
-import socket
 import subprocess
 import sys
 import tempfile
@@ -35,6 +34,7 @@ from typing import Any
 import numpy as np
 
 from companion.config import REPO_ROOT
+from flowswarm_lab.ports import free_tcp_port
 
 # ------------------------------------------------------------------------------------------------
 # Rows, settings, timing
@@ -535,7 +535,7 @@ def sim_cpu_row(cfg: BenchConfig) -> Row:
     subprocess with no clients connected (telemetry streaming, physics at 1 kHz)."""
     import re
 
-    from flowswarm_lab.launcher import free_udp_block
+    from flowswarm_lab.ports import free_udp_block
 
     seconds = cfg.sim_cpu_s
     base = free_udp_block(8)
@@ -584,12 +584,6 @@ _PUBLISHER_CODE = (
     "import sys; from flowswarm_lab.bench import zenoh_publisher_main as m; "
     "sys.exit(m(sys.argv[1:]))"
 )
-
-
-def _free_tcp_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 def zenoh_publisher_main(argv: list[str] | None = None) -> int:
@@ -685,7 +679,7 @@ def zenoh_latency_rows(cfg: BenchConfig, ended: list[int] | None = None) -> list
     with tempfile.TemporaryFile(mode="w+") as err:
         try:
             for attempt in range(3):  # a port taken between probing and binding: another one
-                endpoint = f"tcp/127.0.0.1:{_free_tcp_port()}"
+                endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
                 try:
                     bus = SwarmBus(
                         BusConfig(swarm=swarm, listen=(endpoint,), multicast_scouting=False), 0
@@ -697,7 +691,7 @@ def zenoh_latency_rows(cfg: BenchConfig, ended: list[int] | None = None) -> list
             assert bus is not None
             bus.subscribe_states(on_state)
             for attempt in range(3):
-                child = f"tcp/127.0.0.1:{_free_tcp_port()}"
+                child = f"tcp/127.0.0.1:{free_tcp_port()}"
                 args = ["--swarm", swarm, "--id", "1", "--listen", child, "--connect", endpoint]
                 args += ["--rate-hz", str(cfg.latency_rate_hz)]
                 args += ["--duration-s", str(cfg.latency_s + 60.0)]
@@ -895,7 +889,7 @@ def mesh_floor_rows(
     env = dict(os.environ)
     env["PYTHONPATH"] = os.pathsep.join(filter(None, [str(REPO_ROOT), env.get("PYTHONPATH")]))
     n = cfg.mesh_n
-    ports = [_free_tcp_port() for _ in range(n + 1)]
+    ports = [free_tcp_port() for _ in range(n + 1)]
     procs: list[subprocess.Popen] = []
     hz = os.sysconf("SC_CLK_TCK")
     ep = [f"tcp/127.0.0.1:{p}" for p in ports]

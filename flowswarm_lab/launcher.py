@@ -17,7 +17,6 @@ import os
 import re
 import shutil
 import signal
-import socket
 import subprocess
 import sys
 import time
@@ -32,32 +31,7 @@ from companion.mission import MissionTimeline
 from companion.records import read_ticks, write_atomic
 from companion.scenario import Scenario, load_scenario
 from flowswarm_lab.metrics import REFORM_THRESHOLD_M
-
-
-def free_tcp_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def free_udp_block(n: int, start: int = 20000, stop: int = 60000) -> int:
-    """A base port b with UDP b .. b+n-1 all free on 127.0.0.1 (checked by binding)."""
-    rng = np.random.default_rng()
-    for _ in range(200):
-        base = int(rng.integers(start, stop - n))
-        socks = []
-        try:
-            for i in range(n):
-                s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-                socks.append(s)
-                s.bind(("127.0.0.1", base + i))
-            return base
-        except OSError:
-            continue
-        finally:
-            for s in socks:
-                s.close()
-    raise RuntimeError(f"no block of {n} free UDP ports found")
+from flowswarm_lab.ports import free_tcp_port, free_udp_block
 
 
 def warm_up_kernel() -> float:

@@ -19,7 +19,8 @@ from companion import wire
 from companion.bus import BusConfig, open_session
 from companion.config import CONFIG_DIR
 from companion.mavparam import encode_param_value
-from flowswarm_lab.launcher import Launch, free_udp_block
+from flowswarm_lab.launcher import Launch
+from flowswarm_lab.ports import free_udp_block
 
 #: The speed factor of the 8-vehicle flights (simulated s per wall s): what ``--speed auto``
 #: chooses for them on an idle 2-core machine (about 0.95 of the 2 cores).

@@ -27,6 +27,7 @@ from pymavlink.dialects.v20 import common as mav2  # noqa: E402
 from companion import frames  # noqa: E402
 from companion.mavparam import decode_param_value, encode_param_value  # noqa: E402
 from companion.scenario import scenario_from_dict  # noqa: E402
+from flowswarm_lab.ports import free_port_block  # noqa: E402
 from sim_bridge import mavlink_link as ml  # noqa: E402
 from sim_bridge.commander import Mode, px4_custom_mode  # noqa: E402
 from sim_bridge.flight_stack import (  # noqa: E402
@@ -62,27 +63,6 @@ MASK_ALL = 2048  # set_position_velocity_acceleration_ned: all but yaw rate
 # ==========================================================================================
 # helpers
 # ==========================================================================================
-def free_port_block(n: int, kind: int = socket.SOCK_DGRAM) -> int:
-    """A base port with ``n`` consecutive ports free on 127.0.0.1 right now."""
-    for _ in range(200):
-        with socket.socket(socket.AF_INET, kind) as s:
-            s.bind(("127.0.0.1", 0))
-            base = s.getsockname()[1]
-        if base + n > 65535:
-            continue
-        socks = []
-        try:
-            for p in range(base, base + n):
-                t = socket.socket(socket.AF_INET, kind)
-                socks.append(t)
-                t.bind(("127.0.0.1", p))
-            return base
-        except OSError:
-            continue
-        finally:
-            for t in socks:
-                t.close()
-    raise RuntimeError("no free port block")
 
 
 class Rig:

@@ -30,7 +30,6 @@ import asyncio
 import json
 import math
 import signal
-import socket
 import subprocess
 import sys
 import time
@@ -56,6 +55,7 @@ from mavsdk.asyncio.plugins.param import ParamAsync
 from mavsdk.asyncio.plugins.telemetry import FlightMode, TelemetryAsync
 
 from companion import frames
+from flowswarm_lab.ports import free_udp_port
 from sim_bridge.commander import px4_custom_mode
 
 REPO = Path(__file__).resolve().parent.parent
@@ -75,12 +75,6 @@ FLIGHT_MODES = {
     px4_custom_mode(6): FlightMode.OFFBOARD,
     px4_custom_mode(4, 5): FlightMode.RETURN_TO_LAUNCH,
 }
-
-
-def free_udp_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 class Samples:

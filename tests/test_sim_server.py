@@ -8,13 +8,13 @@ bound to free loopback ports and nobody talks to them. Times are simulated time.
 from __future__ import annotations
 
 import math
-import socket
 
 import numpy as np
 import pytest
 
 from companion.config import load_vehicle
 from companion.scenario import scenario_from_dict
+from flowswarm_lab.ports import free_udp_port
 from sim_bridge import server as server_module
 from sim_bridge.commander import AckResult
 from sim_bridge.server import ServerConfig, SimServer
@@ -33,12 +33,6 @@ class Recorder:
 
     def close(self) -> None:
         pass
-
-
-def free_udp_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 @pytest.fixture
