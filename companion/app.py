@@ -49,15 +49,7 @@ import numpy as np
 
 from companion import wire
 from companion.authority import Authority, ModeKind, Observation, Transition, VehicleAuthority
-from companion.autopilot import (
-    ARDU_LAND,
-    GUID_OPTIONS_THRUST_IS_THRUST,
-    PX4_MAIN_AUTO,
-    PX4_SUB_LAND,
-    PX4_SUB_TAKEOFF,
-    AutopilotLink,
-    LinkError,
-)
+from companion.autopilot import GUID_OPTIONS_THRUST_IS_THRUST, AutopilotLink, LinkError
 from companion.bus import BusConfig, SwarmBus
 from companion.frames import MapProjection
 from companion.guidance import law as guidance_law
@@ -69,6 +61,13 @@ from companion.guidance.reference import trajectory_from_dict
 from companion.guidance.rotations import quat_to_dcm, yaw_from_quat
 from companion.guidance.setpoints import SETPOINT_MODES, SetpointShaper
 from companion.guidance.tracking import ObstacleTracker, TrackerConfig
+from companion.mavconst import (
+    ARDU_LAND,
+    PX4_MAIN_AUTO,
+    PX4_SUB_AUTO_LAND,
+    PX4_SUB_AUTO_TAKEOFF,
+    mode_name,
+)
 from companion.mission import Membership, MissionTimeline, Phase, formation_reference
 from companion.records import TickRecorder
 from companion.scenario import Scenario, load_scenario
@@ -626,9 +625,9 @@ class Companion:
             return ModeKind.OURS
         if link.flavour == "ardupilot":
             return ModeKind.LAND if st.custom_mode == ARDU_LAND else ModeKind.OTHER
-        if st.px4_main_mode == PX4_MAIN_AUTO and st.px4_sub_mode == PX4_SUB_LAND:
+        if st.px4_main_mode == PX4_MAIN_AUTO and st.px4_sub_mode == PX4_SUB_AUTO_LAND:
             return ModeKind.LAND
-        if st.px4_main_mode == PX4_MAIN_AUTO and st.px4_sub_mode == PX4_SUB_TAKEOFF:
+        if st.px4_main_mode == PX4_MAIN_AUTO and st.px4_sub_mode == PX4_SUB_AUTO_TAKEOFF:
             return ModeKind.TAKEOFF
         return ModeKind.OTHER
 
@@ -1034,54 +1033,6 @@ class Companion:
         if not st.armed and not st.in_air:
             return int(wire.Mode.STANDBY)
         return _WIRE_MODE[self._mode_kind()]
-
-
-def mode_name(flavour: str, custom_mode: int) -> str:
-    """The autopilot's mode by the name its ground station shows (``AUTO.LOITER``, ``GUIDED``)."""
-    if flavour == "ardupilot":
-        return ARDUCOPTER_MODES.get(custom_mode, f"mode {custom_mode}")
-    main, sub = (custom_mode >> 16) & 0xFF, (custom_mode >> 24) & 0xFF
-    name = PX4_MAIN_MODES.get(main, f"main {main}")
-    if main == PX4_MAIN_AUTO:
-        name += "." + PX4_AUTO_SUB_MODES.get(sub, str(sub))
-    return name
-
-
-#: PX4's main modes and AUTO sub-modes (px4_custom_mode.h), ArduCopter's mode numbers.
-PX4_MAIN_MODES = {
-    1: "MANUAL",
-    2: "ALTCTL",
-    3: "POSCTL",
-    4: "AUTO",
-    5: "ACRO",
-    6: "OFFBOARD",
-    7: "STABILIZED",
-    8: "RATTITUDE",
-}
-PX4_AUTO_SUB_MODES = {
-    1: "READY",
-    2: "TAKEOFF",
-    3: "LOITER",
-    4: "MISSION",
-    5: "RTL",
-    6: "LAND",
-    8: "FOLLOW_TARGET",
-    9: "PRECLAND",
-}
-ARDUCOPTER_MODES = {
-    0: "STABILIZE",
-    1: "ACRO",
-    2: "ALT_HOLD",
-    3: "AUTO",
-    4: "GUIDED",
-    5: "LOITER",
-    6: "RTL",
-    7: "CIRCLE",
-    9: "LAND",
-    16: "POSHOLD",
-    17: "BRAKE",
-    21: "SMART_RTL",
-}
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -43,6 +43,19 @@ from pymavlink import mavutil  # noqa: E402
 from companion import frames  # noqa: E402
 from companion.clock import AutopilotClock  # noqa: E402
 from companion.guidance.setpoints import SetpointBatch  # noqa: E402
+from companion.mavconst import (  # noqa: E402
+    ARDU_GUIDED,
+    ARDU_LAND,
+    ATM_PITCH_RATE,
+    ATM_ROLL_RATE,
+    ATM_YAW_RATE,
+    PX4_MAIN_OFFBOARD,
+    TM_ACCELERATION,
+    TM_POSITION,
+    TM_VELOCITY,
+    TM_YAW_RATE,
+    px4_main_sub,
+)
 from companion.mavparam import (  # noqa: E402
     decode_param_value,
     encode_param_value,
@@ -50,9 +63,6 @@ from companion.mavparam import (  # noqa: E402
 )
 
 MAV = mavutil.mavlink
-PX4_MAIN_AUTO, PX4_MAIN_OFFBOARD = 4, 6
-PX4_SUB_TAKEOFF, PX4_SUB_LOITER, PX4_SUB_LAND = 2, 3, 6
-ARDU_GUIDED, ARDU_LAND = 4, 9
 #: on_done result of a command whose last try went unanswered (not a MAV_RESULT)
 NO_ACK = -1
 #: the tlog is flushed when this long (s, link clock) has passed since the last flush
@@ -61,10 +71,8 @@ TLOG_FLUSH_S = 0.5
 GUID_OPTIONS_THRUST_IS_THRUST = 1 << 3
 
 # SET_POSITION_TARGET_LOCAL_NED type_mask (a set bit means "ignore"), as PX4 and MAVSDK use them.
-_IGNORE_POS = 0b111
-_IGNORE_VEL = 0b111 << 3
-_IGNORE_ACC = 0b111 << 6
-_IGNORE_YAW_RATE = 1 << 11
+_IGNORE_POS, _IGNORE_VEL, _IGNORE_ACC = TM_POSITION, TM_VELOCITY, TM_ACCELERATION
+_IGNORE_YAW_RATE = TM_YAW_RATE
 TYPE_MASK = {
     "position_velocity": _IGNORE_YAW_RATE,  # position + velocity + acceleration feed-forward
     "velocity": _IGNORE_POS | _IGNORE_ACC | _IGNORE_YAW_RATE,
@@ -72,7 +80,7 @@ TYPE_MASK = {
     "position": _IGNORE_VEL | _IGNORE_ACC | _IGNORE_YAW_RATE,
 }
 # SET_ATTITUDE_TARGET: ignore the three body rates, use quaternion + thrust.
-ATTITUDE_TYPE_MASK = 0b111
+ATTITUDE_TYPE_MASK = ATM_ROLL_RATE | ATM_PITCH_RATE | ATM_YAW_RATE
 
 
 class LinkError(RuntimeError):
@@ -112,11 +120,11 @@ class OwnState:
 
     @property
     def px4_main_mode(self) -> int:
-        return (self.custom_mode >> 16) & 0xFF
+        return px4_main_sub(self.custom_mode)[0]
 
     @property
     def px4_sub_mode(self) -> int:
-        return (self.custom_mode >> 24) & 0xFF
+        return px4_main_sub(self.custom_mode)[1]
 
 
 @dataclass

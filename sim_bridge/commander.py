@@ -73,6 +73,21 @@ from enum import Enum, IntEnum
 
 import numpy as np
 
+from companion.mavconst import (
+    MAV_MODE_FLAG_AUTO_ENABLED,
+    MAV_MODE_FLAG_CUSTOM_MODE_ENABLED,
+    MAV_MODE_FLAG_GUIDED_ENABLED,
+    MAV_MODE_FLAG_MANUAL_INPUT_ENABLED,
+    MAV_MODE_FLAG_SAFETY_ARMED,
+    MAV_MODE_FLAG_STABILIZE_ENABLED,
+    PX4_MAIN_AUTO,
+    PX4_MAIN_OFFBOARD,
+    PX4_SUB_AUTO_LAND,
+    PX4_SUB_AUTO_LOITER,
+    PX4_SUB_AUTO_RTL,
+    PX4_SUB_AUTO_TAKEOFF,
+    px4_custom_mode,
+)
 from sim_bridge.dynamics import VehicleStateView
 from sim_bridge.failsafe import (
     ARDUPILOT_EKF_CHECK_S,
@@ -193,39 +208,10 @@ class FailureType(IntEnum):
     INTERMITTENT = 7
 
 
-# MAV_MODE_FLAG bits
-MAV_MODE_FLAG_CUSTOM_MODE_ENABLED = 1
-MAV_MODE_FLAG_AUTO_ENABLED = 4
-MAV_MODE_FLAG_GUIDED_ENABLED = 8
-MAV_MODE_FLAG_STABILIZE_ENABLED = 16
-MAV_MODE_FLAG_MANUAL_INPUT_ENABLED = 64
-MAV_MODE_FLAG_SAFETY_ARMED = 128
-
 MAV_AUTOPILOT_ARDUPILOTMEGA = 3
 MAV_AUTOPILOT_PX4 = 12
 MAV_TYPE_QUADROTOR = 2
 MAV_TYPE_GCS = 6
-
-# PX4 custom main modes and AUTO sub modes (px4_custom_mode.h)
-PX4_MAIN_MANUAL = 1
-PX4_MAIN_ALTCTL = 2
-PX4_MAIN_POSCTL = 3
-PX4_MAIN_AUTO = 4
-PX4_MAIN_ACRO = 5
-PX4_MAIN_OFFBOARD = 6
-PX4_MAIN_STABILIZED = 7
-PX4_SUB_AUTO_READY = 1
-PX4_SUB_AUTO_TAKEOFF = 2
-PX4_SUB_AUTO_LOITER = 3
-PX4_SUB_AUTO_MISSION = 4
-PX4_SUB_AUTO_RTL = 5
-PX4_SUB_AUTO_LAND = 6
-
-
-def px4_custom_mode(main: int, sub: int = 0) -> int:
-    """HEARTBEAT ``custom_mode`` of a PX4 main/sub mode: ``(main << 16) | (sub << 24)``."""
-    return (main << 16) | (sub << 24)
-
 
 _PX4_MODE_CODES: dict[Mode, tuple[int, int]] = {
     Mode.HOLD: (PX4_MAIN_AUTO, PX4_SUB_AUTO_LOITER),

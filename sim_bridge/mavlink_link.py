@@ -70,6 +70,27 @@ from pymavlink.dialects.v20 import common as mavlink2  # noqa: E402  (after MAVL
 from pymavlink.generator.mavcrc import x25crc  # noqa: E402
 
 from companion import frames  # noqa: E402
+from companion.mavconst import (  # noqa: E402
+    ATM_ATTITUDE,
+    ATM_PITCH_RATE,
+    ATM_ROLL_RATE,
+    ATM_THROTTLE,
+    ATM_THRUST_BODY,
+    ATM_YAW_RATE,
+    TM_AX,
+    TM_AY,
+    TM_AZ,
+    TM_FORCE,
+    TM_VX,
+    TM_VY,
+    TM_VZ,
+    TM_X,
+    TM_Y,
+    TM_YAW,
+    TM_YAW_RATE,
+    TM_Z,
+    px4_main_sub,
+)
 from companion.mavparam import decode_param_value, encode_param_value  # noqa: E402
 from sim_bridge.commander import AckResult, Commander, FailureType, FailureUnit  # noqa: E402
 from sim_bridge.failsafe import CHARGE_STATE, BatteryWarning  # noqa: E402
@@ -179,19 +200,6 @@ FLIGHT_SW_VERSION = {
     "px4": (1 << 24) | (14 << 16) | (0 << 8) | 255,
     "ardupilot": (4 << 24) | (5 << 16) | (0 << 8) | 255,
 }
-
-# --- SET_POSITION_TARGET_LOCAL_NED type_mask bits (set = ignore) ---------------------------
-TM_X, TM_Y, TM_Z = 1, 2, 4
-TM_VX, TM_VY, TM_VZ = 8, 16, 32
-TM_AX, TM_AY, TM_AZ = 64, 128, 256
-TM_FORCE = 512
-TM_YAW = 1024
-TM_YAW_RATE = 2048
-# --- SET_ATTITUDE_TARGET type_mask bits ---------------------------------------------------
-ATM_ROLL_RATE, ATM_PITCH_RATE, ATM_YAW_RATE = 1, 2, 4
-ATM_THRUST_BODY = 32
-ATM_THROTTLE = 64
-ATM_ATTITUDE = 128
 
 FRAME_LOCAL_NED = 1
 FRAME_LOCAL_OFFSET_NED = 7
@@ -1425,8 +1433,7 @@ class VehicleEndpoint:
         if not msg.base_mode & MAV.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
             result = int(AckResult.TEMPORARILY_REJECTED if self._px4 else AckResult.FAILED)
         elif self._px4:
-            main = (msg.custom_mode >> 16) & 0xFF
-            sub = (msg.custom_mode >> 24) & 0xFF
+            main, sub = px4_main_sub(msg.custom_mode)
             result = int(self.commander.set_mode_px4(t, main, sub))
         else:
             result = int(self.commander.set_mode_ardupilot(t, msg.custom_mode))

@@ -18,6 +18,7 @@ from pymavlink import mavutil
 from companion import wire
 from companion.bus import BusConfig, open_session
 from companion.config import CONFIG_DIR
+from companion.mavconst import px4_main_sub
 from companion.mavparam import encode_param_value
 from flowswarm_lab.launcher import Launch
 from flowswarm_lab.ports import free_udp_block
@@ -92,7 +93,7 @@ def events(out: Path, k: int) -> list[dict]:
 def gcs_mode(flavour: str, custom_mode: int) -> tuple:
     """A HEARTBEAT's custom_mode as the DO_SET_MODE parameters that select it."""
     if flavour == "px4":
-        return (custom_mode >> 16) & 0xFF, (custom_mode >> 24) & 0xFF
+        return px4_main_sub(custom_mode)
     return custom_mode, None
 
 

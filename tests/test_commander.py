@@ -9,8 +9,7 @@ import numpy as np
 import pytest
 
 from companion.config import load_vehicle
-from companion.mavparam import decode_param_value, encode_param_value
-from sim_bridge.commander import (
+from companion.mavconst import (
     PX4_MAIN_AUTO,
     PX4_MAIN_OFFBOARD,
     PX4_MAIN_POSCTL,
@@ -19,12 +18,15 @@ from sim_bridge.commander import (
     PX4_SUB_AUTO_MISSION,
     PX4_SUB_AUTO_RTL,
     PX4_SUB_AUTO_TAKEOFF,
+    px4_custom_mode,
+)
+from companion.mavparam import decode_param_value, encode_param_value
+from sim_bridge.commander import (
     AckResult,
     Commander,
     LandedState,
     Mode,
     SystemStatus,
-    px4_custom_mode,
 )
 from sim_bridge.dynamics import quat_from_euler
 from sim_bridge.flight_stack import (

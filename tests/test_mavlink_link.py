@@ -25,11 +25,12 @@ from pymavlink import mavutil  # noqa: E402
 from pymavlink.dialects.v20 import common as mav2  # noqa: E402
 
 from companion import frames  # noqa: E402
+from companion.mavconst import px4_custom_mode  # noqa: E402
 from companion.mavparam import decode_param_value, encode_param_value  # noqa: E402
 from companion.scenario import scenario_from_dict  # noqa: E402
 from flowswarm_lab.ports import free_port_block  # noqa: E402
 from sim_bridge import mavlink_link as ml  # noqa: E402
-from sim_bridge.commander import Mode, px4_custom_mode  # noqa: E402
+from sim_bridge.commander import Mode  # noqa: E402
 from sim_bridge.flight_stack import (  # noqa: E402
     KIND_ATTITUDE,
     KIND_RATES,

@@ -18,15 +18,17 @@ from pymavlink.dialects.v20 import common as mav2  # noqa: E402
 
 from companion import frames  # noqa: E402
 from companion.config import load_vehicle  # noqa: E402
+from companion.mavconst import (  # noqa: E402
+    PX4_MAIN_AUTO,
+    PX4_SUB_AUTO_LAND,
+    px4_custom_mode,
+)
 from companion.mavparam import encode_param_value  # noqa: E402
 from sim_bridge import mavlink_link as ml  # noqa: E402
 from sim_bridge.commander import (  # noqa: E402
-    PX4_MAIN_AUTO,
-    PX4_SUB_AUTO_LAND,
     AckResult,
     Commander,
     Mode,
-    px4_custom_mode,
 )
 from sim_bridge.failsafe import BatteryWarning  # noqa: E402
 from sim_bridge.flight_stack import M_CLIMB_RATE_THRUST, Swarm, gains_from_params  # noqa: E402

@@ -14,11 +14,14 @@ import numpy as np
 import pytest
 
 from companion.config import load_vehicle
-from sim_bridge.commander import (
+from companion.mavconst import (
     PX4_MAIN_AUTO,
     PX4_MAIN_OFFBOARD,
     PX4_SUB_AUTO_LAND,
     PX4_SUB_AUTO_LOITER,
+    px4_custom_mode,
+)
+from sim_bridge.commander import (
     AckResult,
     Commander,
     FailureType,
@@ -26,7 +29,6 @@ from sim_bridge.commander import (
     LandedState,
     Mode,
     SystemStatus,
-    px4_custom_mode,
 )
 from sim_bridge.dynamics import VehicleStateView
 from sim_bridge.failsafe import (

@@ -55,8 +55,8 @@ from mavsdk.asyncio.plugins.param import ParamAsync
 from mavsdk.asyncio.plugins.telemetry import FlightMode, TelemetryAsync
 
 from companion import frames
+from companion.mavconst import px4_custom_mode
 from flowswarm_lab.ports import free_udp_port
-from sim_bridge.commander import px4_custom_mode
 
 REPO = Path(__file__).resolve().parent.parent
 POS_TOL_M, VEL_TOL_MPS, ATT_TOL_DEG = 0.10, 0.15, 2.0
