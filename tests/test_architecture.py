@@ -4,8 +4,8 @@ too:
 - the vehicle runtime (``companion``) imports neither the simulator nor the laboratory;
 - its guidance core (``companion.guidance``) is pure: nothing of the runtime's I/O (MAVLink,
   Zenoh, sockets, processes, files of records), only numpy / scipy / filterpy / numba and itself;
-- the simulator (``sim_bridge``) may import the runtime's guidance core, wire format, frames, MAVLink
-  numbers and configuration, never the laboratory;
+- the simulator (``sim_bridge``) may import the runtime's guidance core, wire format, frames,
+  MAVLink numbers and configuration, never the laboratory;
 - the laboratory (``flowswarm_lab``) may import both.
 
 Every ``import`` counts, also those inside functions (a lazy import is still a dependency). And a
