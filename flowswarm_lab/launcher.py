@@ -30,7 +30,12 @@ from companion.guidance.setpoints import SETPOINT_MODES
 from companion.mission import MissionTimeline
 from companion.records import read_ticks, write_atomic
 from companion.scenario import Scenario, load_scenario
-from flowswarm_lab.metrics import REFORM_THRESHOLD_M
+from flowswarm_lab.metrics import (
+    REFORM_THRESHOLD_M,
+    encounter_reach_m,
+    encounter_window,
+    formation_windows,
+)
 from flowswarm_lab.ports import free_tcp_port, free_udp_block
 
 
@@ -411,15 +416,6 @@ class Launch:
         return evaluate_run(self.sc, self.out, self.epoch or 0.0, self.timeline)
 
 
-def _encounter_window(t: np.ndarray, clearance: np.ndarray, radius_m: float) -> tuple:
-    """First and last time any vehicle has an obstacle surface within ``radius_m``."""
-    near = (clearance < radius_m).any(axis=(1, 2)) if clearance.size else np.zeros(t.shape, bool)
-    if not near.any():
-        return None, None
-    idx = np.flatnonzero(near)
-    return float(t[idx[0]]), float(t[idx[-1]])
-
-
 def evaluate_run(sc: Scenario, out: Path, epoch: float, timeline: MissionTimeline) -> dict:
     """Read the simulator's ground truth and the companions' records; compute the results."""
     from sim_bridge.world import ObstacleWorld
@@ -459,26 +455,10 @@ def evaluate_run(sc: Scenario, out: Path, epoch: float, timeline: MissionTimelin
         dist = np.zeros((tau.size, 0))
         rms = np.zeros(tau.size)
     traj = (tau >= timeline.trajectory_at_s) & (tau <= timeline.land_at_s)
-    enc0, enc1 = _encounter_window(tau[traj], clearance[traj], 2.0 * (sc.guidance.buffer_m + 1.0))
-
-    def window_rms(mask: np.ndarray) -> float | None:
-        return round(float(np.max(rms[mask])), 4) if mask.any() and len(edges) else None
-
-    before = after = during = None
-    reform_time = None
-    if enc0 is not None:
-        before = window_rms(traj & (tau < enc0))
-        during = window_rms(traj & (tau >= enc0) & (tau <= enc1))
-        after_mask = traj & (tau > enc1)
-        if after_mask.any() and len(edges):
-            ok = after_mask & (rms < REFORM_THRESHOLD_M)
-            # re-formed: from the first sample after which it stays below the threshold
-            bad = np.flatnonzero(after_mask & ~ok)
-            first_ok = np.flatnonzero(ok & (np.arange(tau.size) > (bad[-1] if bad.size else -1)))
-            if first_ok.size:
-                reform_time = round(float(tau[first_ok[0]] - enc1), 2)
-            tail = after_mask & (tau >= timeline.land_at_s - 5.0)
-            after = round(float(np.max(rms[tail])), 4) if tail.any() else window_rms(after_mask)
+    reach = encounter_reach_m(sc.guidance.buffer_m)
+    enc0, enc1 = encounter_window(tau[traj], clearance[traj], reach)
+    windows = formation_windows(tau[traj], rms[traj] if len(edges) else rms[:0], (enc0, enc1),
+                                timeline.land_at_s)  # fmt: skip
     collisions = int(run["collision_t_s"].size)
     ticks = []
     loops = []
@@ -534,10 +514,10 @@ def evaluate_run(sc: Scenario, out: Path, epoch: float, timeline: MissionTimelin
         ],
         "min_clearance_m": [round(float(clearance[in_flight, :, j].min()), 3) for j in range(m)],
         "min_separation_m": round(float(separation[in_flight].min()), 3) if n > 1 else None,
-        "formation_rms_before_m": before,
-        "formation_rms_during_m": during,
-        "formation_rms_m": after,
-        "reform_time_s": reform_time,
+        "formation_rms_before_max_m": windows["rms_before_max_m"],
+        "formation_rms_during_max_m": windows["rms_during_max_m"],
+        "formation_rms_after_max_m": windows["rms_after_max_m"],
+        "reform_time_s": windows["reform_time_s"],
         "tick_p50_ms": round(float(np.percentile(all_ticks, 50)), 3) if all_ticks.size else None,
         "tick_p99_ms": round(float(np.percentile(all_ticks, 99)), 3) if all_ticks.size else None,
         "loop_tick_p99_ms": round(float(np.percentile(all_loops, 99)), 3)
@@ -601,9 +581,12 @@ def print_results(r: dict, out=sys.stdout) -> None:
         ("collisions", r["collisions"]),
         ("min clearance to each obstacle (m)", ", ".join(map(str, r["min_clearance_m"])) or "-"),
         ("min vehicle-to-vehicle separation (m)", r["min_separation_m"]),
-        ("formation RMS error before encounter (m)", r["formation_rms_before_m"]),
-        ("formation RMS error during encounter (m)", r["formation_rms_during_m"]),
-        ("formation RMS error after encounter (m)", r["formation_rms_m"]),
+        ("largest formation RMS error before the encounter (m)", r["formation_rms_before_max_m"]),
+        ("largest formation RMS error during the encounter (m)", r["formation_rms_during_max_m"]),
+        (
+            "largest formation RMS error, last 5 s before landing (m)",
+            r["formation_rms_after_max_m"],
+        ),
         (f"time to re-form within {REFORM_THRESHOLD_M} m (s)", r["reform_time_s"]),
         ("guidance tick p50 / p99 (ms)", f"{r['tick_p50_ms']} / {r['tick_p99_ms']}"),
         ("whole loop tick incl. MAVLink and Zenoh, p99 (ms)", r["loop_tick_p99_ms"]),

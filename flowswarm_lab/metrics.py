@@ -12,35 +12,66 @@ from sim_bridge.batch import RunRecord
 REFORM_THRESHOLD_M = 0.15
 
 
-def encounter_metrics(rec: RunRecord, buffer_m: float) -> dict:
-    """The live evaluation's encounter results (:func:`flowswarm_lab.launcher.evaluate_run`) from a
-    batch run (time zero = trajectory start, the end = landing): collisions, min clearance per
-    obstacle, min separation, the max formation RMS before / during / after (the last 5 s) the
-    encounter (any vehicle within ``2 (buffer_m + 1)`` of an obstacle surface), and the time from
-    the encounter's end until the RMS stays below the re-form threshold (None: never)."""
-    t, rms = rec.t_s, rec.formation_rms_m
-    near = (rec.clearance_m < 2.0 * (buffer_m + 1.0)).any(axis=(1, 2))
-    out = {
-        "collisions": rec.collisions,
-        "min_clearance_m": [round(float(c), 3) for c in rec.min_clearance_m],
-        "min_separation_m": round(float(rec.separation_m.min()), 3),
-        "rms_before_m": None,
-        "rms_during_m": None,
-        "rms_after_m": None,
-        "reform_time_s": None,
-    }
+#: How long before the end of a flight its "after the encounter" formation figure is taken, s.
+AFTER_WINDOW_S = 5.0
+
+
+def encounter_reach_m(buffer_m: float) -> float:
+    """The encounter: any vehicle within this of an obstacle's surface (``2 (buffer + 1)``)."""
+    return 2.0 * (buffer_m + 1.0)
+
+
+def encounter_window(
+    t: np.ndarray, clearance: np.ndarray, reach_m: float
+) -> tuple[float | None, float | None]:
+    """First and last time (of ``t``) any vehicle has an obstacle surface within ``reach_m``
+    (``clearance``: (T, N, M)); (None, None) without an encounter."""
+    near = (clearance < reach_m).any(axis=(1, 2)) if clearance.size else np.zeros(t.shape, bool)
     if not near.any():
-        return out
+        return None, None
     idx = np.flatnonzero(near)
-    t0, t1 = t[idx[0]], t[idx[-1]]
-    before, after = t < t0, t > t1
-    out["rms_before_m"] = round(float(rms[before].max()), 4) if before.any() else None
-    out["rms_during_m"] = round(float(rms[~before & ~after].max()), 4)
+    return float(t[idx[0]]), float(t[idx[-1]])
+
+
+def formation_windows(
+    t: np.ndarray, rms: np.ndarray, enc: tuple[float | None, float | None], end_s: float
+) -> dict:
+    """The formation around an encounter ``enc`` = (start, end), from the RMS series of its
+    rigid-graph distance errors: the largest RMS before, during, and in the last
+    ``AFTER_WINDOW_S`` before ``end_s`` (after the encounter), and the time from the encounter's
+    end until the RMS stays below ``REFORM_THRESHOLD_M`` for good (None: never, or no
+    encounter)."""
+    out = {"rms_before_max_m": None, "rms_during_max_m": None, "rms_after_max_m": None,
+           "reform_time_s": None}  # fmt: skip
+    t0, t1 = enc
+    if t0 is None or rms.size == 0:
+        return out
+
+    def largest(mask: np.ndarray) -> float | None:
+        return round(float(np.max(rms[mask])), 4) if mask.any() else None
+
+    after = t > t1
+    out["rms_before_max_m"] = largest(t < t0)
+    out["rms_during_max_m"] = largest((t >= t0) & (t <= t1))
     if after.any():
-        tail = after & (t >= t[-1] - 5.0)
-        out["rms_after_m"] = round(float(rms[tail if tail.any() else after].max()), 4)
+        tail = after & (t >= end_s - AFTER_WINDOW_S)
+        out["rms_after_max_m"] = largest(tail if tail.any() else after)
         bad = np.flatnonzero(after & (rms >= REFORM_THRESHOLD_M))
         ok = np.flatnonzero(after & (np.arange(t.size) > (bad[-1] if bad.size else -1)))
         if ok.size:
             out["reform_time_s"] = round(float(t[ok[0]] - t1), 2)
     return out
+
+
+def encounter_metrics(rec: RunRecord, buffer_m: float) -> dict:
+    """A batch run's encounter results, as the live evaluation's
+    (:func:`flowswarm_lab.launcher.evaluate_run`; time zero = trajectory start, the end =
+    landing): collisions, min clearance per obstacle, min separation, and
+    :func:`formation_windows` around the encounter."""
+    t = rec.t_s
+    enc = encounter_window(t, rec.clearance_m, encounter_reach_m(buffer_m))
+    return {
+        "collisions": rec.collisions,
+        "min_clearance_m": [round(float(c), 3) for c in rec.min_clearance_m],
+        "min_separation_m": round(float(rec.separation_m.min()), 3),
+    } | formation_windows(t, rec.formation_rms_m, enc, float(t[-1]))

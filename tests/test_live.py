@@ -184,10 +184,10 @@ def test_table_3_delta_live_every_setpoint_mode(tmp_path):
     # run of the same scenario (quadcopters, default mode) clears 0.59 / 0.71 m.
     assert all(c > 0.4 for c in res["min_clearance_m"]), res
     assert res["min_separation_m"] > 0.7, res
-    assert res["formation_rms_during_m"] > 0.1, res  # the formation gave way ...
+    assert res["formation_rms_during_max_m"] > 0.1, res  # the formation gave way ...
     # ... and re-formed (measured 0.077 m with the four modes mixed; the default mode alone, as
     # make demo flies it, 0.005 m)
-    assert res["formation_rms_m"] < REFORM_THRESHOLD_M, res
+    assert res["formation_rms_after_max_m"] < REFORM_THRESHOLD_M, res
     assert res["reform_time_s"] is not None, res
 
 

@@ -139,7 +139,7 @@ def test_sharing_at_50_hz_is_close_to_todays_behaviour_point_mass():
     np.testing.assert_allclose(b.min_clearance_m, a.min_clearance_m, rtol=0, atol=0.002)
     assert abs(b.separation_m.min() - a.separation_m.min()) < 0.002
     ma, mb = (encounter_metrics(r, sc.guidance.buffer_m) for r in (a, b))
-    assert mb["rms_before_m"] == pytest.approx(ma["rms_before_m"], abs=0.001)
+    assert mb["rms_before_max_m"] == pytest.approx(ma["rms_before_max_m"], abs=0.001)
 
 
 def test_extrapolation_beats_holding_at_a_low_rate():
