@@ -7,6 +7,7 @@ in the paper's z-up inertial frame (ENU), SI units.
 
 from __future__ import annotations
 
+import importlib.resources
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -16,8 +17,11 @@ import yaml
 
 from companion.guidance.errors import ConfigError
 
+#: The checkout the package runs from (an editable install; its runs/ and the lab's tools).
 REPO_ROOT = Path(__file__).resolve().parent.parent
-CONFIG_DIR = REPO_ROOT / "configs"
+#: The scenario, vehicle and formation files that ship with the package (``configs/`` in a
+#: checkout is a link to them).
+CONFIG_DIR = Path(str(importlib.resources.files("companion").joinpath("configs")))
 
 
 def _require(d: dict[str, Any], key: str, where: str) -> Any:

@@ -71,7 +71,7 @@ from typing import Any
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from companion.config import CONFIG_DIR, REPO_ROOT, ConfigError, load_yaml
+from companion.config import CONFIG_DIR, ConfigError, load_yaml
 from companion.guidance import avoidance
 from companion.guidance.flow import ObstacleSet
 from companion.guidance.law import Formation, LawGains, formation_command
@@ -1630,7 +1630,7 @@ def main(argv: list[str] | None = None) -> int:
         prog="python -m flowswarm_lab.campaign", description=__doc__.split("\n")[0]
     )
     ap.add_argument("--config", default=str(CONFIG_DIR / "campaign.yaml"))
-    ap.add_argument("--out", default=str(REPO_ROOT / "runs" / "campaign"))
+    ap.add_argument("--out", default=str(Path("runs") / "campaign"))
     ap.add_argument("--encounters", type=int, default=None, help="random encounters per law")
     ap.add_argument("--workers", type=int, default=None)
     ap.add_argument("--seed", type=int, default=None, help="master seed")
