@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 import subprocess
 import sys
 import sysconfig
@@ -36,9 +37,12 @@ def run(args, **kw) -> subprocess.CompletedProcess:
 
 
 def test_the_wheel_installs_and_runs_outside_the_checkout(tmp_path):
-    # given the wheel built from the checkout
+    # given the wheel built from a copy of the checkout (the build writes beside its sources)
+    src = tmp_path / "src"
+    junk = (".git", ".venv", "runs", "build", "*.egg-info", "__pycache__", ".*_cache")
+    shutil.copytree(REPO, src, symlinks=True, ignore=shutil.ignore_patterns(*junk))
     wheels = tmp_path / "wheels"
-    run([sys.executable, "-m", "pip", "wheel", "--no-deps", "-q", "-w", str(wheels), str(REPO)])
+    run([sys.executable, "-m", "pip", "wheel", "--no-deps", "-q", "-w", str(wheels), str(src)])
     [wheel] = wheels.glob("flowswarm-*.whl")
     names = zipfile.ZipFile(wheel).namelist()
     assert "companion/configs/paper_delta_obstacles.yaml" in names
