@@ -457,6 +457,7 @@ def law_rows(cfg: BenchConfig, laws: tuple[str, ...] | None = None) -> list[Row]
     """Every avoidance law of ``AVOIDANCE_LAWS`` through ``avoidance_field``, ``law_vehicles``
     vehicles against each of ``obstacle_counts`` spheres, then ellipsoids (the same obstacles
     for every law; a slow law gets fewer repeats, never none)."""
+    import flowswarm_lab.rivals  # noqa: F401  (registers the rival laws)
     from companion.guidance.avoidance import AVOIDANCE_LAWS, avoidance_field
     from companion.guidance.flow import FlowGains
 

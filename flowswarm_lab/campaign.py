@@ -71,6 +71,7 @@ from typing import Any
 import numpy as np
 from scipy.spatial.transform import Rotation
 
+import flowswarm_lab.rivals  # noqa: F401  (registers the rival laws with the guidance core)
 from companion.config import CONFIG_DIR, ConfigError, load_yaml
 from companion.guidance import avoidance
 from companion.guidance.flow import ObstacleSet

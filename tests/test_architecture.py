@@ -30,11 +30,9 @@ PARTS = ("companion", "sim_bridge", "flowswarm_lab")
 GUIDANCE_MAY = {"numpy", "scipy", "filterpy", "numba"}
 #: Standard-library modules that do I/O or concurrency: none of them in the guidance core.
 IO_MODULES = {"socket", "select", "subprocess", "threading", "asyncio", "os", "io", "pathlib"}
-#: The laboratory's libraries (and the tests'): never loaded by a companion.
+#: The laboratory's libraries (and the tests'): never imported by the runtime, never loaded by a
+#: companion. (The rival avoidance laws that need OSQP and RVO2-3D are flowswarm_lab.rivals.)
 LAB_LIBRARIES = {"matplotlib", "osqp", "rvo23d", "mavsdk", "pytest", "hypothesis"}
-#: The only runtime module that may import a laboratory library, inside a function: the rival
-#: avoidance laws (APF, ORCA, CBF) the campaign compares, reached only when a scenario asks for one.
-RIVALS = "companion.guidance.avoidance"
 
 
 def modules() -> dict[str, Path]:
@@ -110,20 +108,19 @@ def test_the_guidance_core_is_pure():
             elif r in IO_MODULES or r in {"zenoh", "pymavlink", "yaml"}:
                 bad.append((m, name))
             elif r in LAB_LIBRARIES:
-                if m != RIVALS:
-                    bad.append((m, name))
+                bad.append((m, name))
             elif r not in GUIDANCE_MAY | {"companion", "__future__"} | sys.stdlib_module_names:
                 bad.append((m, name))  # a third-party library nobody approved
     assert bad == []
 
 
-def test_the_runtime_imports_no_laboratory_library_at_load():
+def test_the_runtime_imports_no_laboratory_library():
     bad = [
         (m, name)
         for m, found in GRAPH.items()
-        if root(m) == "companion"
-        for name, top_level in found
-        if root(name) in LAB_LIBRARIES and (top_level or m != RIVALS)
+        if root(m) in ("companion", "sim_bridge")
+        for name, _ in found
+        if root(name) in LAB_LIBRARIES
     ]
     assert bad == []
 

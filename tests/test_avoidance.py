@@ -1,5 +1,5 @@
 """The avoidance laws behind one interface (companion.guidance.avoidance): the paper's flow and its
-rivals (APF, ORCA through RVO2-3D, CBF through OSQP).
+rivals (APF, ORCA through RVO2-3D, CBF through OSQP; flowswarm_lab.rivals registers them).
 
 Tolerances are stated per test. ORCA runs in float32 inside RVO2-3D, hence its 1e-5 tolerances.
 Frame ENU, SI.
@@ -10,11 +10,12 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from companion.guidance.avoidance import AVOIDANCE_LAWS, RivalParams, avoidance_field
+from companion.guidance.avoidance import AVOIDANCE_LAWS, avoidance_field
 from companion.guidance.flow import FlowGains, ObstacleSet, induced_velocity
 from companion.guidance.law import Formation, LawGains, formation_command
 from companion.guidance.reference import trajectory_from_dict
 from companion.scenario import load_formation
+from flowswarm_lab.rivals import RivalParams
 
 G = FlowGains()  # buffer 1 m, sensing 10 m x +-3 m, k_h 0.3
 P = RivalParams()
@@ -400,3 +401,26 @@ def test_formation_command_runs_with_every_law(law):
         np.testing.assert_allclose(out.f_h, 0.3 * (out.flow.velocity - v), atol=1e-12)
         if law != "none":
             assert out.flow.deflection.max() > 0.0  # the obstacles are seen
+
+
+def test_a_rival_that_is_not_registered_says_where_it_is():
+    # given a process with the guidance core only (as a companion has it)
+    import subprocess
+    import sys
+
+    code = (
+        "import numpy as np\n"
+        "from companion.guidance.avoidance import avoidance_field\n"
+        "from companion.guidance.flow import ObstacleSet\n"
+        "z = np.zeros((1, 3))\n"
+        "print(avoidance_field('flow', z, z, z, ObstacleSet.empty()).velocity.shape)\n"
+        "try:\n"
+        "    avoidance_field('orca', z, z, z, ObstacleSet.empty())\n"
+        "except ValueError as exc:\n"
+        "    print(exc)\n"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    # then the flow flies, and a rival is a clear error naming the module that has it
+    lines = out.stdout.splitlines()
+    assert lines[0] == "(1, 3)"
+    assert "flowswarm_lab.rivals" in lines[1] and "orca" in lines[1]

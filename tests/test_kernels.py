@@ -7,6 +7,7 @@ import dataclasses
 import numpy as np
 import pytest
 
+import flowswarm_lab.rivals  # noqa: F401  (the APF rival flies in the random cases)
 from companion.guidance import kernels, vrb
 from companion.guidance.flow import FlowGains, ObstacleSet, induced_velocity
 from companion.guidance.reference import trajectory_from_dict, vehicle_references
