@@ -1,5 +1,10 @@
 """MAVLink 2 endpoints of the simulated vehicles, as PX4 SITL (or ArduCopter SITL) presents them.
 
+Here: the endpoints (commands, parameters, dispatch) and their links (UDP, TCP). Beside it:
+:mod:`sim_bridge.mavlink_framing` (robust framing and bad-input accounting),
+:mod:`sim_bridge.telemetry` (the telemetry snapshot and the per-message encoders) and
+:mod:`sim_bridge.setpoint_decode` (setpoint messages to the flight stack's setpoints).
+
 One :class:`VehicleEndpoint` per vehicle (system id ``index + 1``, component 1) is the handler
 shared by all of that vehicle's links; each link is its own MAVLink channel (own sequence
 numbers, own stream rates, own parser), exactly as PX4 runs one ``mavlink`` instance per link:
@@ -48,95 +53,67 @@ STATUSTEXT and the log). Setpoints that fail are dropped; the vehicle keeps its 
 from __future__ import annotations
 
 import errno
-import hashlib
 import logging
 import math
 import os
-import re
 import socket
 import struct
 from collections import Counter
-from collections.abc import Callable, Sequence
+from collections.abc import Callable
 from dataclasses import dataclass
-from pathlib import Path
 from typing import Any, Protocol
 
 import numpy as np
-from numba import njit
 
 os.environ.setdefault("MAVLINK20", "1")  # for any mavutil import after us: MAVLink 2 framing
 
 from pymavlink.dialects.v20 import common as mavlink2  # noqa: E402  (after MAVLINK20)
-from pymavlink.generator.mavcrc import x25crc  # noqa: E402
 
-from companion import frames  # noqa: E402
 from companion.mavconst import (  # noqa: E402
-    ATM_ATTITUDE,
-    ATM_PITCH_RATE,
-    ATM_ROLL_RATE,
-    ATM_THROTTLE,
-    ATM_THRUST_BODY,
-    ATM_YAW_RATE,
-    TM_AX,
-    TM_AY,
-    TM_AZ,
-    TM_FORCE,
-    TM_VX,
-    TM_VY,
-    TM_VZ,
-    TM_X,
-    TM_Y,
-    TM_YAW,
-    TM_YAW_RATE,
-    TM_Z,
     px4_main_sub,
 )
 from companion.mavparam import decode_param_value, encode_param_value  # noqa: E402
 from sim_bridge.commander import AckResult, Commander, FailureType, FailureUnit  # noqa: E402
-from sim_bridge.failsafe import CHARGE_STATE, BatteryWarning  # noqa: E402
 from sim_bridge.flight_stack import (  # noqa: E402
-    KIND_TRAJECTORY,
-    M_ACC_XY,
-    M_ACC_Z,
-    M_POS_XY,
-    M_POS_Z,
-    M_VEL_XY,
-    M_VEL_Z,
-    M_YAW,
-    M_YAW_RATE,
-    SP_DIM,
-    SV_ACC,
-    SV_POS,
-    SV_VEL,
-    SV_YAW,
-    SV_YAW_RATE,
     ControllerSetpoint,
 )
+from sim_bridge.mavlink_framing import (  # noqa: E402
+    FrameScanner,
+)
 from sim_bridge.params import ParamError, ParamType, SimParams  # noqa: E402
+from sim_bridge.setpoint_decode import (  # noqa: E402
+    attitude_target_to_setpoint,
+    position_target_to_setpoint,
+    setpoint_reject_reason,
+)
+from sim_bridge.telemetry import (  # noqa: E402
+    ENCODERS,
+    I_HOME_ALT_MM,
+    ID_ALTITUDE,
+    ID_ATTITUDE,
+    ID_ATTITUDE_QUATERNION,
+    ID_AUTOPILOT_VERSION,
+    ID_BATTERY_STATUS,
+    ID_EXTENDED_SYS_STATE,
+    ID_GLOBAL_POSITION_INT,
+    ID_GPS_GLOBAL_ORIGIN,
+    ID_GPS_RAW_INT,
+    ID_HEARTBEAT,
+    ID_HOME_POSITION,
+    ID_LOCAL_POSITION_NED,
+    ID_PROTOCOL_VERSION,
+    ID_SYS_STATUS,
+    ID_SYSTEM_TIME,
+    ID_VFR_HUD,
+    TelemetrySnapshot,
+    _raw_frame,
+)
 
 log = logging.getLogger(__name__)
 
 MAV = mavlink2
 COMPONENT_ID = 1  # MAV_COMP_ID_AUTOPILOT1
 GCS_BROADCAST = 0
-
-# --- message ids -------------------------------------------------------------------------
-ID_HEARTBEAT = MAV.MAVLINK_MSG_ID_HEARTBEAT  # 0
-ID_SYS_STATUS = MAV.MAVLINK_MSG_ID_SYS_STATUS  # 1
-ID_SYSTEM_TIME = MAV.MAVLINK_MSG_ID_SYSTEM_TIME  # 2
-ID_GPS_RAW_INT = MAV.MAVLINK_MSG_ID_GPS_RAW_INT  # 24
-ID_ATTITUDE = MAV.MAVLINK_MSG_ID_ATTITUDE  # 30
-ID_ATTITUDE_QUATERNION = MAV.MAVLINK_MSG_ID_ATTITUDE_QUATERNION  # 31
-ID_LOCAL_POSITION_NED = MAV.MAVLINK_MSG_ID_LOCAL_POSITION_NED  # 32
-ID_GLOBAL_POSITION_INT = MAV.MAVLINK_MSG_ID_GLOBAL_POSITION_INT  # 33
-ID_GPS_GLOBAL_ORIGIN = MAV.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN  # 49
-ID_VFR_HUD = MAV.MAVLINK_MSG_ID_VFR_HUD  # 74
-ID_ALTITUDE = MAV.MAVLINK_MSG_ID_ALTITUDE  # 141
-ID_BATTERY_STATUS = MAV.MAVLINK_MSG_ID_BATTERY_STATUS  # 147
-ID_AUTOPILOT_VERSION = MAV.MAVLINK_MSG_ID_AUTOPILOT_VERSION  # 148
-ID_HOME_POSITION = MAV.MAVLINK_MSG_ID_HOME_POSITION  # 242
-ID_EXTENDED_SYS_STATE = MAV.MAVLINK_MSG_ID_EXTENDED_SYS_STATE  # 245
-ID_PROTOCOL_VERSION = 300  # not in this pymavlink's dialects: encoded by hand
 
 # --- commands ----------------------------------------------------------------------------
 CMD_NAV_RETURN_TO_LAUNCH = 20
@@ -152,30 +129,6 @@ CMD_REQUEST_PROTOCOL_VERSION = 519
 CMD_REQUEST_AUTOPILOT_CAPABILITIES = 520
 CMD_INJECT_FAILURE = 420
 ARM_FORCE_MAGIC = 21196
-
-# --- SYS_STATUS sensor bits (MAV_SYS_STATUS_SENSOR) --------------------------------------
-SENSOR_GYRO = 0x1
-SENSOR_ACCEL = 0x2
-SENSOR_MAG = 0x4
-SENSOR_ABS_PRESSURE = 0x8
-SENSOR_GPS = 0x20
-SENSOR_XY_POSITION_CONTROL = 0x800
-SENSOR_MOTOR_OUTPUTS = 0x8000
-SENSOR_AHRS = 0x200000
-SENSOR_BATTERY = 0x2000000
-SENSOR_PREARM_CHECK = 0x10000000
-SENSORS_PRESENT = (
-    SENSOR_GYRO
-    | SENSOR_ACCEL
-    | SENSOR_MAG
-    | SENSOR_ABS_PRESSURE
-    | SENSOR_GPS
-    | SENSOR_XY_POSITION_CONTROL
-    | SENSOR_MOTOR_OUTPUTS
-    | SENSOR_AHRS
-    | SENSOR_BATTERY
-    | SENSOR_PREARM_CHECK
-)
 
 # --- AUTOPILOT_VERSION capabilities (MAV_PROTOCOL_CAPABILITY) ------------------------------
 CAP_PARAM_FLOAT = 2
@@ -201,10 +154,6 @@ FLIGHT_SW_VERSION = {
     "ardupilot": (4 << 24) | (5 << 16) | (0 << 8) | 255,
 }
 
-FRAME_LOCAL_NED = 1
-FRAME_LOCAL_OFFSET_NED = 7
-FRAME_BODY_NED = 8
-FRAME_BODY_OFFSET_NED = 9
 
 SEVERITY_CRITICAL = 2
 #: ArduPilot GUID_OPTIONS bit 3: SET_ATTITUDE_TARGET thrust is thrust, not a climb rate.
@@ -278,785 +227,6 @@ PARAM_LIST_BURST = 8
 TCP_BACKLOG_MAX = 512 * 1024
 #: A STATUSTEXT about the same rejection reason at most this often per link, s (sim time).
 STATUSTEXT_PERIOD_S = 1.0
-
-
-# ==========================================================================================
-# Robust framing
-# ==========================================================================================
-_MAGIC = re.compile(rb"[\xfd\xfe]")
-_KNOWN_INCOMPAT = 0x01  # MAVLINK_IFLAG_SIGNED
-
-
-class FrameScanner:
-    """Splits received bytes into MAVLink frames and decodes them with pymavlink.
-
-    Never raises. Anything that is not a valid frame is skipped and counted in ``rejected``:
-    ``garbage`` (bytes before a magic byte; one count per run, ``garbage_bytes`` their
-    number), ``bad_header`` (unknown incompatibility flags), ``bad_crc``, ``truncated`` (a
-    datagram ends inside a frame), ``unknown_msgid`` (a frame of a message this dialect does not
-    know, skipped whole), ``bad_payload``. After a bad frame it resumes one byte after the bad
-    frame's start, so a valid frame that follows (or hides inside the bad one's claimed length)
-    is still found.
-
-    ``datagram=True`` (UDP): each call is one datagram, a frame cut by its end is dropped.
-    ``datagram=False`` (TCP): a stream, an incomplete tail waits for more bytes.
-    """
-
-    def __init__(self, rejected: Counter, mav: MAV.MAVLink | None = None) -> None:
-        self.rejected = rejected
-        self.mav = mav if mav is not None else MAV.MAVLink(None, 0, 0)
-        self._buf = bytearray()
-
-    def feed(self, data: bytes, datagram: bool) -> list[Any]:
-        if datagram:
-            buf = bytearray(data)
-        else:
-            self._buf += data
-            buf = self._buf
-        out: list[Any] = []
-        pos = 0
-        n = len(buf)
-        while pos < n:
-            m = _MAGIC.search(buf, pos)
-            if m is None:
-                self._garbage(n - pos)
-                pos = n
-                break
-            start = m.start()
-            if start > pos:
-                self._garbage(start - pos)
-            pos = start
-            if buf[pos] == 0xFD:
-                if n - pos < 3:
-                    if datagram:
-                        self.rejected["truncated"] += 1
-                        pos = n
-                    break
-                incompat = buf[pos + 2]
-                if incompat & ~_KNOWN_INCOMPAT:
-                    self.rejected["bad_header"] += 1
-                    pos += 1
-                    continue
-                total = 12 + buf[pos + 1] + (13 if incompat & 1 else 0)
-            else:
-                if n - pos < 2:
-                    if datagram:
-                        self.rejected["truncated"] += 1
-                        pos = n
-                    break
-                total = 8 + buf[pos + 1]
-            if n - pos < total:
-                if not datagram:
-                    break  # wait for the rest (if it is bogus, its CRC fails later)
-                self.rejected["truncated"] += 1
-                pos += 1
-                continue
-            frame = buf[pos : pos + total]
-            msg = self._decode(frame)
-            if msg is None:
-                pos += 1
-                continue
-            if msg == "unknown":
-                # A frame of a message we do not know: skip it whole when it is followed by
-                # another frame (or the end), else it may be garbage: resynchronise.
-                end = pos + total
-                pos = end if (end >= n or buf[end] in (0xFD, 0xFE)) else pos + 1
-                continue
-            out.append(msg)
-            pos += total
-        if not datagram:
-            del self._buf[:pos]
-            if len(self._buf) > 4096:  # never buffer without bound
-                self._garbage(len(self._buf))
-                self._buf.clear()
-        return out
-
-    def _garbage(self, nbytes: int) -> None:
-        self.rejected["garbage"] += 1
-        self.rejected["garbage_bytes"] += nbytes
-
-    def _decode(self, frame: bytearray) -> Any:
-        try:
-            msg = self.mav.decode(frame)
-        except MAV.MAVError as exc:
-            text = str(exc)
-            if "CRC" in text:
-                self.rejected["bad_crc"] += 1
-            elif "length" in text or "Bad message" in text or "unpack" in text:
-                self.rejected["bad_payload"] += 1
-            elif "signature" in text:
-                self.rejected["bad_signature"] += 1
-            else:
-                self.rejected["bad_header"] += 1
-            return None
-        except Exception:  # noqa: BLE001 - the boundary: nothing from the wire may raise
-            self.rejected["decode_error"] += 1
-            return None
-        if isinstance(msg, MAV.MAVLink_unknown):
-            self.rejected["unknown_msgid"] += 1
-            return "unknown"
-        return msg
-
-
-# ==========================================================================================
-# Telemetry snapshot (computed once per chunk for all vehicles, vectorised)
-# ==========================================================================================
-# Float fields of a snapshot (TelemetrySnapshot.f): NED/FRD, rad, m, m/s
-(
-    F_ROLL,
-    F_PITCH,
-    F_YAW,
-    F_P,
-    F_Q,
-    F_R,
-    F_QW,
-    F_QX,
-    F_QY,
-    F_QZ,
-    F_X,
-    F_Y,
-    F_Z,
-    F_VX,
-    F_VY,
-    F_VZ,
-    F_ALT_AMSL,
-    F_ALT_REL,
-    F_HEIGHT,
-    F_GROUNDSPEED,
-    F_CLIMB,
-    F_HOME_X,
-    F_HOME_Y,
-    F_HOME_Z,
-) = range(24)
-# Integer fields (TelemetrySnapshot.i): MAVLink's scaled integers
-(
-    I_LAT_E7,
-    I_LON_E7,
-    I_ALT_MM,
-    I_REL_ALT_MM,
-    I_VX_CMS,
-    I_VY_CMS,
-    I_VZ_CMS,
-    I_HDG_CDEG,
-    I_HEADING_DEG,
-    I_COG_CDEG,
-    I_THROTTLE_PCT,
-    I_GS_CMS,
-    I_HOME_LAT_E7,
-    I_HOME_LON_E7,
-    I_HOME_ALT_MM,
-    I_ORIGIN_LAT_E7,
-    I_ORIGIN_LON_E7,
-    I_ORIGIN_ALT_MM,
-) = range(18)
-
-
-class TelemetrySnapshot:
-    """One vehicle's telemetry at one instant, already in MAVLink's frames and units.
-
-    ``f``: floats indexed by the ``F_*`` constants (angles rad NED/FRD, local NED position
-    relative to the vehicle's local origin m, velocities m/s, altitudes m); ``i``: integers
-    indexed by ``I_*`` (degE7, mm, cm/s, cdeg, %); plus the commander's status (mode, battery,
-    sensor health, estimate validity) and the simulated time (``time_boot_ms``, ``time_usec``,
-    and ``time_unix_usec``: the swarm clock).
-    """
-
-    __slots__ = (
-        "f",
-        "i",
-        "armed",
-        "base_mode",
-        "custom_mode",
-        "system_status",
-        "landed_state",
-        "autopilot",
-        "battery_pct",
-        "battery_mv",
-        "cells_mv",
-        "charge_state",
-        "sensors_health",
-        "position_valid",
-        "gps_ok",
-        "time_boot_ms",
-        "time_usec",
-        "time_unix_usec",
-    )
-
-    def __init__(
-        self,
-        f: list[float],
-        i: list[int],
-        commander: Commander,
-        t_ms: int,
-        t_us: int,
-        t_unix_us: int = 0,
-    ) -> None:
-        self.f = f
-        self.i = i
-        self.armed = commander.armed
-        self.base_mode = commander.base_mode
-        self.custom_mode = commander.custom_mode
-        self.system_status = int(commander.system_status)
-        self.landed_state = int(commander.landed_state)
-        self.autopilot = commander.autopilot
-        bat = commander.battery
-        self.battery_pct = bat.remaining_pct
-        self.battery_mv = int(round(bat.voltage_v * 1000.0))
-        self.cells_mv = bat.cell_mv
-        self.charge_state = CHARGE_STATE[bat.warning]
-        self.position_valid = commander.position_valid
-        self.gps_ok = commander.gps_ok
-        self.sensors_health = sensors_health(self.gps_ok, self.position_valid, bat.warning)
-        self.time_boot_ms = t_ms
-        self.time_usec = t_us
-        self.time_unix_usec = t_unix_us
-
-
-def sensors_health(gps_ok: bool, position_valid: bool, battery: BatteryWarning) -> int:
-    """SYS_STATUS ``onboard_control_sensors_health``: the present sensors minus those PX4's
-    health report flags (see the module docstring)."""
-    bad = 0
-    if not gps_ok:
-        bad |= SENSOR_GPS | SENSOR_PREARM_CHECK
-    if not position_valid:
-        bad |= SENSOR_XY_POSITION_CONTROL | SENSOR_PREARM_CHECK
-    if battery >= BatteryWarning.LOW:
-        bad |= SENSOR_BATTERY
-    if battery >= BatteryWarning.CRITICAL:
-        bad |= SENSOR_PREARM_CHECK
-    return SENSORS_PRESENT & ~bad
-
-
-def _frames_digest() -> str:
-    """sha256 of companion/frames.py: the snapshot kernel compiles its scalar functions in, and
-    numba's cache only watches the file a cached function is defined in."""
-    return hashlib.sha256(Path(frames.__file__).read_bytes()).hexdigest()
-
-
-# compiled into (and cached with) the kernel
-_q_ned_frd = njit(cache=False)(frames.scalar_quat_enu_flu_to_ned_frd)
-_euler = njit(cache=False)(frames.scalar_euler_from_quat)
-_reproject = njit(cache=False)(frames.scalar_map_reproject)
-
-
-def _build_snapshot_kernel(deps_digest: str):
-    """The compiled telemetry kernel (``deps_digest``: a closure variable, so an edit to
-    frames.py recompiles it instead of loading a stale cache)."""
-
-    @njit(cache=True)
-    def snapshot_kernel(
-        x, thrust, origins, home_ned, home_alt, ref_lat_rad, ref_lon_rad, ref_alt, fout, iout
-    ):  # pragma: no cover - compiled
-        if len(deps_digest) == 0:
-            return
-        for k in range(x.shape[0]):
-            px, py, pz = x[k, 0], x[k, 1], x[k, 2]
-            vx, vy, vz = x[k, 3], x[k, 4], x[k, 5]
-            qw, qx, qy, qz = _q_ned_frd(x[k, 6], x[k, 7], x[k, 8], x[k, 9])
-            roll, pitch, yaw = _euler(qw, qx, qy, qz)
-            lat, lon = _reproject(ref_lat_rad, ref_lon_rad, py, px)  # north = ENU y
-            alt = ref_alt + pz
-            alt_rel = alt - home_alt[k]
-            gs = math.sqrt(vx * vx + vy * vy)
-            f = fout[k]
-            f[F_ROLL], f[F_PITCH], f[F_YAW] = roll, pitch, yaw
-            f[F_P], f[F_Q], f[F_R] = x[k, 10], -x[k, 11], -x[k, 12]  # FLU -> FRD rates
-            f[F_QW], f[F_QX], f[F_QY], f[F_QZ] = qw, qx, qy, qz
-            f[F_X], f[F_Y], f[F_Z] = py - origins[k, 1], px - origins[k, 0], origins[k, 2] - pz
-            f[F_VX], f[F_VY], f[F_VZ] = vy, vx, -vz
-            f[F_ALT_AMSL], f[F_ALT_REL], f[F_HEIGHT] = alt, alt_rel, pz
-            f[F_GROUNDSPEED], f[F_CLIMB] = gs, vz
-            f[F_HOME_X], f[F_HOME_Y], f[F_HOME_Z] = home_ned[k, 0], home_ned[k, 1], home_ned[k, 2]
-            heading = math.degrees(yaw) % 360.0
-            cog = math.degrees(math.atan2(vx, vy)) % 360.0
-            thr = thrust[k] if thrust[k] == thrust[k] else 0.0
-            i = iout[k]
-            i[I_LAT_E7] = np.int64(np.rint(lat * 1e7))
-            i[I_LON_E7] = np.int64(np.rint(lon * 1e7))
-            i[I_ALT_MM] = np.int64(np.rint(alt * 1e3))
-            i[I_REL_ALT_MM] = np.int64(np.rint(alt_rel * 1e3))
-            i[I_VX_CMS] = np.int64(min(max(np.rint(vy * 100.0), -32768.0), 32767.0))
-            i[I_VY_CMS] = np.int64(min(max(np.rint(vx * 100.0), -32768.0), 32767.0))
-            i[I_VZ_CMS] = np.int64(min(max(np.rint(-vz * 100.0), -32768.0), 32767.0))
-            i[I_HDG_CDEG] = np.int64(min(max(np.rint(heading * 100.0), 0.0), 35999.0))
-            i[I_HEADING_DEG] = np.int64(min(max(np.rint(heading), 0.0), 359.0))
-            i[I_COG_CDEG] = (
-                np.int64(min(max(np.rint(cog * 100.0), 0.0), 35999.0)) if gs > 0.05 else 65535
-            )
-            i[I_THROTTLE_PCT] = np.int64(min(max(np.rint(thr * 100.0), 0.0), 100.0))
-            i[I_GS_CMS] = np.int64(min(np.rint(gs * 100.0), 65534.0))
-
-    return snapshot_kernel
-
-
-_snapshot_kernel = _build_snapshot_kernel(_frames_digest())
-
-
-class SnapshotBuilder:
-    """Builds :class:`TelemetrySnapshot` s of all N vehicles at once (one compiled call).
-
-    ``projection``: geodetic reference of the shared ENU frame; ``origins_enu`` (N, 3): each
-    vehicle's local-frame origin. The geodetic forms of homes and origins are cached (numpy,
-    :mod:`companion.frames`); the per-instant conversions are the scalar forms of the same
-    :mod:`companion.frames` functions, compiled (``tests/test_mavlink_link.py`` holds the two
-    equal).
-    """
-
-    def __init__(
-        self, projection: frames.MapProjection, origins_enu: np.ndarray, unix0_s: float = 0.0
-    ) -> None:
-        self.projection = projection
-        self.unix0_s = float(unix0_s)  # SYSTEM_TIME's Unix time at sim time 0
-        self.origins = np.ascontiguousarray(origins_enu, dtype=float)
-        n = self.origins.shape[0]
-        og = projection.enu_to_geodetic(self.origins)
-        self._origin_int = np.column_stack(
-            [np.rint(og[:, 0] * 1e7), np.rint(og[:, 1] * 1e7), np.rint(og[:, 2] * 1e3)]
-        ).astype(np.int64)
-        self._homes: np.ndarray | None = None
-        self._home_alt = np.zeros(n)
-        self._home_ned = np.zeros((n, 3))
-        self._fout = np.zeros((n, 24))
-        self._iout = np.zeros((n, 18), dtype=np.int64)
-        self._iout[:, I_ORIGIN_LAT_E7 : I_ORIGIN_ALT_MM + 1] = self._origin_int
-        self._ref = (
-            math.radians(projection.ref_lat_deg),
-            math.radians(projection.ref_lon_deg),
-            float(projection.ref_alt_m),
-        )
-
-    def _set_homes(self, homes_enu: np.ndarray) -> None:
-        if self._homes is not None and np.array_equal(self._homes, homes_enu):
-            return
-        self._homes = np.array(homes_enu, dtype=float)
-        g = self.projection.enu_to_geodetic(self._homes)
-        self._home_alt = np.ascontiguousarray(g[:, 2])
-        self._home_ned = np.ascontiguousarray(frames.enu_to_ned(self._homes - self.origins))
-        self._iout[:, I_HOME_LAT_E7] = np.rint(g[:, 0] * 1e7)
-        self._iout[:, I_HOME_LON_E7] = np.rint(g[:, 1] * 1e7)
-        self._iout[:, I_HOME_ALT_MM] = np.rint(g[:, 2] * 1e3)
-
-    def build(
-        self,
-        t_s: float,
-        state_x: np.ndarray,
-        thrust_norm: np.ndarray,
-        homes_enu: np.ndarray,
-        commanders: Sequence[Commander],
-    ) -> list[TelemetrySnapshot]:
-        """Snapshots at ``t_s`` from the swarm state ``(N, 17)`` (ENU/FLU, SI, layout of
-        :mod:`sim_bridge.dynamics`), the thrust setpoints (N,) and each home (N, 3)."""
-        self._set_homes(homes_enu)
-        _snapshot_kernel(
-            state_x,
-            np.ascontiguousarray(thrust_norm),
-            self.origins,
-            self._home_ned,
-            self._home_alt,
-            self._ref[0],
-            self._ref[1],
-            self._ref[2],
-            self._fout,
-            self._iout,
-        )
-        # rounded, not truncated: sim time is a running sum of chunk lengths (9 s of 8 ms chunks
-        # add up to 8.999999999999895), and every stamp of one instant must agree
-        t_us = round(t_s * 1e6)
-        t_ms = t_us // 1000
-        t_unix_us = round(self.unix0_s * 1e6) + t_us
-        return [
-            TelemetrySnapshot(f, i, c, t_ms, t_us, t_unix_us)
-            for f, i, c in zip(self._fout.tolist(), self._iout.tolist(), commanders, strict=True)
-        ]
-
-
-# --- per-message encoders: (mav, snapshot) -> MAVLink message ------------------------------
-def _enc_heartbeat(mav: MAV.MAVLink, s: TelemetrySnapshot) -> Any:
-    return mav.heartbeat_encode(
-        MAV.MAV_TYPE_QUADROTOR, s.autopilot, s.base_mode, s.custom_mode, s.system_status, 3
-    )
-
-
-def _enc_sys_status(mav: MAV.MAVLink, s: TelemetrySnapshot) -> Any:
-    return mav.sys_status_encode(
-        SENSORS_PRESENT,
-        SENSORS_PRESENT,
-        s.sensors_health,
-        200,
-        s.battery_mv,
-        -1,
-        s.battery_pct,
-        0,
-        0,
-        0,
-        0,
-        0,
-        0,
-    )
-
-
-def _enc_system_time(mav: MAV.MAVLink, s: TelemetrySnapshot) -> Any:
-    return mav.system_time_encode(s.time_unix_usec, s.time_boot_ms)
-
-
-def _enc_attitude(mav: MAV.MAVLink, s: TelemetrySnapshot) -> Any:
-    f = s.f
-    return mav.attitude_encode(
-        s.time_boot_ms, f[F_ROLL], f[F_PITCH], f[F_YAW], f[F_P], f[F_Q], f[F_R]
-    )
-
-
-def _enc_attitude_quaternion(mav: MAV.MAVLink, s: TelemetrySnapshot) -> Any:
-    f = s.f
-    return mav.attitude_quaternion_encode(
-        s.time_boot_ms, f[F_QW], f[F_QX], f[F_QY], f[F_QZ], f[F_P], f[F_Q], f[F_R]
-    )
-
-
-def _enc_local_position_ned(mav: MAV.MAVLink, s: TelemetrySnapshot) -> Any:
-    if not s.position_valid:  # PX4 streams it only while xy_valid && v_xy_valid
-        return None
-    f = s.f
-    return mav.local_position_ned_encode(
-        s.time_boot_ms, f[F_X], f[F_Y], f[F_Z], f[F_VX], f[F_VY], f[F_VZ]
-    )
-
-
-def _enc_global_position_int(mav: MAV.MAVLink, s: TelemetrySnapshot) -> Any:
-    if not s.position_valid:  # EKF2 publishes a global position only while it is valid
-        return None
-    i = s.i
-    return mav.global_position_int_encode(
-        s.time_boot_ms,
-        i[I_LAT_E7],
-        i[I_LON_E7],
-        i[I_ALT_MM],
-        i[I_REL_ALT_MM],
-        i[I_VX_CMS],
-        i[I_VY_CMS],
-        i[I_VZ_CMS],
-        i[I_HDG_CDEG],
-    )
-
-
-def _enc_extended_sys_state(mav: MAV.MAVLink, s: TelemetrySnapshot) -> Any:
-    return mav.extended_sys_state_encode(0, s.landed_state)
-
-
-def _enc_home_position(mav: MAV.MAVLink, s: TelemetrySnapshot) -> Any:
-    i, f = s.i, s.f
-    return mav.home_position_encode(
-        i[I_HOME_LAT_E7],
-        i[I_HOME_LON_E7],
-        i[I_HOME_ALT_MM],
-        f[F_HOME_X],
-        f[F_HOME_Y],
-        f[F_HOME_Z],
-        (1.0, 0.0, 0.0, 0.0),
-        0.0,
-        0.0,
-        0.0,
-        s.time_usec,
-    )
-
-
-def _enc_battery_status(mav: MAV.MAVLink, s: TelemetrySnapshot) -> Any:
-    return mav.battery_status_encode(
-        0, 1, 3, 32767, s.cells_mv, -1, -1, -1, s.battery_pct, 0, s.charge_state
-    )
-
-
-def _enc_gps_raw_int(mav: MAV.MAVLink, s: TelemetrySnapshot) -> Any:
-    if not s.gps_ok:  # no GPS data, no message (PX4 sends one per GPS update)
-        return None
-    i = s.i
-    return mav.gps_raw_int_encode(
-        s.time_usec,
-        3,
-        i[I_LAT_E7],
-        i[I_LON_E7],
-        i[I_ALT_MM],
-        70,
-        100,
-        i[I_GS_CMS],
-        i[I_COG_CDEG],
-        12,
-        i[I_ALT_MM],
-        500,
-        800,
-        300,
-        0,
-        0,
-    )
-
-
-def _enc_vfr_hud(mav: MAV.MAVLink, s: TelemetrySnapshot) -> Any:
-    f, i = s.f, s.i
-    return mav.vfr_hud_encode(
-        f[F_GROUNDSPEED],
-        f[F_GROUNDSPEED],
-        i[I_HEADING_DEG],
-        i[I_THROTTLE_PCT],
-        f[F_ALT_AMSL],
-        f[F_CLIMB],
-    )
-
-
-def _enc_altitude(mav: MAV.MAVLink, s: TelemetrySnapshot) -> Any:
-    f = s.f
-    return mav.altitude_encode(
-        s.time_usec, f[F_ALT_AMSL], f[F_ALT_AMSL], -f[F_Z], f[F_ALT_REL], f[F_HEIGHT], f[F_HEIGHT]
-    )
-
-
-def _enc_gps_global_origin(mav: MAV.MAVLink, s: TelemetrySnapshot) -> Any:
-    i = s.i
-    return mav.gps_global_origin_encode(
-        i[I_ORIGIN_LAT_E7], i[I_ORIGIN_LON_E7], i[I_ORIGIN_ALT_MM], s.time_usec
-    )
-
-
-#: Per-message encoders; ``None`` from an encoder means "nothing to send now".
-ENCODERS: dict[int, Callable[[MAV.MAVLink, TelemetrySnapshot], Any]] = {
-    ID_HEARTBEAT: _enc_heartbeat,
-    ID_SYS_STATUS: _enc_sys_status,
-    ID_SYSTEM_TIME: _enc_system_time,
-    ID_ATTITUDE: _enc_attitude,
-    ID_ATTITUDE_QUATERNION: _enc_attitude_quaternion,
-    ID_LOCAL_POSITION_NED: _enc_local_position_ned,
-    ID_GLOBAL_POSITION_INT: _enc_global_position_int,
-    ID_EXTENDED_SYS_STATE: _enc_extended_sys_state,
-    ID_HOME_POSITION: _enc_home_position,
-    ID_BATTERY_STATUS: _enc_battery_status,
-    ID_GPS_RAW_INT: _enc_gps_raw_int,
-    ID_VFR_HUD: _enc_vfr_hud,
-    ID_ALTITUDE: _enc_altitude,
-    ID_GPS_GLOBAL_ORIGIN: _enc_gps_global_origin,
-}
-
-
-def _raw_frame(mav: MAV.MAVLink, msg_id: int, crc_extra: int, payload: bytes) -> bytes:
-    """A MAVLink 2 frame built by hand (for messages this pymavlink lacks), with ``mav``'s
-    sequence number and ids; trailing zero bytes truncated as MAVLink 2 requires."""
-    body = payload.rstrip(b"\x00") or b"\x00"
-    header = struct.pack(
-        "<BBBBBBBHB",
-        0xFD,
-        len(body),
-        0,
-        0,
-        mav.seq,
-        mav.srcSystem,
-        mav.srcComponent,
-        msg_id & 0xFFFF,
-        msg_id >> 16,
-    )
-    crc = x25crc(header[1:] + body + bytes([crc_extra])).crc
-    return header + body + struct.pack("<H", crc)
-
-
-# ==========================================================================================
-# Setpoint conversion (pure): SET_POSITION_TARGET_LOCAL_NED / SET_ATTITUDE_TARGET -> ENU
-# ==========================================================================================
-def _rot(q: np.ndarray) -> np.ndarray:
-    w, x, y, z = (float(c) for c in q)
-    return np.array(
-        [
-            [w * w + x * x - y * y - z * z, 2 * (x * y - w * z), 2 * (x * z + w * y)],
-            [2 * (x * y + w * z), w * w - x * x + y * y - z * z, 2 * (y * z - w * x)],
-            [2 * (x * z - w * y), 2 * (y * z + w * x), w * w - x * x - y * y + z * z],
-        ]
-    )
-
-
-def _yaw_of(q: np.ndarray) -> float:
-    w, x, y, z = (float(c) for c in q)
-    return math.atan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
-
-
-def position_target_to_setpoint(
-    frame: int,
-    type_mask: int,
-    pos: Sequence[float],
-    vel: Sequence[float],
-    acc: Sequence[float],
-    yaw: float,
-    yaw_rate: float,
-    *,
-    flavour: str,
-    origin_enu: np.ndarray,
-    position_enu: np.ndarray,
-    quat_enu_flu: np.ndarray,
-) -> tuple[ControllerSetpoint | None, str]:
-    """SET_POSITION_TARGET_LOCAL_NED -> an ENU :class:`ControllerSetpoint`, or ``(None,
-    reason)``.
-
-    ``pos``/``vel``/``acc``: the message's NED fields; ``origin_enu``: the vehicle's local
-    origin; ``position_enu``, ``quat_enu_flu``: its current pose (for body and offset frames).
-
-    PX4 (``MavlinkReceiver::handle_message_set_position_target_local_ned``): frames LOCAL_NED
-    and BODY_NED only (``unsupported_frame`` otherwise). BODY_NED ignores position and rotates
-    velocity and acceleration by the full attitude; a velocity (acceleration) with any axis
-    ignored is ignored whole there. Per-axis use otherwise; the simulator's controller groups
-    x with y, so a mask that uses x but not y (or the reverse) is ``unsupported_type_mask``.
-    FORCE with acceleration: ``force_not_supported``. Nothing used: ``no_setpoint``.
-
-    ArduPilot (Copter ``handle_set_position_target_local_ned``): frames 1, 7, 8, 9; offset
-    frames add the current position, body frames rotate position offsets, velocity and
-    acceleration by the current yaw and make yaw relative; each of position/velocity/
-    acceleration is used whole or not at all; position + acceleration without velocity is
-    ``unsupported_type_mask``.
-    """
-    m = int(type_mask)
-    px4 = flavour == "px4"
-    if px4:
-        if frame not in (FRAME_LOCAL_NED, FRAME_BODY_NED):
-            return None, "unsupported_frame"
-    elif frame not in (
-        FRAME_LOCAL_NED,
-        FRAME_LOCAL_OFFSET_NED,
-        FRAME_BODY_NED,
-        FRAME_BODY_OFFSET_NED,
-    ):
-        return None, "unsupported_frame"
-
-    use_p = [not m & TM_X, not m & TM_Y, not m & TM_Z]
-    use_v = [not m & TM_VX, not m & TM_VY, not m & TM_VZ]
-    use_a = [not m & TM_AX, not m & TM_AY, not m & TM_AZ]
-    body = frame in (FRAME_BODY_NED, FRAME_BODY_OFFSET_NED)
-    p_ned = np.array(pos, dtype=float)
-    v_ned = np.array(vel, dtype=float)
-    a_ned = np.array(acc, dtype=float)
-    yaw_enu_now = _yaw_of(quat_enu_flu)
-
-    if px4:
-        if body:
-            use_p = [False] * 3
-            use_v = [all(use_v)] * 3
-            use_a = [all(use_a)] * 3
-            r_ned_frd = frames.M_ENU_NED @ _rot(quat_enu_flu) @ frames.F_FRD_FLU
-            v_ned = r_ned_frd @ np.where(use_v, v_ned, 0.0)
-            a_ned = r_ned_frd @ np.where(use_a, a_ned, 0.0)
-    else:
-        use_p = [all(use_p)] * 3
-        use_v = [all(use_v)] * 3
-        use_a = [all(use_a)] * 3
-        if use_p[0] and use_a[0] and not use_v[0]:
-            return None, "unsupported_type_mask"
-        if body:  # rotate by yaw only (ArduPilot rotate_body_frame_to_NE)
-            psi = float(frames.yaw_enu_to_ned(yaw_enu_now))
-            c, s = math.cos(psi), math.sin(psi)
-            rz = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
-            p_ned, v_ned, a_ned = rz @ p_ned, rz @ v_ned, rz @ a_ned
-        if frame != FRAME_LOCAL_NED:  # offsets from the current position
-            p_ned = p_ned + frames.enu_to_ned(position_enu - origin_enu)
-
-    if not (any(use_p) or any(use_v) or any(use_a)):
-        return None, "no_setpoint"
-    if any(use_a) and m & TM_FORCE:
-        return None, "force_not_supported"
-    if use_p[0] != use_p[1] or use_v[0] != use_v[1] or use_a[0] != use_a[1]:
-        return None, "unsupported_type_mask"
-
-    mask = 0
-    v = np.full(SP_DIM, np.nan)
-    # NED (x north, y east, z down) -> ENU (east, north, up), component-wise
-    if use_p[0]:
-        mask |= M_POS_XY
-        v[SV_POS] = origin_enu[0] + p_ned[1]
-        v[SV_POS + 1] = origin_enu[1] + p_ned[0]
-    if use_p[2]:
-        mask |= M_POS_Z
-        v[SV_POS + 2] = origin_enu[2] - p_ned[2]
-    if use_v[0]:
-        mask |= M_VEL_XY
-        v[SV_VEL], v[SV_VEL + 1] = v_ned[1], v_ned[0]
-    if use_v[2]:
-        mask |= M_VEL_Z
-        v[SV_VEL + 2] = -v_ned[2]
-    if use_a[0]:
-        mask |= M_ACC_XY
-        v[SV_ACC], v[SV_ACC + 1] = a_ned[1], a_ned[0]
-    if use_a[2]:
-        mask |= M_ACC_Z
-        v[SV_ACC + 2] = -a_ned[2]
-    if not m & TM_YAW:
-        mask |= M_YAW
-        y = float(yaw)
-        if not px4 and body:
-            y += float(frames.yaw_enu_to_ned(yaw_enu_now))  # ArduPilot: relative in body frames
-        v[SV_YAW] = float(frames.yaw_ned_to_enu(y)) if math.isfinite(y) else y
-    if not m & TM_YAW_RATE:
-        mask |= M_YAW_RATE
-        v[SV_YAW_RATE] = -float(yaw_rate)
-    return ControllerSetpoint(KIND_TRAJECTORY, mask, v), ""
-
-
-def attitude_target_to_setpoint(
-    type_mask: int,
-    q_ned_frd: Sequence[float],
-    body_rates_frd: Sequence[float],
-    thrust: float,
-    *,
-    flavour: str,
-    thrust_is_thrust: bool = False,
-) -> tuple[ControllerSetpoint | None, str]:
-    """SET_ATTITUDE_TARGET -> an ENU/FLU :class:`ControllerSetpoint`, or ``(None, reason)``.
-
-    PX4 (``handle_message_set_attitude_target``): attitude when bit 128 is clear (the body yaw
-    rate, unless ignored, is the heading-rate feed-forward), else body rates when roll and pitch
-    rates are given (an ignored yaw rate is 0); thrust is collective 0..1 (``thrust_body z =
-    -thrust``); THROTTLE ignored leaves PX4's thrust at 0, which is what the simulator flies.
-    THRUST_BODY (bit 32) needs the ``thrust_body`` extension this dialect lacks:
-    ``thrust_body_not_supported``. Neither attitude nor rates: ``no_setpoint``.
-
-    ArduPilot (Copter ``handle_message_set_attitude_target``): thrust is read as climb rate
-    (0.5 = hold, 1 = climb at ``WPNAV_SPEED_UP``, 0 = descend at ``WPNAV_SPEED_DN``, linear
-    between), unless ``GUID_OPTIONS`` bit 3 (``thrust_is_thrust``) is set: then it is
-    collective thrust 0..1 as in PX4; throttle ignored, or body rates only:
-    ``unsupported_type_mask`` (ArduCopter drops to a position hold; the simulator keeps the
-    last good setpoint).
-    """
-    m = int(type_mask)
-    px4 = flavour == "px4"
-    if m & ATM_THRUST_BODY:
-        return None, "thrust_body_not_supported"
-    thr = 0.0 if (m & ATM_THROTTLE) else float(thrust)
-    if not m & ATM_ATTITUDE:
-        if not px4 and m & ATM_THROTTLE:
-            return None, "unsupported_type_mask"
-        q_enu = frames.quat_ned_frd_to_enu_flu(np.asarray(q_ned_frd, dtype=float))
-        yaw_rate = None
-        if px4 and not m & ATM_YAW_RATE:
-            yaw_rate = -float(body_rates_frd[2])
-        sp = ControllerSetpoint.attitude(
-            q_enu, thr, yaw_rate_radps=yaw_rate, climb_rate_thrust=not (px4 or thrust_is_thrust)
-        )
-        return sp, ""
-    if not (m & ATM_ROLL_RATE) and not (m & ATM_PITCH_RATE):
-        if not px4:
-            return None, "unsupported_type_mask"
-        rates = np.array(body_rates_frd, dtype=float)
-        if m & ATM_YAW_RATE:
-            rates[2] = 0.0
-        return ControllerSetpoint.body_rates(frames.rates_frd_to_flu(rates), thr), ""
-    return None, "no_setpoint"
-
-
-def setpoint_reject_reason(commander_reason: str) -> str:
-    """Counter key for a :meth:`Commander.on_setpoint` rejection text."""
-    r = commander_reason
-    if "not finite" in r:
-        return "setpoint_not_finite"
-    if "out of range" in r or "outside" in r:
-        return "setpoint_out_of_range"
-    if "quaternion" in r:
-        return "setpoint_bad_quaternion"
-    if "ignored" in r:
-        return "setpoint_ignored_mode"
-    if r.startswith("no "):
-        return "setpoint_incomplete"
-    return "setpoint_rejected"
 
 
 # ==========================================================================================

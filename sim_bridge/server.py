@@ -113,14 +113,9 @@ from sim_bridge.commander import Commander
 from sim_bridge.contacts import Collision, ContactMonitor
 from sim_bridge.dynamics import IX_MOTOR, IX_OMEGA, IX_POS, IX_QUAT, IX_VEL, VehicleStateView
 from sim_bridge.flight_stack import Swarm, gains_from_params, step_many
-from sim_bridge.mavlink_link import (
-    ID_HEARTBEAT,
-    STREAM_IDS,
-    SnapshotBuilder,
-    TelemetrySnapshot,
-    VehicleEndpoint,
-)
+from sim_bridge.mavlink_link import STREAM_IDS, VehicleEndpoint
 from sim_bridge.params import ParamError, SimParams
+from sim_bridge.telemetry import ID_HEARTBEAT, SnapshotBuilder, TelemetrySnapshot
 from sim_bridge.world import Detections, ObstacleWorld, sense
 
 log = logging.getLogger("sim_bridge")

@@ -25,11 +25,12 @@ from pymavlink import mavutil  # noqa: E402
 from pymavlink.dialects.v20 import common as mav2  # noqa: E402
 
 from companion import frames  # noqa: E402
-from companion.mavconst import px4_custom_mode  # noqa: E402
+from companion.mavconst import TM_Y, px4_custom_mode  # noqa: E402
 from companion.mavparam import decode_param_value, encode_param_value  # noqa: E402
 from companion.scenario import scenario_from_dict  # noqa: E402
 from flowswarm_lab.ports import free_port_block  # noqa: E402
 from sim_bridge import mavlink_link as ml  # noqa: E402
+from sim_bridge import telemetry as tl  # noqa: E402
 from sim_bridge.commander import Mode  # noqa: E402
 from sim_bridge.flight_stack import (  # noqa: E402
     KIND_ATTITUDE,
@@ -413,7 +414,7 @@ def test_set_message_interval_and_request_message(rigs):
     buf = bytes(raw[0].get_msgbuf())
     payload = buf[10:-2] + bytes(22 - len(buf[10:-2]))
     assert struct.unpack("<HHH", payload[:6]) == (200, 100, 200)
-    crc = ml.x25crc(buf[1:-2] + bytes([217])).crc
+    crc = tl.x25crc(buf[1:-2] + bytes([217])).crc
     assert struct.unpack("<H", buf[-2:])[0] == crc
     assert r.command(512, 9999).result == DENIED  # nothing to send
 
@@ -611,8 +612,8 @@ def test_gps_failure_injection_and_position_failsafe_over_udp(rigs):
     r.step(1.0)
     assert not r.received(since=mark, type="GPS_RAW_INT")
     ss = r.received(since=mark, type="SYS_STATUS")[-1][1]
-    assert ss.onboard_control_sensors_present & ml.SENSOR_GPS
-    assert not ss.onboard_control_sensors_health & ml.SENSOR_GPS
+    assert ss.onboard_control_sensors_present & tl.SENSOR_GPS
+    assert not ss.onboard_control_sensors_health & tl.SENSOR_GPS
     hb = r.wait("HEARTBEAT", timeout=6.0, cond=lambda m: m.custom_mode == LAND)
     assert hb is not None and hb.system_status == 5
     assert 5.0 <= r.t - t_off <= 6.2  # EKF2_NOAID_TOUT, then the next 1 Hz HEARTBEAT
@@ -695,7 +696,7 @@ def test_position_target_conversion_pure():
         "force_not_supported": (1, 0b110000111111 | 512),
         "unsupported_frame": (7, MASK_POS),
         "no_setpoint": (1, 0b111111111111 & ~512),
-        "unsupported_type_mask": (1, MASK_POS | ml.TM_Y),
+        "unsupported_type_mask": (1, MASK_POS | TM_Y),
     }
     for reason, (frame, mask) in bad.items():
         sp, why = ml.position_target_to_setpoint(
@@ -1058,7 +1059,7 @@ def test_snapshot_kernel_matches_frames():
     origins = rng.uniform(-50, 50, (n, 3))
     homes = origins + rng.uniform(-1, 1, (n, 3))
     proj = frames.MapProjection(47.397742, 8.545594, 488.0)
-    snaps = ml.SnapshotBuilder(proj, origins).build(
+    snaps = tl.SnapshotBuilder(proj, origins).build(
         12.345, x, np.full(n, 0.5), homes, [Commander() for _ in range(n)]
     )
     q_ned = frames.quat_enu_flu_to_ned_frd(x[:, 6:10])
@@ -1067,15 +1068,15 @@ def test_snapshot_kernel_matches_frames():
     geo = proj.enu_to_geodetic(x[:, 0:3])
     for k, s in enumerate(snaps):
         f, i = s.f, s.i
-        assert np.allclose([f[ml.F_ROLL], f[ml.F_PITCH], f[ml.F_YAW]], eul[k], atol=1e-9)
-        assert np.allclose([f[ml.F_QW], f[ml.F_QX], f[ml.F_QY], f[ml.F_QZ]], q_ned[k])
-        assert np.allclose([f[ml.F_P], f[ml.F_Q], f[ml.F_R]], frames.rates_flu_to_frd(x[k, 10:13]))
-        assert np.allclose([f[ml.F_X], f[ml.F_Y], f[ml.F_Z]], ned[k])
-        assert np.allclose([f[ml.F_VX], f[ml.F_VY], f[ml.F_VZ]], frames.enu_to_ned(x[k, 3:6]))
-        assert i[ml.I_LAT_E7] == round(geo[k, 0] * 1e7) and i[ml.I_LON_E7] == round(geo[k, 1] * 1e7)
-        assert i[ml.I_ALT_MM] == round(geo[k, 2] * 1e3)
+        assert np.allclose([f[tl.F_ROLL], f[tl.F_PITCH], f[tl.F_YAW]], eul[k], atol=1e-9)
+        assert np.allclose([f[tl.F_QW], f[tl.F_QX], f[tl.F_QY], f[tl.F_QZ]], q_ned[k])
+        assert np.allclose([f[tl.F_P], f[tl.F_Q], f[tl.F_R]], frames.rates_flu_to_frd(x[k, 10:13]))
+        assert np.allclose([f[tl.F_X], f[tl.F_Y], f[tl.F_Z]], ned[k])
+        assert np.allclose([f[tl.F_VX], f[tl.F_VY], f[tl.F_VZ]], frames.enu_to_ned(x[k, 3:6]))
+        assert i[tl.I_LAT_E7] == round(geo[k, 0] * 1e7) and i[tl.I_LON_E7] == round(geo[k, 1] * 1e7)
+        assert i[tl.I_ALT_MM] == round(geo[k, 2] * 1e3)
         assert np.allclose(
-            [f[ml.F_HOME_X], f[ml.F_HOME_Y], f[ml.F_HOME_Z]],
+            [f[tl.F_HOME_X], f[tl.F_HOME_Y], f[tl.F_HOME_Z]],
             frames.enu_to_ned(homes[k] - origins[k]),
         )
-        assert s.time_boot_ms == 12345 and i[ml.I_THROTTLE_PCT] == 50
+        assert s.time_boot_ms == 12345 and i[tl.I_THROTTLE_PCT] == 50

@@ -25,6 +25,7 @@ from companion.mavconst import (  # noqa: E402
 )
 from companion.mavparam import encode_param_value  # noqa: E402
 from sim_bridge import mavlink_link as ml  # noqa: E402
+from sim_bridge import telemetry as tl  # noqa: E402
 from sim_bridge.commander import (  # noqa: E402
     AckResult,
     Commander,
@@ -70,7 +71,7 @@ class Vehicle:
         self.params = SimParams(flavour, overrides)
         self.cmd = Commander(self.params)
         self.swarm = Swarm(load_vehicle(), n=1, gains=gains_from_params(self.params))
-        self.builder = ml.SnapshotBuilder(frames.MapProjection(*DEFAULT_HOME), np.zeros((1, 3)))
+        self.builder = tl.SnapshotBuilder(frames.MapProjection(*DEFAULT_HOME), np.zeros((1, 3)))
         self.ep = ml.VehicleEndpoint(0, self.cmd, self.params, self)
         self.link = MemoryLink(self.ep)
         self.ep.links.append(self.link)
@@ -240,7 +241,7 @@ def test_gps_loss_on_the_wire_health_streams_mode_and_statustext():
     v = Vehicle(overrides={"SYS_FAILURE_EN": 1})
     v.hover()
     ss = v.last("SYS_STATUS")
-    assert ss.onboard_control_sensors_health == ml.SENSORS_PRESENT  # all healthy
+    assert ss.onboard_control_sensors_health == tl.SENSORS_PRESENT  # all healthy
     # when the GPS is switched off
     assert v.command(INJECT, GPS, OFF, 0) == ACCEPTED
     mark = len(v.link.sent)
@@ -249,10 +250,10 @@ def test_gps_loss_on_the_wire_health_streams_mode_and_statustext():
     # the position (dead reckoning) is still streamed
     assert v.received("GPS_RAW_INT", mark) == []
     ss = v.received("SYS_STATUS", mark)[-1]
-    assert ss.onboard_control_sensors_present & ml.SENSOR_GPS
-    assert not ss.onboard_control_sensors_health & ml.SENSOR_GPS
-    assert not ss.onboard_control_sensors_health & ml.SENSOR_PREARM_CHECK
-    assert ss.onboard_control_sensors_health & ml.SENSOR_XY_POSITION_CONTROL
+    assert ss.onboard_control_sensors_present & tl.SENSOR_GPS
+    assert not ss.onboard_control_sensors_health & tl.SENSOR_GPS
+    assert not ss.onboard_control_sensors_health & tl.SENSOR_PREARM_CHECK
+    assert ss.onboard_control_sensors_health & tl.SENSOR_XY_POSITION_CONTROL
     assert v.received("LOCAL_POSITION_NED", mark) and v.received("GLOBAL_POSITION_INT", mark)
     # when EKF2_NOAID_TOUT has passed: Descend (AUTO.LAND, CRITICAL), the position streams
     # stop, XY_POSITION_CONTROL is unhealthy and a STATUSTEXT says why
@@ -263,7 +264,7 @@ def test_gps_loss_on_the_wire_health_streams_mode_and_statustext():
     assert v.received("LOCAL_POSITION_NED", mark) == []
     assert v.received("GLOBAL_POSITION_INT", mark) == []
     assert v.received("ATTITUDE", mark) and v.received("ALTITUDE", mark)
-    assert not v.last("SYS_STATUS").onboard_control_sensors_health & (ml.SENSOR_XY_POSITION_CONTROL)
+    assert not v.last("SYS_STATUS").onboard_control_sensors_health & (tl.SENSOR_XY_POSITION_CONTROL)
     hb = v.received("HEARTBEAT", mark)[-1]
     assert (hb.custom_mode, hb.system_status) == (LAND_MODE, 5)
     texts = [(m.severity, m.text) for m in v.received("STATUSTEXT")]
@@ -292,22 +293,22 @@ def test_battery_on_the_wire_drain_charge_state_and_empty_injection():
     assert v.cmd.battery.warning == BatteryWarning.EMERGENCY
     assert (bs.battery_remaining, bs.charge_state) == (0, 4)  # EMERGENCY
     assert bs.voltages[0] == 3600 and ss.battery_remaining == 0
-    assert not ss.onboard_control_sensors_health & ml.SENSOR_BATTERY
-    assert not ss.onboard_control_sensors_health & ml.SENSOR_PREARM_CHECK
+    assert not ss.onboard_control_sensors_health & tl.SENSOR_BATTERY
+    assert not ss.onboard_control_sensors_health & tl.SENSOR_PREARM_CHECK
     assert (0, "Emergency battery level, land immediately") in [
         (m.severity, m.text) for m in v.received("STATUSTEXT")
     ]
 
 
 def test_sensors_health_bits():
-    healthy = ml.sensors_health(True, True, BatteryWarning.NONE)
-    assert healthy == ml.SENSORS_PRESENT
-    low = ml.sensors_health(True, True, BatteryWarning.LOW)
-    assert low == ml.SENSORS_PRESENT & ~ml.SENSOR_BATTERY  # still armable
-    crit = ml.sensors_health(True, True, BatteryWarning.CRITICAL)
-    assert crit == ml.SENSORS_PRESENT & ~(ml.SENSOR_BATTERY | ml.SENSOR_PREARM_CHECK)
-    nogps = ml.sensors_health(False, True, BatteryWarning.NONE)
-    assert nogps == ml.SENSORS_PRESENT & ~(ml.SENSOR_GPS | ml.SENSOR_PREARM_CHECK)
+    healthy = tl.sensors_health(True, True, BatteryWarning.NONE)
+    assert healthy == tl.SENSORS_PRESENT
+    low = tl.sensors_health(True, True, BatteryWarning.LOW)
+    assert low == tl.SENSORS_PRESENT & ~tl.SENSOR_BATTERY  # still armable
+    crit = tl.sensors_health(True, True, BatteryWarning.CRITICAL)
+    assert crit == tl.SENSORS_PRESENT & ~(tl.SENSOR_BATTERY | tl.SENSOR_PREARM_CHECK)
+    nogps = tl.sensors_health(False, True, BatteryWarning.NONE)
+    assert nogps == tl.SENSORS_PRESENT & ~(tl.SENSOR_GPS | tl.SENSOR_PREARM_CHECK)
 
 
 def test_gcs_heartbeats_reach_the_link_failsafe_and_its_statustext_goes_out():
