@@ -11,26 +11,24 @@ import pytest
 from companion.config import CONFIG_DIR, load_yaml
 from companion.guidance.avoidance import AVOIDANCE_LAWS
 from companion.guidance.tracking import ObstacleTracker, TrackerConfig
-from flowswarm_lab.campaign import (
-    METRICS,
-    Batch,
-    Setup,
-    VectorTracker,
-    batch_clearance,
-    campaign_encounters,
-    closest_approach,
-    encounter_end_time,
-    encounter_seed,
-    fly_batch,
+from flowswarm_lab.batch_flight import Batch, VectorTracker, batch_clearance, fly_batch
+from flowswarm_lab.campaign import METRICS, run_campaign
+from flowswarm_lab.encounter_metrics import (
     formation_rms_series,
-    generate_encounter,
-    load_campaign,
     min_separation,
     path_length_ratio,
     reform_time,
     rms_after,
     rms_jerk,
-    run_campaign,
+)
+from flowswarm_lab.encounters import (
+    Setup,
+    campaign_encounters,
+    closest_approach,
+    encounter_end_time,
+    encounter_seed,
+    generate_encounter,
+    load_campaign,
 )
 from sim_bridge.world import ellipsoid_surface_distance, in_sensing_region
 
