@@ -99,6 +99,16 @@ MODEL_NOTE = (
 # Campaign
 # ================================================================================================
 
+#: Each law in words, as the report first names it.
+LAW_NAMES = {
+    "flow": "the paper's hydrodynamic flow field (doublets, exact Lamb ellipsoids)",
+    "flow_sphere": "the same flow field on the obstacles' bounding spheres",
+    "none": "no avoidance (the baseline)",
+    "apf": "Khatib's artificial potential field",
+    "orca": "ORCA, optimal reciprocal collision avoidance, through the RVO2-3D library",
+    "cbf": "a control-barrier-function safety filter, one quadratic programme solved with OSQP",
+}
+
 METRICS: tuple[str, ...] = (
     "n_encounters",
     "collisions",
@@ -459,6 +469,9 @@ def markdown_report(res: dict[str, Any]) -> str:
         f"({s['obstacle_rejections']} draws rejected), plus {len(s['named'])} named cases; "
         f"master seed {cfg['seed']}; per-encounter seeds in campaign.json.",
         f"* Vehicle model: {res['model']}.",
+        "* Laws: "
+        + "; ".join(f"{k} = {v}" for k, v in LAW_NAMES.items() if k in res["laws"])
+        + ".",
         f"* Gains: scenario `{cfg.get('scenario')}` guidance section, for every law alike "
         f"(k_h = {res['gains']['k_h']}, kp = {res['gains']['kp']}, kd = {res['gains']['kd']}, "
         f"blending = {res['gains']['blending']}, buffer = {res['gains']['buffer_m']} m); "

@@ -12,7 +12,7 @@ from companion.config import CONFIG_DIR, load_yaml
 from companion.guidance.avoidance import AVOIDANCE_LAWS
 from companion.guidance.tracking import ObstacleTracker, TrackerConfig
 from flowswarm_lab.batch_flight import Batch, VectorTracker, batch_clearance, fly_batch
-from flowswarm_lab.campaign import METRICS, run_campaign
+from flowswarm_lab.campaign import LAW_NAMES, METRICS, markdown_report, run_campaign
 from flowswarm_lab.encounter_metrics import (
     formation_rms_series,
     min_separation,
@@ -262,6 +262,13 @@ def test_every_law_flew_the_same_encounters(campaign):
     assert [e["seed"] for e in rnd] == [encounter_seed(cfg["seed"], r) for r in range(N_RANDOM)]
     for law in campaign["laws"]:
         assert [r["index"] for r in campaign["results"][law]] == idx
+
+
+def test_the_report_names_every_law_in_words(campaign):
+    md = markdown_report(campaign)
+    for law in campaign["laws"]:
+        assert f"{law} = {LAW_NAMES[law]}" in md
+    assert "Khatib's artificial potential field" in md and "RVO2-3D" in md and "OSQP" in md
 
 
 def test_flow_never_collides_and_none_does(campaign):
