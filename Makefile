@@ -48,7 +48,7 @@ bench: venv
 	$(PY) -m flowswarm_lab.bench
 
 # docs/results.md and its figures: the paper's cases, the avoidance-law campaign, the benchmarks
-# (about 10 minutes on 2 cores).
+# (10-15 minutes on 2 cores).
 report: venv
 	MPLBACKEND=Agg $(PY) -m flowswarm_lab.report --out docs
 
