@@ -112,6 +112,9 @@ class Gcs:
     companion's, forwarded), selects modes, sends commands and sets parameters.
 
     ``seen``: (mission time, armed, mode) of every HEARTBEAT; ``texts``: (mission time, text).
+    Mission time is the simulator's (its SYSTEM_TIME, once a second, flown forward at the speed
+    factor in between), the clock the companion flies on: a simulator that fell behind its wall
+    schedule on a loaded machine does not shift the marks against the companion's events.
     """
 
     def __init__(self, flavour: str = "px4") -> None:
@@ -123,17 +126,28 @@ class Gcs:
         self.texts: list[tuple[float, str]] = []
         self._acks: list = []
         self._params: list = []
+        self._clock: tuple[float, float] | None = None  # (swarm time, wall time it arrived)
 
     def close(self) -> None:
         self.conn.close()
 
+    @property
+    def hears_the_clock(self) -> bool:
+        """Whether a SYSTEM_TIME has come (the marks then follow the simulator's clock)."""
+        return self._clock is not None
+
     def tau(self) -> float:
-        return self.launch.tau()
+        if self._clock is None:
+            return self.launch.tau()
+        swarm, wall = self._clock
+        return swarm - self.launch.epoch + (time.time() - wall) * self.launch.speed
 
     def drain(self) -> None:
         while (m := self.conn.recv_match(blocking=False)) is not None:
             kind = m.get_type()
-            if kind == "STATUSTEXT":
+            if kind == "SYSTEM_TIME" and m.get_srcSystem() == 1 and m.time_unix_usec > 0:
+                self._clock = (m.time_unix_usec * 1e-6, time.time())
+            elif kind == "STATUSTEXT":
                 self.texts.append((self.tau(), m.text))
             elif kind == "HEARTBEAT" and m.get_srcSystem() == m.get_srcComponent() == 1:
                 armed = bool(m.base_mode & mavutil.mavlink.MAV_MODE_FLAG_SAFETY_ARMED)
@@ -209,8 +223,11 @@ class StateObserver:
     router (``Launch(zenoh="router")``), recording (mission time of arrival, state); it can
     also forge states, as any participant of an open network can."""
 
-    def __init__(self, launch: Launch, k: int, swarm: str = "flowswarm") -> None:
+    def __init__(self, launch: Launch, k: int, swarm: str = "flowswarm", clock=None) -> None:
+        """``clock``: the mission time of an arrival (default ``launch.tau``; a :class:`Gcs`'s
+        ``tau`` follows the simulator's own clock)."""
         self.launch = launch
+        self.clock = clock or launch.tau
         self.states: list[tuple[float, wire.VehicleState]] = []
         self._lock = threading.Lock()
         cfg = BusConfig(
@@ -223,7 +240,7 @@ class StateObserver:
     def _on_state(self, sample) -> None:
         state = wire.decode_state(bytes(sample.payload.to_bytes()))
         with self._lock:
-            self.states.append((self.launch.tau(), state))
+            self.states.append((self.clock(), state))
 
     def between(self, t0: float, t1: float) -> list[wire.VehicleState]:
         with self._lock:

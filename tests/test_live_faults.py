@@ -60,8 +60,9 @@ class Flight:
     def fly(self, script) -> dict:
         def during(launch: Launch) -> None:
             self.gcs.launch = launch
-            self.observer = StateObserver(launch, 0)
+            self.observer = StateObserver(launch, 0, clock=self.gcs.tau)
             self.gcs.wait_tau(self.mission["trajectory_at_s"] + 2.0)
+            assert self.gcs.hears_the_clock  # the marks are on the simulator's clock
             assert self.gcs.mode() == OFFBOARD["px4"], self.gcs.seen[-3:]
             assert self.gcs.set_int_param("SYS_FAILURE_EN", 1)
             script(self.gcs, self.marks)
