@@ -15,7 +15,13 @@ import flowswarm_lab.rivals  # noqa: F401  (registers the rival laws with the gu
 from companion.guidance.flow import ObstacleSet
 from companion.guidance.law import Formation, formation_command
 from companion.guidance.reference import FormationState, trajectory_from_dict
-from companion.guidance.tracking import ObstacleTracker, TrackerConfig
+from companion.guidance.tracking import (
+    ObstacleTracker,
+    TrackerConfig,
+    cv_initial_covariance,
+    cv_predict,
+    cv_update,
+)
 from companion.guidance.vrb import edge_lengths
 from flowswarm_lab.encounter_metrics import (
     formation_rms_series,
@@ -40,15 +46,14 @@ from sim_bridge.world import ellipsoid_surface_distance, in_sensing_region
 
 
 class VectorTracker:
-    """:class:`~companion.guidance.tracking.ObstacleTracker`'s filter, vectorised over every
-    obstacle of a batch: per obstacle id one constant-velocity Kalman filter (predict
-    ``x = F x, P = F P F^T + Q(dt)`` with ``Q`` the exact continuous white-acceleration
-    discretisation, Joseph-form update, as filterpy does), a new track (velocity 0,
+    """:class:`~companion.guidance.tracking.ObstacleTracker`'s bookkeeping for a campaign,
+    vectorised over every obstacle of a batch: per obstacle id one constant-velocity Kalman
+    filter (the companion's :func:`~companion.guidance.tracking.cv_predict` and
+    :func:`~companion.guidance.tracking.cv_update`), a new track (velocity 0,
     ``initial_velocity_std_mps``) on the first detection and on one after more than
     ``coast_timeout_s`` without, tracks older than that left out. Detections always carry the
-    true id (id association), so this is the tracker's whole behaviour; the products are written
-    out in blocks (``H = [I 0]``), equal to ObstacleTracker's to round-off
-    (``tests/test_campaign.py``).
+    true id (id association), so this is the tracker's whole behaviour, equal to
+    ObstacleTracker's to round-off (``tests/test_campaign.py``).
 
     ``sigma_m`` (M,): each obstacle's measurement std (its encounter's; ``R = sigma^2 I``).
     """
@@ -61,7 +66,6 @@ class VectorTracker:
         self.P = np.zeros((m, 6, 6))
         self.t_state = np.zeros(m)
         self.last = np.full(m, -np.inf)  # never detected: stale by construction
-        self._eye3 = np.eye(3)
 
     def update(self, t_s: float, idx: np.ndarray, z: np.ndarray) -> None:
         """Absorb one detection ``z[k]`` (m) of obstacle ``idx[k]`` each (distinct), at ``t_s``
@@ -73,9 +77,7 @@ class VectorTracker:
             k = idx[fresh]
             self.x[k, :3] = z[fresh]
             self.x[k, 3:] = 0.0
-            self.P[k] = 0.0
-            self.P[k, :3, :3] = self.r[k][:, None, None] * self._eye3
-            self.P[k, 3:, 3:] = self.cfg.initial_velocity_std_mps**2 * self._eye3
+            self.P[k] = cv_initial_covariance(self.r[k], self.cfg.initial_velocity_std_mps)
             self.t_state[k] = t_s
             self.last[k] = t_s
             if fresh.all():
@@ -83,37 +85,8 @@ class VectorTracker:
             k, zk = idx[~fresh], z[~fresh]
         else:
             k, zk = idx, z
-        # Predict to t_s: F = [[I, dt I], [0, I]] (dt = 0 leaves x and P unchanged).
-        dt = (t_s - self.t_state[k])[:, None, None]
-        x, P = self.x[k], self.P[k]
-        x[:, :3] += dt[:, :, 0] * x[:, 3:]
-        a, b, c = P[:, :3, :3], P[:, :3, 3:], P[:, 3:, 3:]
-        b_dc = b + dt * c
-        a_new = a + dt * (b + b.transpose(0, 2, 1)) + dt * dt * c
-        q, ad = self.cfg.accel_psd_m2ps3, np.abs(dt)
-        P = np.concatenate(
-            [
-                np.concatenate(
-                    [a_new + (q * ad**3 / 3.0) * self._eye3, b_dc + (q * ad**2 / 2.0) * self._eye3],
-                    axis=2,
-                ),
-                np.concatenate(
-                    [
-                        b_dc.transpose(0, 2, 1) + (q * ad**2 / 2.0) * self._eye3,
-                        c + (q * ad) * self._eye3,
-                    ],
-                    axis=2,
-                ),
-            ],
-            axis=1,
-        )
-        # Update with z = H x + v: K = P H^T S^-1, P = (I - K H) P (I - K H)^T + K R K^T.
-        r = self.r[k][:, None, None]
-        gain = P[:, :, :3] @ np.linalg.inv(P[:, :3, :3] + r * self._eye3)  # (k, 6, 3)
-        x += np.einsum("kij,kj->ki", gain, zk - x[:, :3])
-        m_ = P - gain @ P[:, :3, :]  # (I - K H) P
-        P = m_ - m_[:, :, :3] @ gain.transpose(0, 2, 1) + r * (gain @ gain.transpose(0, 2, 1))
-        self.x[k], self.P[k] = x, P
+        x, p = cv_predict(self.x[k], self.P[k], t_s - self.t_state[k], self.cfg.accel_psd_m2ps3)
+        self.x[k], self.P[k] = cv_update(x, p, zk, self.r[k])
         self.t_state[k] = t_s
         self.last[k] = t_s
 

@@ -3,7 +3,7 @@ too:
 
 - the vehicle runtime (``companion``) imports neither the simulator nor the laboratory;
 - its guidance core (``companion.guidance``) is pure: nothing of the runtime's I/O (MAVLink,
-  Zenoh, sockets, processes, files of records), only numpy / scipy / filterpy / numba and itself;
+  Zenoh, sockets, processes, files of records), only numpy / scipy / numba and itself;
 - the simulator (``sim_bridge``) may import the runtime's guidance core, wire format, frames,
   MAVLink numbers and configuration, never the laboratory;
 - the laboratory (``flowswarm_lab``) may import both.
@@ -27,12 +27,13 @@ import pytest
 REPO = Path(__file__).resolve().parent.parent
 PARTS = ("companion", "sim_bridge", "flowswarm_lab")
 #: What the guidance core may import besides itself and the standard library's pure modules.
-GUIDANCE_MAY = {"numpy", "scipy", "filterpy", "numba"}
+GUIDANCE_MAY = {"numpy", "scipy", "numba"}
 #: Standard-library modules that do I/O or concurrency: none of them in the guidance core.
 IO_MODULES = {"socket", "select", "subprocess", "threading", "asyncio", "os", "io", "pathlib"}
 #: The laboratory's libraries (and the tests'): never imported by the runtime, never loaded by a
-#: companion. (The rival avoidance laws that need OSQP and RVO2-3D are flowswarm_lab.rivals.)
-LAB_LIBRARIES = {"matplotlib", "osqp", "rvo23d", "mavsdk", "pytest", "hypothesis"}
+#: companion. (The rival avoidance laws that need OSQP and RVO2-3D are flowswarm_lab.rivals;
+#: filterpy is the tests' reference for the tracker's Kalman filter.)
+LAB_LIBRARIES = {"matplotlib", "osqp", "rvo23d", "mavsdk", "pytest", "hypothesis", "filterpy"}
 
 
 def modules() -> dict[str, Path]:

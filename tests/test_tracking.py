@@ -14,6 +14,9 @@ from companion.guidance.tracking import (
     Detections,
     ObstacleTracker,
     TrackerConfig,
+    cv_initial_covariance,
+    cv_predict,
+    cv_update,
     process_noise,
     transition,
 )
@@ -55,7 +58,11 @@ def test_constant_velocity_estimate_within_0p1_mps():
 
 def test_velocity_metric_detects_a_wrong_model(monkeypatch):
     """The metric above fails for a broken filter: F without the dt coupling, R 100x too small."""
-    monkeypatch.setattr(tracking, "transition", lambda dt_s: np.eye(6))
+    monkeypatch.setattr(
+        tracking,
+        "cv_predict",
+        lambda x, p, dt, q: (x.copy(), p + tracking._process_noise_stacked(np.asarray(dt), q)),
+    )
     assert velocity_rms(runs=3) > 0.5
     monkeypatch.undo()
     assert velocity_rms(TrackerConfig(measurement_std_m=SIGMA / 10.0), runs=5) > 0.1
@@ -78,11 +85,11 @@ def test_filter_is_consistent_nees():
                 x = f @ x + chol @ rng.normal(size=6)
             ts = tr.update(k * dt, x[None, :3] + rng.normal(0.0, SIGMA, (1, 3)), ids=[0])
             if k * dt >= 2.0:
-                kf = tr._tracks[0].kf
-                e = kf.x[:, 0] - x
-                nees.append(e @ np.linalg.solve(kf.P, e))
+                track = tr._tracks[0]
+                e = track.x - x
+                nees.append(e @ np.linalg.solve(track.p, e))
                 # The public covariance summary matches the filter.
-                assert ts.position_cov_trace_m2[0] == pytest.approx(np.trace(kf.P[:3, :3]))
+                assert ts.position_cov_trace_m2[0] == pytest.approx(np.trace(track.p[:3, :3]))
     assert 5.0 < np.mean(nees) < 7.0
 
 
@@ -102,9 +109,9 @@ def test_wrong_measurement_noise_breaks_consistency():
                     x = f @ x + chol @ rng.normal(size=6)
                 tr.update(k * dt, x[None, :3] + rng.normal(0.0, SIGMA, (1, 3)), ids=[0])
                 if k * dt >= 2.0:
-                    kf = tr._tracks[0].kf
-                    e = kf.x[:, 0] - x
-                    nees.append(e @ np.linalg.solve(kf.P, e))
+                    track = tr._tracks[0]
+                    e = track.x - x
+                    nees.append(e @ np.linalg.solve(track.p, e))
         assert low < np.mean(nees) < high, std
 
 
@@ -486,3 +493,46 @@ def test_new_config_bounds_are_validated():
     ):
         with pytest.raises(ValueError):
             TrackerConfig(**bad)
+
+
+# --- the filter against filterpy, the readable reference -------------------------------------
+
+
+def test_cv_filter_equals_filterpy_step_for_step():
+    """cv_predict / cv_update (vectorised, 3 x 3 blocks) against filterpy's KalmanFilter with
+    the full F, Q, H, R matrices: irregular steps (0, backwards, long), per-track noise levels,
+    300 steps of 4 tracks at once."""
+    from filterpy.common import Q_continuous_white_noise
+    from filterpy.kalman import KalmanFilter
+
+    rng = np.random.default_rng(11)
+    q, m = 0.07, 4
+    r = np.array([0.05, 0.2, 0.001, 1.0]) ** 2
+    z0 = rng.uniform(-5, 5, (m, 3))
+    ref = []
+    for k in range(m):
+        kf = KalmanFilter(dim_x=6, dim_z=3)
+        kf.x = np.concatenate([z0[k], np.zeros(3)]).reshape(6, 1)
+        kf.H = np.hstack([np.eye(3), np.zeros((3, 3))])
+        kf.R = r[k] * np.eye(3)
+        ref.append(kf)
+    p0 = cv_initial_covariance(r, 2.0)
+    for kf, p in zip(ref, p0, strict=True):
+        kf.P = p.copy()
+    x, p = np.concatenate([z0, np.zeros((m, 3))], axis=1), p0
+    for step in range(300):
+        dt = rng.choice([0.0, 0.02, 0.05, 0.4, -0.03], size=m)
+        x, p = cv_predict(x, p, dt, q)
+        z = rng.normal(0, 1, (m, 3)) + step * 0.01
+        upd = rng.random(m) < 0.7
+        if upd.any():
+            x[upd], p[upd] = cv_update(x[upd], p[upd], z[upd], r[upd])
+        for k, kf in enumerate(ref):
+            qk = Q_continuous_white_noise(
+                dim=2, dt=abs(dt[k]), spectral_density=q, block_size=3, order_by_dim=False
+            )
+            kf.predict(F=transition(dt[k]), Q=qk)
+            if upd[k]:
+                kf.update(z[k].reshape(3, 1))
+            np.testing.assert_allclose(x[k], kf.x[:, 0], rtol=1e-9, atol=1e-12)
+            np.testing.assert_allclose(p[k], kf.P, rtol=1e-9, atol=1e-14)

@@ -1,4 +1,4 @@
-"""Obstacle tracking: one constant-velocity Kalman filter (filterpy) per obstacle.
+"""Obstacle tracking: one constant-velocity Kalman filter per obstacle.
 
 Paper section III (noise paragraph) and NOTES 16: obstacle positions are measured with zero-mean
 Gaussian noise of standard deviation 0.05 m and filtered with a constant-velocity Kalman filter;
@@ -14,6 +14,12 @@ Model (per obstacle, state ``x = [p_x, p_y, p_z, v_x, v_y, v_z]``)::
 ``q`` is the white-acceleration power spectral density (m^2/s^3). Because ``Q(dt)`` is the exact
 discretisation of the continuous model, predicting in two steps equals predicting in one, so tracks
 can be predicted to any query time and coasted across missed detections consistently.
+
+The filter itself is :func:`cv_predict` and :func:`cv_update`, vectorised over any number of
+tracks and written out in 3 x 3 blocks (``H = [I 0]``); the update is filterpy's Joseph form.
+They are the only Kalman filter of the project (the batch campaign's tracker uses them too), held
+equal to filterpy's ``KalmanFilter`` step for step by ``tests/test_tracking.py``: filterpy is the
+readable reference, not a dependency of a flying companion.
 
 Association, per update batch:
 
@@ -50,7 +56,6 @@ import math
 from dataclasses import dataclass, field
 
 import numpy as np
-from filterpy.kalman import KalmanFilter
 from numpy.typing import ArrayLike, NDArray
 from scipy.optimize import linear_sum_assignment
 
@@ -60,7 +65,7 @@ IntArray = NDArray[np.int64]
 #: chi-square quantile for 3 degrees of freedom (the innovation is 3-D) at 1 - 1e-6.
 CHI2_3DOF_1E6 = 30.665
 
-_H = np.hstack([np.eye(3), np.zeros((3, 3))])
+_EYE3 = np.eye(3)
 
 #: Keys of :attr:`ObstacleTracker.rejected`.
 REJECT_REASONS = (
@@ -220,7 +225,8 @@ class TrackSet:
 @dataclass
 class _Track:
     id: int
-    kf: KalmanFilter
+    x: FloatArray  # (6,) state [p, v] at t_state_s
+    p: FloatArray  # (6, 6) its covariance
     t_state_s: float
     last_update_s: float
     n_updates: int = 1
@@ -249,14 +255,57 @@ def process_noise(dt_s: float, accel_psd_m2ps3: float) -> FloatArray:
 def _process_noise_stacked(dt_s: FloatArray, q: float) -> FloatArray:
     """``Q(dt)`` for every entry of ``dt_s`` (M,), shape (M, 6, 6)."""
     dt = np.abs(dt_s)[:, None, None]
-    eye = np.eye(3)[None]
-    top = np.concatenate([dt**3 / 3.0 * eye, dt**2 / 2.0 * eye], axis=2)
-    bottom = np.concatenate([dt**2 / 2.0 * eye, dt * eye], axis=2)
+    top = np.concatenate([dt**3 / 3.0 * _EYE3, dt**2 / 2.0 * _EYE3], axis=2)
+    bottom = np.concatenate([dt**2 / 2.0 * _EYE3, dt * _EYE3], axis=2)
     return q * np.concatenate([top, bottom], axis=1)
 
 
+def cv_predict(
+    x: FloatArray, p: FloatArray, dt_s: FloatArray, q: float
+) -> tuple[FloatArray, FloatArray]:
+    """Predict M constant-velocity filters by ``dt_s`` (M,) s: ``x' = F x``,
+    ``P' = F P F^T + Q(dt)`` for ``x`` (M, 6), ``P`` (M, 6, 6); new arrays. ``dt = 0`` leaves a
+    filter unchanged; a negative ``dt`` extrapolates backwards with ``Q(|dt|)``."""
+    dt = np.asarray(dt_s, dtype=float).reshape(-1, 1, 1)
+    xn = x.copy()
+    xn[:, :3] += dt[:, :, 0] * x[:, 3:]
+    a, b, c = p[:, :3, :3], p[:, :3, 3:], p[:, 3:, 3:]
+    bt = b.transpose(0, 2, 1)
+    b_new = b + dt * c
+    pn = np.empty_like(p)
+    pn[:, :3, :3] = a + dt * (b + bt) + dt * dt * c
+    pn[:, :3, 3:] = b_new
+    pn[:, 3:, :3] = b_new.transpose(0, 2, 1)
+    pn[:, 3:, 3:] = c
+    return xn, pn + _process_noise_stacked(dt[:, 0, 0], q)
+
+
+def cv_update(
+    x: FloatArray, p: FloatArray, z: FloatArray, r_m2: FloatArray
+) -> tuple[FloatArray, FloatArray]:
+    """Update M filters with position measurements ``z`` (M, 3), m, of variance ``r_m2`` (M,)
+    m^2 (``R = r I``): ``K = P H^T S^-1``, ``x += K (z - H x)``,
+    ``P = (I - K H) P (I - K H)^T + K R K^T`` (Joseph form, as filterpy); new arrays."""
+    r = np.asarray(r_m2, dtype=float).reshape(-1, 1, 1)
+    gain = p[:, :, :3] @ np.linalg.inv(p[:, :3, :3] + r * _EYE3)  # (M, 6, 3)
+    xn = x + np.einsum("mij,mj->mi", gain, z - x[:, :3])
+    m_ = p - gain @ p[:, :3, :]  # (I - K H) P
+    pn = m_ - m_[:, :, :3] @ gain.transpose(0, 2, 1) + r * (gain @ gain.transpose(0, 2, 1))
+    return xn, pn
+
+
+def cv_initial_covariance(r_m2: FloatArray, velocity_std_mps: float) -> FloatArray:
+    """The covariance (M, 6, 6) of new tracks: ``r_m2`` (M,) on position (the detection's
+    variance), ``velocity_std_mps^2`` on velocity (the velocity is unknown: 0)."""
+    r = np.asarray(r_m2, dtype=float).reshape(-1)
+    p = np.zeros((r.size, 6, 6))
+    p[:, :3, :3] = r[:, None, None] * _EYE3
+    p[:, 3:, 3:] = velocity_std_mps**2 * _EYE3
+    return p
+
+
 class ObstacleTracker:
-    """Multi-obstacle tracker: a filterpy constant-velocity Kalman filter per obstacle.
+    """Multi-obstacle tracker: a constant-velocity Kalman filter per obstacle.
 
     ``update(t_s, detections)`` absorbs one batch; ``tracks_at(t_s)`` (alias ``predict``)
     returns every live track predicted to ``t_s`` without changing the tracker.
@@ -268,7 +317,7 @@ class ObstacleTracker:
         self._next_anon_id = 0  # anonymous tracks get -1, -2, ...
         self._t_latest_s: float | None = None
         self._rejected = dict.fromkeys(REJECT_REASONS, 0)
-        self._r = self.config.measurement_std_m**2 * np.eye(3)
+        self._r = self.config.measurement_std_m**2  # R = r I, m^2
 
     # ------------------------------------------------------------------ queries
     @property
@@ -304,14 +353,12 @@ class ObstacleTracker:
             if t_s - tr.last_update_s <= self.config.coast_timeout_s
         ]
         m = len(live)
-        # Predict every track at once: x' = F x, P' = F P F^T + Q (F = [[I, dt I], [0, I]]).
-        dt = np.array([t_s - tr.t_state_s for tr in live], dtype=float)
-        x0 = np.array([tr.kf.x[:, 0] for tr in live]).reshape(m, 6)
-        p0 = np.array([tr.kf.P for tr in live]).reshape(m, 6, 6)
-        f = np.broadcast_to(np.eye(6), (m, 6, 6)).copy()
-        f[:, 0:3, 3:6] = dt[:, None, None] * np.eye(3)
-        xs = np.einsum("mij,mj->mi", f, x0)
-        ps = f @ p0 @ f.transpose(0, 2, 1) + _process_noise_stacked(dt, self.config.accel_psd_m2ps3)
+        xs, ps = cv_predict(
+            np.array([tr.x for tr in live]).reshape(m, 6),
+            np.array([tr.p for tr in live]).reshape(m, 6, 6),
+            np.array([t_s - tr.t_state_s for tr in live], dtype=float),
+            self.config.accel_psd_m2ps3,
+        )
         return TrackSet(
             t_s=t_s,
             ids=np.array([tr.id for tr in live], dtype=np.int64),
@@ -381,8 +428,7 @@ class ObstacleTracker:
         timeout = self.config.coast_timeout_s
         for tid in [tid for tid, tr in self._tracks.items() if t_s - tr.last_update_s > timeout]:
             del self._tracks[tid]
-        for tr in self._tracks.values():
-            self._predict_track(tr, t_s)
+        self._predict_all(t_s)
 
         matched = self._match(z, ids, keep)
         self._absorb(t_s, z, matched, np.flatnonzero(keep), axes, rots, shape_ok)
@@ -495,11 +541,12 @@ class ObstacleTracker:
             True: self.config.max_anonymous_tracks - n_anon,
             False: self.config.max_identified_tracks - (len(self._tracks) - n_anon),
         }
+        updated: list[tuple[_Track, int]] = []
         for d in rows.tolist():
             tid = matched.get(d)
             tr = self._tracks.get(tid) if tid is not None else None
             if tr is not None:
-                tr.kf.update(z[d].reshape(3, 1), R=self._r)
+                updated.append((tr, d))
                 tr.last_update_s = t_s
                 tr.n_updates += 1
             elif room[tid is None] > 0:
@@ -510,17 +557,35 @@ class ObstacleTracker:
                 continue
             if shape_ok[d]:
                 tr.semi_axes, tr.rotation, tr.has_shape = axes[d].copy(), rots[d].copy(), True
+        if updated:  # every matched track at once (each has at most one detection)
+            tracks = [tr for tr, _ in updated]
+            xs, ps = cv_update(
+                np.array([tr.x for tr in tracks]),
+                np.array([tr.p for tr in tracks]),
+                z[[d for _, d in updated]],
+                np.full(len(tracks), self._r),
+            )
+            for tr, x, p in zip(tracks, xs, ps, strict=True):
+                tr.x, tr.p = x, p
 
-    def _predict_track(self, tr: _Track, t_s: float) -> None:
-        dt = t_s - tr.t_state_s
-        if dt != 0.0:  # < 0 only after _forget_beyond: back to t_s (covariance still grows)
-            tr.kf.predict(F=transition(dt), Q=process_noise(dt, self.config.accel_psd_m2ps3))
-            tr.t_state_s = t_s
+    def _predict_all(self, t_s: float) -> None:
+        """Every track's state to ``t_s`` (back to it only after ``_forget_beyond``)."""
+        tracks = [tr for tr in self._tracks.values() if tr.t_state_s != t_s]
+        if not tracks:
+            return
+        xs, ps = cv_predict(
+            np.array([tr.x for tr in tracks]),
+            np.array([tr.p for tr in tracks]),
+            np.array([t_s - tr.t_state_s for tr in tracks]),
+            self.config.accel_psd_m2ps3,
+        )
+        for tr, x, p in zip(tracks, xs, ps, strict=True):
+            tr.x, tr.p, tr.t_state_s = x, p, t_s
 
     def _associate(self, z: FloatArray, track_ids: list[int]) -> list[tuple[int, int]]:
         """Gated global-nearest-neighbour pairs (detection row in z, track id)."""
-        x = np.array([self._tracks[t].kf.x[0:3, 0] for t in track_ids])  # (T, 3)
-        s = np.array([self._tracks[t].kf.P[0:3, 0:3] for t in track_ids]) + self._r  # (T, 3, 3)
+        x = np.array([self._tracks[t].x[0:3] for t in track_ids])  # (T, 3)
+        s = np.array([self._tracks[t].p[0:3, 0:3] for t in track_ids]) + self._r * _EYE3
         y = z[None, :, :] - x[:, None, :]  # (T, K, 3)
         d2 = np.einsum("tki,tij,tkj->tk", y, np.linalg.inv(s), y)
         dist = np.sqrt(np.einsum("tki,tki->tk", y, y))
@@ -536,13 +601,12 @@ class ObstacleTracker:
         if track_id is None:
             self._next_anon_id -= 1
             track_id = self._next_anon_id
-        kf = KalmanFilter(dim_x=6, dim_z=3)
-        kf.x = np.concatenate([z, np.zeros(3)]).reshape(6, 1)
-        kf.P = np.diag(
-            [self.config.measurement_std_m**2] * 3 + [self.config.initial_velocity_std_mps**2] * 3
+        tr = _Track(
+            id=track_id,
+            x=np.concatenate([z, np.zeros(3)]),
+            p=cv_initial_covariance(np.array([self._r]), self.config.initial_velocity_std_mps)[0],
+            t_state_s=t_s,
+            last_update_s=t_s,
         )
-        kf.H = _H.copy()
-        kf.R = self._r.copy()
-        tr = _Track(id=track_id, kf=kf, t_state_s=t_s, last_update_s=t_s)
         self._tracks[track_id] = tr
         return tr
