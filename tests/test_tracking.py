@@ -536,3 +536,35 @@ def test_cv_filter_equals_filterpy_step_for_step():
                 kf.update(z[k].reshape(3, 1))
             np.testing.assert_allclose(x[k], kf.x[:, 0], rtol=1e-9, atol=1e-12)
             np.testing.assert_allclose(p[k], kf.P, rtol=1e-9, atol=1e-14)
+
+
+def test_a_measured_velocity_starts_and_corrects_the_track():
+    """ADS-B-like reports (position within 5 m, velocity within 0.1 m/s, at 1 Hz): the first
+    report starts the track at the reported velocity (not 0), and the velocity error after 4
+    reports is far below the position-only filter's; a velocity that is NaN, infinite or
+    supersonic is ignored, counted, and the position still used."""
+    v = np.array([12.0, -5.0, 1.0])
+    cfg = TrackerConfig(measurement_std_m=5.0, gate_max_m=6.0)
+    with_v, without = ObstacleTracker(cfg), ObstacleTracker(cfg)
+    rng = np.random.default_rng(2)
+    for k in range(4):
+        t = float(k)
+        z = (np.array([100.0, 50.0, 30.0]) + v * t)[None] + rng.normal(0, 5.0, (1, 3))
+        a = with_v.update(
+            t, z, ids=[7], velocities=(v + rng.normal(0, 0.1, 3))[None], velocity_std_mps=0.3
+        )
+        b = without.update(t, z, ids=[7])
+        if k == 0:
+            np.testing.assert_allclose(a.velocities[0], v, atol=0.5)
+            assert np.all(b.velocities[0] == 0.0)
+    assert np.linalg.norm(a.velocities[0] - v) < 0.3
+    assert np.linalg.norm(b.velocities[0] - v) > 1.0
+    assert with_v.rejected["bad_velocity"] == 0
+    bad = np.array([[np.nan, 0.0, 0.0], [np.inf, 0.0, 0.0], [400.0, 0.0, 0.0]])
+    tr = ObstacleTracker()
+    ts = tr.update(0.0, [[0.0, 0, 0], [10.0, 0, 0], [20.0, 0, 0]], ids=[1, 2, 3], velocities=bad)
+    assert len(ts) == 3 and np.all(ts.velocities == 0.0)
+    assert tr.rejected["bad_velocity"] == 3
+    # all-NaN rows mean "not measured": not counted
+    tr.update(0.1, [[0.0, 0, 0]], ids=[1], velocities=np.full((1, 3), np.nan))
+    assert tr.rejected["bad_velocity"] == 3

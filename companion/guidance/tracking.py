@@ -78,6 +78,7 @@ REJECT_REASONS = (
     "out_of_order",
     "future",
     "bad_time",
+    "bad_velocity",
 )
 
 
@@ -122,6 +123,9 @@ class TrackerConfig:
             obstacles, seen by each near sensor; 256 is an order of magnitude over a swarm's
             shared view and bounds the assignment at ``(tracks x 256)``.
         max_identified_tracks: tracks of detections with an id (>= 0), at most. Default 64.
+        max_obstacle_speed_mps: the fastest measured velocity a detection may claim, m/s
+            (default 350: ADS-B traffic up to the speed of sound); a faster or non-finite one
+            is ignored (``bad_velocity``) and the position kept.
         max_anonymous_tracks: tracks opened by anonymous detections (id -1), at most. Default
             16: 4x the obstacles of the busiest scenario (an anonymous obstacle may briefly
             hold two tracks); beyond it a flood of anonymous detections only costs the
@@ -141,6 +145,7 @@ class TrackerConfig:
     max_detections_per_update: int = 256
     max_identified_tracks: int = 64
     max_anonymous_tracks: int = 16
+    max_obstacle_speed_mps: float = 350.0
 
     def __post_init__(self) -> None:
         for name in (
@@ -153,6 +158,7 @@ class TrackerConfig:
             "max_gate_m",
             "max_future_s",
             "max_obstacle_radius_m",
+            "max_obstacle_speed_mps",
         ):
             value = getattr(self, name)
             if not (math.isfinite(value) and value > 0.0):
@@ -178,12 +184,17 @@ class Detections:
             association for that detection).
         semi_axes: (K, 3) ellipsoid semi-axes, m, or None (carried through to the track).
         rotations: (K, 3, 3) body-to-inertial rotations of the ellipsoids, or None.
+        velocities: (K, 3) measured velocities, m/s, or None; a NaN row: not measured (an
+            ADS-B report carries the aircraft's velocity, a range sensor does not).
+        velocity_std_mps: (K,) or one standard deviation of the measured velocities, m/s.
     """
 
     positions: ArrayLike
     ids: ArrayLike | None = None
     semi_axes: ArrayLike | None = None
     rotations: ArrayLike | None = None
+    velocities: ArrayLike | None = None
+    velocity_std_mps: ArrayLike | float = 1.0
 
 
 @dataclass(frozen=True)
@@ -281,16 +292,18 @@ def cv_predict(
 
 
 def cv_update(
-    x: FloatArray, p: FloatArray, z: FloatArray, r_m2: FloatArray
+    x: FloatArray, p: FloatArray, z: FloatArray, r_m2: FloatArray, block: int = 0
 ) -> tuple[FloatArray, FloatArray]:
-    """Update M filters with position measurements ``z`` (M, 3), m, of variance ``r_m2`` (M,)
-    m^2 (``R = r I``): ``K = P H^T S^-1``, ``x += K (z - H x)``,
+    """Update M filters with measurements ``z`` (M, 3) of variance ``r_m2`` (M,) (``R = r I``)
+    of their positions (``block`` 0: ``H = [I 0]``, m) or velocities (``block`` 3:
+    ``H = [0 I]``, m/s): ``K = P H^T S^-1``, ``x += K (z - H x)``,
     ``P = (I - K H) P (I - K H)^T + K R K^T`` (Joseph form, as filterpy); new arrays."""
+    b = slice(block, block + 3)
     r = np.asarray(r_m2, dtype=float).reshape(-1, 1, 1)
-    gain = p[:, :, :3] @ np.linalg.inv(p[:, :3, :3] + r * _EYE3)  # (M, 6, 3)
-    xn = x + np.einsum("mij,mj->mi", gain, z - x[:, :3])
-    m_ = p - gain @ p[:, :3, :]  # (I - K H) P
-    pn = m_ - m_[:, :, :3] @ gain.transpose(0, 2, 1) + r * (gain @ gain.transpose(0, 2, 1))
+    gain = p[:, :, b] @ np.linalg.inv(p[:, b, b] + r * _EYE3)  # (M, 6, 3)
+    xn = x + np.einsum("mij,mj->mi", gain, z - x[:, b])
+    m_ = p - gain @ p[:, b, :]  # (I - K H) P
+    pn = m_ - m_[:, :, b] @ gain.transpose(0, 2, 1) + r * (gain @ gain.transpose(0, 2, 1))
     return xn, pn
 
 
@@ -385,6 +398,8 @@ class ObstacleTracker:
         semi_axes: ArrayLike | None = None,
         rotations: ArrayLike | None = None,
         *,
+        velocities: ArrayLike | None = None,
+        velocity_std_mps: ArrayLike | float = 1.0,
         now: float | None = None,
         return_tracks: bool = True,
     ) -> TrackSet | None:
@@ -393,8 +408,8 @@ class ObstacleTracker:
         skips predicting them twice).
 
         ``detections`` is a :class:`Detections`, or a bare (K, 3) position array (m) with the
-        optional ``ids`` (K,), ``semi_axes`` (K, 3) m and ``rotations`` (K, 3, 3) given as
-        keywords. An empty batch (K = 0, a sensor's heartbeat) just advances time (coasting,
+        optional ``ids`` (K,), ``semi_axes`` (K, 3) m, ``rotations`` (K, 3, 3), ``velocities``
+        (K, 3) m/s and ``velocity_std_mps`` given as keywords. An empty batch (K = 0, a sensor's heartbeat) just advances time (coasting,
         deleting stale tracks). Several batches may carry the same ``t_s`` (e.g. one per
         vehicle's sensor); a batch stamped earlier than the latest accepted one is dropped whole
         (counted per detection as ``out_of_order``).
@@ -410,7 +425,14 @@ class ObstacleTracker:
         if isinstance(detections, Detections):
             det = detections
         else:
-            det = Detections(detections, ids=ids, semi_axes=semi_axes, rotations=rotations)
+            det = Detections(
+                detections,
+                ids=ids,
+                semi_axes=semi_axes,
+                rotations=rotations,
+                velocities=velocities,
+                velocity_std_mps=velocity_std_mps,
+            )
         z = np.asarray(det.positions, dtype=float).reshape(-1, 3)
         k = z.shape[0]
         t_s = float(t_s)
@@ -423,6 +445,7 @@ class ObstacleTracker:
             return self._current() if return_tracks else None
 
         ids, axes, rots, shape_ok, keep = self._screen(det, z)
+        vel, vel_var = self._velocities(det, keep)
 
         # Delete stale tracks before association, then predict the rest to t_s.
         timeout = self.config.coast_timeout_s
@@ -431,7 +454,7 @@ class ObstacleTracker:
         self._predict_all(t_s)
 
         matched = self._match(z, ids, keep)
-        self._absorb(t_s, z, matched, np.flatnonzero(keep), axes, rots, shape_ok)
+        self._absorb(t_s, z, matched, np.flatnonzero(keep), axes, rots, shape_ok, vel, vel_var)
         self._t_latest_s = t_s
         return self.tracks_at(t_s) if return_tracks else None
 
@@ -497,6 +520,25 @@ class ObstacleTracker:
         self._rejected["overflow"] += int(over.size)
         return ids, axes, rots, shape_ok, keep
 
+    def _velocities(
+        self, det: Detections, keep: NDArray[np.bool_]
+    ) -> tuple[FloatArray | None, FloatArray | None]:
+        """Measured velocities (K, 3) with NaN rows where not measured (or None: none is) and
+        their variances (K,); a non-finite or too fast one among the kept detections is
+        ignored and counted (``bad_velocity``)."""
+        if det.velocities is None:
+            return None, None
+        k = keep.size
+        vel = np.array(det.velocities, dtype=float).reshape(k, 3)
+        std = np.broadcast_to(np.asarray(det.velocity_std_mps, dtype=float), (k,))
+        given = ~np.all(np.isnan(vel), axis=1)
+        ok = np.all(np.isfinite(vel), axis=1) & np.isfinite(std) & (std > 0.0)
+        speed = np.linalg.norm(np.where(ok[:, None], vel, 0.0), axis=1)
+        ok &= speed <= self.config.max_obstacle_speed_mps
+        self._rejected["bad_velocity"] += int(np.count_nonzero(given & ~ok & keep))
+        vel[~ok] = np.nan
+        return vel, np.where(ok, std**2, np.nan)
+
     def _shapes(self, det: Detections, k: int) -> tuple[FloatArray, FloatArray, NDArray[np.bool_]]:
         """Semi-axes (K, 3), rotations (K, 3, 3) and whether both are finite (K,)."""
         axes = np.full((k, 3), np.nan)
@@ -533,9 +575,12 @@ class ObstacleTracker:
         axes: FloatArray,
         rots: FloatArray,
         shape_ok: NDArray[np.bool_],
+        vel: FloatArray | None = None,
+        vel_var: FloatArray | None = None,
     ) -> None:
         """Each detection ``rows[i]`` updates its matched track, or opens a new one while its
-        kind (anonymous or identified) has room (else ``track_limit``)."""
+        kind (anonymous or identified) has room (else ``track_limit``); a measured velocity
+        (``vel`` row not NaN) updates the velocity too, or starts a new track's."""
         n_anon = sum(1 for tid in self._tracks if tid < 0)
         room = {
             True: self.config.max_anonymous_tracks - n_anon,
@@ -552,6 +597,8 @@ class ObstacleTracker:
             elif room[tid is None] > 0:
                 room[tid is None] -= 1
                 tr = self._new_track(z[d], t_s, tid)
+                if vel is not None and not np.isnan(vel[d, 0]):
+                    tr.x[3:], tr.p[3:, 3:] = vel[d], vel_var[d] * _EYE3
             else:
                 self._rejected["track_limit"] += 1
                 continue
@@ -565,6 +612,17 @@ class ObstacleTracker:
                 z[[d for _, d in updated]],
                 np.full(len(tracks), self._r),
             )
+            if vel is not None:
+                rows_v = [d for _, d in updated]
+                with_v = ~np.isnan(vel[rows_v, 0])
+                if with_v.any():
+                    xs[with_v], ps[with_v] = cv_update(
+                        xs[with_v],
+                        ps[with_v],
+                        vel[rows_v][with_v],
+                        vel_var[rows_v][with_v],
+                        block=3,
+                    )
             for tr, x, p in zip(tracks, xs, ps, strict=True):
                 tr.x, tr.p = x, p
 
