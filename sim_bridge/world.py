@@ -196,3 +196,53 @@ def sense(
             )
         )
     return out
+
+
+#: Rays cast per sector of the simulated range sensor: a sector reports the nearest return
+#: within its width, as a LiDAR bin (PX4 Collision Prevention's bins) does.
+RAYS_PER_SECTOR = 5
+
+
+def range_scan(
+    world: ObstacleWorld,
+    positions: np.ndarray,
+    yaws_enu: np.ndarray,
+    t_s: float,
+    rng: np.random.Generator,
+    max_range_m: float,
+    noise_std_m: float = 0.0,
+    sectors: int = 72,
+    increment_deg: float = 5.0,
+) -> np.ndarray:
+    """A 360 degree range sensor in each vehicle's horizontal plane: (N, sectors) distances,
+    m, to the nearest obstacle surface in each sector (``inf`` where nothing is within
+    ``max_range_m``), with Gaussian noise of ``noise_std_m``. Sector ``i`` covers
+    ``[i - 1/2, i + 1/2] * increment_deg`` clockwise from the vehicle's nose (``yaws_enu``,
+    rad), the layout of ``OBSTACLE_DISTANCE`` in ``MAV_FRAME_BODY_FRD``. Exact ray /
+    ellipsoid intersections; a sensor inside an obstacle reads 0."""
+    n = positions.shape[0]
+    out = np.full((n, sectors), np.inf)
+    if len(world) == 0 or n == 0:
+        return out
+    st = world.states(t_s)
+    sub = (np.arange(RAYS_PER_SECTOR) + 0.5) / RAYS_PER_SECTOR - 0.5
+    cw = np.radians((np.arange(sectors)[:, None] + sub[None, :]) * increment_deg).ravel()
+    # ENU bearing of each ray: yaw (ENU, from east, counter-clockwise) minus the clockwise angle
+    ang = yaws_enu[:, None] - cw[None, :]  # (N, R)
+    u = np.stack([np.cos(ang), np.sin(ang), np.zeros_like(ang)], axis=-1)  # (N, R, 3)
+    # body frame of each obstacle, scaled to the unit sphere: o + t d, |.| = 1
+    rel = positions[:, None, :] - st.position_m[None, :, :]  # (N, M, 3)
+    o = np.einsum("mji,nmj->nmi", st.rotation, rel) / st.semi_axes_m[None]  # (N, M, 3)
+    d = np.einsum("mji,nrj->nrmi", st.rotation, u) / st.semi_axes_m[None, None]  # (N,R,M,3)
+    a = np.sum(d * d, axis=-1)
+    b = 2.0 * np.sum(d * o[:, None], axis=-1)
+    c = np.sum(o * o, axis=-1)[:, None, :] - 1.0
+    disc = b * b - 4.0 * a * c
+    with np.errstate(invalid="ignore"):
+        t = (-b - np.sqrt(disc)) / (2.0 * a)
+    t = np.where(c < 0.0, 0.0, t)  # inside: touching
+    t = np.where((disc >= 0.0) & (t >= 0.0), t, np.inf)
+    nearest = t.min(axis=-1).reshape(n, sectors, RAYS_PER_SECTOR).min(axis=-1)
+    if noise_std_m > 0.0:
+        nearest = nearest + rng.normal(0.0, noise_std_m, nearest.shape)
+    return np.where(nearest <= max_range_m, np.maximum(nearest, 0.0), np.inf)

@@ -409,10 +409,11 @@ class ObstacleTracker:
 
         ``detections`` is a :class:`Detections`, or a bare (K, 3) position array (m) with the
         optional ``ids`` (K,), ``semi_axes`` (K, 3) m, ``rotations`` (K, 3, 3), ``velocities``
-        (K, 3) m/s and ``velocity_std_mps`` given as keywords. An empty batch (K = 0, a sensor's heartbeat) just advances time (coasting,
-        deleting stale tracks). Several batches may carry the same ``t_s`` (e.g. one per
-        vehicle's sensor); a batch stamped earlier than the latest accepted one is dropped whole
-        (counted per detection as ``out_of_order``).
+        (K, 3) m/s and ``velocity_std_mps`` given as keywords. An empty batch (K = 0, a
+        sensor's heartbeat) just advances time (coasting, deleting stale tracks). Several
+        batches may carry the same ``t_s`` (e.g. one per vehicle's sensor); a batch stamped
+        earlier than the latest accepted one is dropped whole (counted per detection as
+        ``out_of_order``).
 
         ``now``: the caller's present time on the clock of ``t_s`` (a companion: its mission
         time). Given, a batch stamped after ``now + max_future_s`` is dropped whole (``future``),
