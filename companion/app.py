@@ -61,6 +61,7 @@ from companion.guidance.reference import trajectory_from_dict
 from companion.guidance.rotations import quat_to_dcm, yaw_from_quat
 from companion.guidance.setpoints import SETPOINT_MODES, SetpointShaper
 from companion.guidance.tracking import ObstacleTracker, TrackerConfig
+from companion.local_sources import LocalSources
 from companion.mavconst import (
     ARDU_LAND,
     PX4_MAIN_AUTO,
@@ -70,7 +71,7 @@ from companion.mavconst import (
 )
 from companion.mission import Membership, MissionTimeline, Phase, formation_reference
 from companion.records import TickRecorder
-from companion.scenario import Scenario, load_scenario
+from companion.scenario import Scenario, load_scenario, with_sources
 
 log = logging.getLogger("flowswarm.companion")
 
@@ -266,8 +267,9 @@ class Companion:
         self._state_stale = False
         self._thrust_ok = True  # ArduCopter attitude_thrust: GUID_OPTIONS bit 3 confirmed
         #: the scenario has a sensor, so its silence means something (``safety.on_sensor_loss``)
+        sources, has_bus = sc.sensing.sources, cfg.bus is not None
         self._sensing_on = (
-            ("sensing" in sc.raw and cfg.bus is not None)
+            ("sensing" in sc.raw and ("range" in sources or ("zenoh" in sources and has_bus)))
             if cfg.sensor_watch is None
             else cfg.sensor_watch
         )
@@ -301,6 +303,11 @@ class Companion:
             clock=cfg.clock,
         )
         self.clock = self.link.autopilot_clock
+        # ADS-B traffic and range sensors heard on the autopilot link (sensing.sources)
+        self.local_sources = LocalSources(
+            sc.sensing, self.link, self.vid, self.link.swarm_origin, self.swarm_now,
+            self._on_local_report,
+        )  # fmt: skip
         self.bus: SwarmBus | None = None
         if cfg.bus is not None:
             # pull mode: peer states and detections are handled here, once per tick (_peers),
@@ -315,12 +322,12 @@ class Companion:
             )
             self.bus.subscribe_states()
             self.bus.subscribe_liveliness(on_join=self._on_join, on_leave=self._on_leave)
-            self.bus.subscribe_detections(
-                self._on_detections,
-                include_local=True,
-                wanted=self._sensor_wanted,
-                check_time=True,  # no batch from the future, none stale
-            )
+            if "zenoh" in sources:  # the swarm's shared sensing (the simulator's, the peers')
+                self.bus.subscribe_detections(
+                    self._on_detections,
+                    wanted=self._sensor_wanted,
+                    check_time=True,  # no batch from the future, none stale
+                )
             self.bus.declare_alive(self.vid)
         self.event(
             "start", fc=cfg.fc, epoch=cfg.epoch_s, scenario=sc.name, setpoint_mode=sc.setpoints.mode
@@ -363,6 +370,22 @@ class Companion:
             self._detections.append(batch)
             if batch.vehicle_id == self.vid:  # the own sensor's heartbeat (empty batches too)
                 self._own_batch_s = max(self._own_batch_s, batch.t_s)
+
+    def _on_local_report(self, batch: wire.DetectionBatch, heartbeat: bool) -> None:
+        """A report of a source on the autopilot link (:class:`LocalSources`), as a batch of
+        this vehicle: into the tracker's queue, and a range sensor's (``heartbeat``) on to the
+        swarm bus for the peers, as the simulator's sensor batches go."""
+        with self._lock:
+            if len(self._detections) == DETECTION_QUEUE:
+                self.counters.reject("detections_queue_full")
+            self._detections.append(batch)
+            if heartbeat:
+                self._own_batch_s = max(self._own_batch_s, batch.t_s)
+        if heartbeat and self.bus is not None:
+            try:
+                self.bus.publish_detections(batch)
+            except Exception:  # noqa: BLE001 - a bus problem must not stop guidance
+                self.counters.reject("publish_detections")
 
     def _sensor_wanted(self, vid: int) -> bool:
         """Whether a sensor's detections are worth decoding: this vehicle's own, or a member
@@ -546,6 +569,9 @@ class Companion:
                 self._sensing_cpu_s + (0.0 if self.bus is None else self.bus.detections_cpu_s), 3
             ),
             tracker_updates=self._tracker_updates,
+            sources=list(self.sc.sensing.sources),
+            sources_received=dict(self.local_sources.received),
+            sources_rejected=dict(self.local_sources.rejected),
         )
         try:
             self._save_records()
@@ -802,12 +828,16 @@ class Companion:
         mean /= np.bincount(inv, minlength=uniq.size)[:, None]
         t_det = max(b.t_s for b, _ in keep)
         self._tracker_updates += 1
+        all_ids = np.concatenate([uniq, ids[~known]])
+        velocities, velocity_std = self.local_sources.velocities_for(all_ids, t_det)
         self.tracker.update(
             t_det - self.cfg.epoch_s,
             np.concatenate([mean, pos[~known]]),
-            ids=np.concatenate([uniq, ids[~known]]),
+            ids=all_ids,
             semi_axes=np.concatenate([axes[known][first], axes[~known]]),
             rotations=quat_to_dcm(np.concatenate([quat[known][first], quat[~known]])),
+            velocities=velocities,  # ADS-B traffic's own
+            velocity_std_mps=velocity_std,
             return_tracks=False,  # _obstacles predicts them to the tick's time
             now=self.tau(),  # nothing from the future (the bus has checked it too)
         )
@@ -1076,6 +1106,13 @@ def build_parser() -> argparse.ArgumentParser:
         "floor make bench measures a companion against",
     )
     ap.add_argument(
+        "--obstacle-sources",
+        metavar="LIST",
+        help="where obstacles come from, comma-separated: zenoh (the swarm bus's detections), "
+        "adsb (ADSB_VEHICLE traffic), range (OBSTACLE_DISTANCE); default: the scenario's "
+        "sensing.sources, else zenoh",
+    )
+    ap.add_argument(
         "--setpoint-mode",
         choices=SETPOINT_MODES,
         help="override the scenario's setpoints.mode (default: the scenario's)",
@@ -1098,6 +1135,8 @@ def main(argv: list[str] | None = None) -> int:
         stream=sys.stderr,
     )
     sc = load_scenario(args.config)
+    if args.obstacle_sources is not None:
+        sc = with_sources(sc, args.obstacle_sources)
     if args.setpoint_mode is not None:
         sc = dataclasses.replace(
             sc, setpoints=dataclasses.replace(sc.setpoints, mode=args.setpoint_mode)

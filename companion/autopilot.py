@@ -207,6 +207,9 @@ class AutopilotLink:
         self.params: dict[str, float | int] = {}  # name -> last value received (decoded)
         self.callback_errors = 0
         self.last_callback_error: Exception | None = None
+        #: message type -> callbacks for the autopilot's messages the link itself does not use
+        #: (:meth:`on_message`: the obstacle sources' ADSB_VEHICLE, OBSTACLE_DISTANCE)
+        self._listeners: dict[str, list[Callable]] = {}
         self.lost_links = 0
         self.sent_setpoints = 0
         self._commands: dict[int, deque[_Command]] = {}  # id -> [outstanding, queued...]
@@ -289,6 +292,12 @@ class AutopilotLink:
     def _count(self, reason: str) -> None:
         self.rejected[reason] = self.rejected.get(reason, 0) + 1
 
+    def on_message(self, mtype: str, callback: Callable) -> None:
+        """``callback(msg)`` for every ``mtype`` message from the vehicle's system (any of its
+        components: an ADS-B receiver or a proximity sensor may have their own), during
+        :meth:`poll`. One that raises is counted in :attr:`callback_errors`."""
+        self._listeners.setdefault(mtype, []).append(callback)
+
     def _fire(self, callback: Callable | None, result: object) -> None:
         """Call a user callback; one that raises is counted, never propagated."""
         if callback is None:
@@ -357,6 +366,10 @@ class AutopilotLink:
             self._tlog.write(struct.pack(">Q", usec) + msg.get_msgbuf())
         if msg.get_srcSystem() != self.target_system:
             self._count("other_system")
+            return
+        if (listeners := self._listeners.get(mtype)) is not None:
+            for cb in listeners:
+                self._fire(cb, msg)
             return
         now = self.clock()
         st = self.state

@@ -26,6 +26,7 @@ from companion.config import (
 from companion.guidance.command import CommandLimits
 from companion.guidance.law import LawGains
 from companion.guidance.setpoints import SetpointMapping
+from companion.obstacle_sources import SOURCES, AdsbConfig, RangeConfig
 
 FORMATIONS_FILE = CONFIG_DIR / "formations.yaml"
 _SENSING_GAINS = {"sensing_radius_m", "sensing_half_height_m"}  # from the vehicle file
@@ -44,6 +45,10 @@ class ObstacleSpec:
     velocity_mps: np.ndarray  # (3,) constant velocity (ignored when waypoints are given)
     waypoint_times_s: np.ndarray | None = None  # (K,)
     waypoints_m: np.ndarray | None = None  # (K, 3)
+    #: an aircraft with an ADS-B transponder: the simulator reports it as ADSB_VEHICLE (with
+    #: ``sensing.sources`` holding ``adsb``), with this 24-bit ICAO address
+    traffic: bool = False
+    icao_address: int = 0
 
     @property
     def bounding_radius_m(self) -> float:
@@ -71,6 +76,11 @@ class SensingSpec:
     kalman_filter: bool = False
     #: the largest obstacle a detection may claim (semi-axis, m): larger claims are rejected
     max_obstacle_radius_m: float = 10.0
+    #: where obstacles come from (:data:`companion.obstacle_sources.SOURCES`): ``zenoh`` (the
+    #: swarm bus's detections), ``adsb`` (ADSB_VEHICLE), ``range`` (OBSTACLE_DISTANCE)
+    sources: tuple[str, ...] = ("zenoh",)
+    adsb: AdsbConfig = AdsbConfig()
+    range_sensor: RangeConfig = RangeConfig()
 
 
 #: What a companion does when its sensor goes quiet (``safety.on_sensor_loss``).
@@ -191,7 +201,42 @@ def _obstacle_from(d: dict[str, Any], k: int) -> ObstacleSpec:
         velocity_mps=vel,
         waypoint_times_s=times,
         waypoints_m=wps,
+        traffic=bool(d.get("traffic", False)),
+        icao_address=int(d.get("icao_address", 0xF00000 + k)) & 0xFFFFFF,
     )
+
+
+def parse_sources(value: Any, where: str) -> tuple[str, ...]:
+    """Obstacle sources from a list (or a comma-separated string), each one of
+    :data:`SOURCES`, at least one, none twice."""
+    items = value.split(",") if isinstance(value, str) else list(value or [])
+    names = tuple(str(v).strip() for v in items if str(v).strip())
+    bad = [n for n in names if n not in SOURCES]
+    if bad or not names or len(set(names)) != len(names):
+        known = ", ".join(SOURCES)
+        raise ConfigError(f"{where}: {value!r}: give one or more of {known}, once each")
+    return names
+
+
+def with_sources(sc: Scenario, value: Any) -> Scenario:
+    """The scenario with ``sensing.sources`` replaced (a command line's ``--obstacle-sources``)."""
+    import dataclasses
+
+    sources = parse_sources(value, "--obstacle-sources")
+    return dataclasses.replace(sc, sensing=dataclasses.replace(sc.sensing, sources=sources))
+
+
+def _section(cls, d: Any, where: str):
+    """A config dataclass from a mapping (None: the defaults); unknown keys and bad values are
+    a ConfigError."""
+    d = dict(d or {})
+    unknown = set(d) - set(cls.__dataclass_fields__)
+    if unknown:
+        raise ConfigError(f"{where}: unknown keys {sorted(unknown)}")
+    try:
+        return cls(**d)
+    except (TypeError, ValueError) as exc:
+        raise ConfigError(f"{where}: {exc}") from exc
 
 
 def _require_key(d: dict[str, Any], key: str, where: str) -> Any:
@@ -264,6 +309,9 @@ def scenario_from_dict(d: dict[str, Any], path: Path | None = None) -> Scenario:
         rate_hz=float(sd.get("rate_hz", 20.0)),
         kalman_filter=bool(sd.get("kalman_filter", False)),
         max_obstacle_radius_m=float(sd.get("max_obstacle_radius_m", 10.0)),
+        sources=parse_sources(sd.get("sources", ["zenoh"]), f"{where}: sensing.sources"),
+        adsb=_section(AdsbConfig, sd.get("adsb"), f"{where}: sensing.adsb"),
+        range_sensor=_section(RangeConfig, sd.get("range"), f"{where}: sensing.range"),
     )
     if not (math.isfinite(sensing.max_obstacle_radius_m) and sensing.max_obstacle_radius_m > 0):
         raise ConfigError(f"{where}: sensing.max_obstacle_radius_m must be > 0")

@@ -108,13 +108,22 @@ import numpy as np
 
 from companion import frames
 from companion.config import VehicleParams, load_vehicle
-from companion.scenario import Scenario, load_scenario
+from companion.scenario import Scenario, load_scenario, with_sources
 from sim_bridge.commander import Commander
 from sim_bridge.contacts import Collision, ContactMonitor
-from sim_bridge.dynamics import IX_MOTOR, IX_OMEGA, IX_POS, IX_QUAT, IX_VEL, VehicleStateView
+from sim_bridge.dynamics import (
+    IX_MOTOR,
+    IX_OMEGA,
+    IX_POS,
+    IX_QUAT,
+    IX_VEL,
+    VehicleStateView,
+    yaw_from_quat,
+)
 from sim_bridge.flight_stack import Swarm, gains_from_params, step_many
 from sim_bridge.mavlink_link import STREAM_IDS, VehicleEndpoint
 from sim_bridge.params import ParamError, SimParams
+from sim_bridge.sources import SourcePresenter
 from sim_bridge.telemetry import ID_HEARTBEAT, SnapshotBuilder, TelemetrySnapshot
 from sim_bridge.world import Detections, ObstacleWorld, sense
 
@@ -275,6 +284,20 @@ class SimServer:
         sensing = sc.sensing if sc is not None else None
         self.sense_period_s = 1.0 / sensing.rate_hz if sensing is not None else 0.05
         self.sense_noise_m = sensing.noise_std_m if sensing is not None else 0.0
+        sources = sensing.sources if sensing is not None else ("zenoh",)
+        #: the Zenoh detections are one source among others (sensing.sources); the session
+        #: stays open without them (it may be the swarm's router)
+        self.zenoh_detections = "zenoh" in sources
+        self.presenter = SourcePresenter(
+            self.world,
+            sources,
+            self.projection,
+            self.vehicle_params.sensing.radius_m,
+            self.sense_noise_m,
+            self.rng,
+        )
+        #: with ADS-B on, traffic obstacles are reported by ADS-B, not in the Zenoh detections
+        self._traffic = self.presenter.traffic if "adsb" in sources else None
         self._next_sense = 0.0
         #: Detection batches published (one per vehicle per sensing period, empty ones too);
         #: of them non-empty; and the detections (obstacles) they carried.
@@ -412,13 +435,16 @@ class SimServer:
         self._advance_physics()
         self._snapshots = None
         t = st.t_s
-        for ep in self.endpoints:
-            ep.service(t)
-        if self.publisher is not None and t + 1e-9 >= self._next_sense:
+        sensing = (self.publisher is not None and self.zenoh_detections) or self.presenter.range
+        if sensing and t + 1e-9 >= self._next_sense:
             self._next_sense += self.sense_period_s
             if self._next_sense <= t:  # fell behind (or just attached): restart the grid
                 self._next_sense = t + self.sense_period_s
             self._sense(t)
+        if self.presenter.adsb_due(t):
+            self.presenter.send_adsb(self.endpoints, self._obstacle_time(t))
+        for ep in self.endpoints:
+            ep.service(t)
         if self.recorder.due(t):
             self._record(t)
 
@@ -431,8 +457,21 @@ class SimServer:
 
     def _sense(self, t: float) -> None:
         """One batch per vehicle, empty ones too: the batches are the sensor's heartbeat (a
-        companion takes silence for a lost sensor)."""
+        companion takes silence for a lost sensor); and the range sensors' OBSTACLE_DISTANCE."""
         vp = self.vehicle_params
+        off = [c.obstacle_sensor_off for c in self.commanders]  # MAV_CMD_INJECT_FAILURE
+        if self.presenter.range:
+            st = self.swarm.state
+            self.presenter.send_range(
+                self.endpoints,
+                st.pos.copy(),
+                yaw_from_quat(st.x[:, IX_QUAT : IX_QUAT + 4]),
+                off,
+                t,
+                self._obstacle_time(t),
+            )
+        if self.publisher is None or not self.zenoh_detections:
+            return
         dets = sense(
             self.world,
             self.swarm.state.pos.copy(),
@@ -442,11 +481,18 @@ class SimServer:
             vp.sensing.half_height_m,
             self.sense_noise_m,
         )
-        if self.publisher is None:
-            return
         for i, d in enumerate(dets):
-            if self.commanders[i].obstacle_sensor_off:  # MAV_CMD_INJECT_FAILURE (distance)
+            if off[i]:  # MAV_CMD_INJECT_FAILURE (distance sensor)
                 continue
+            if self._traffic is not None and d.ids.size:  # seen by ADS-B instead
+                keep = ~self._traffic[d.ids]
+                d = dataclasses.replace(
+                    d,
+                    ids=d.ids[keep],
+                    position_m=d.position_m[keep],
+                    semi_axes_m=d.semi_axes_m[keep],
+                    rotation=d.rotation[keep],
+                )
             # Detections carry the companions' ids (0-based vehicle index) and the swarm time
             # of the measurement, the clock the companions' mission time runs on.
             d = dataclasses.replace(d, t_s=self.swarm_time(t))
@@ -949,6 +995,14 @@ def build_arg_parser() -> argparse.ArgumentParser:
     )
     ap.add_argument("--seed", type=int, default=0, help="sensing-noise seed")
     ap.add_argument(
+        "--obstacle-sources",
+        metavar="LIST",
+        help="how the obstacles are presented, comma-separated: zenoh (detections on the "
+        "swarm bus), adsb (ADSB_VEHICLE for obstacles marked traffic), range (OBSTACLE_DISTANCE "
+        "from a 360 degree range sensor on each vehicle); default: the scenario's "
+        "sensing.sources, else zenoh",
+    )
+    ap.add_argument(
         "--no-zenoh", action="store_true", help="do not publish detections on the Zenoh swarm bus"
     )
     ap.add_argument("--zenoh-swarm", default="flowswarm", help="swarm name (key prefix)")
@@ -969,6 +1023,10 @@ def build_arg_parser() -> argparse.ArgumentParser:
 
 def config_from_args(args: argparse.Namespace) -> ServerConfig:
     scenario = load_scenario(args.config) if args.config else None
+    if args.obstacle_sources is not None:
+        if scenario is None:
+            raise ValueError("--obstacle-sources needs --config (a scenario with obstacles)")
+        scenario = with_sources(scenario, args.obstacle_sources)
     return ServerConfig(
         scenario=scenario,
         n_vehicles=args.vehicles,

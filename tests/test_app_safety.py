@@ -34,6 +34,7 @@ class Rig:
         *,
         mission=None,
         safety=None,
+        sensing=None,
         epoch_after_boot_s=EPOCH_AFTER_BOOT_S,
         **cfg,
     ):
@@ -42,6 +43,8 @@ class Rig:
         self.ap.drop_out = cfg.pop("drop_out", 0.0)
         base = load_scenario("single_figure_eight")
         raw = dict(base.raw, mission=mission or MISSION, safety=safety or {})
+        if sensing is not None:
+            raw["sensing"] = sensing
         raw["vehicle"] = base.raw["vehicle"]
         sc = scenario_from_dict(raw, path=base.path)
         if "setpoint_mode" in cfg:
