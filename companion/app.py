@@ -274,6 +274,7 @@ class Companion:
             else cfg.sensor_watch
         )
         self._own_batch_s = -math.inf  # swarm time of the newest own sensor batch
+        self._perception_batches = 0  # batches of sources that are not vehicles
         self._sensor_lost = False
         #: on sensor loss ("hold"): (swarm time, position, velocity) when braking began
         self._hold_here: tuple[float, np.ndarray, np.ndarray] | None = None
@@ -328,6 +329,10 @@ class Companion:
                     wanted=self._sensor_wanted,
                     check_time=True,  # no batch from the future, none stale
                 )
+                # and the sources that are not vehicles (a ground radar, a test obstacle)
+                self.bus.subscribe_detections(
+                    self._on_perception, check_time=True, perception=True
+                )
             self.bus.declare_alive(self.vid)
         self.event(
             "start", fc=cfg.fc, epoch=cfg.epoch_s, scenario=sc.name, setpoint_mode=sc.setpoints.mode
@@ -370,6 +375,17 @@ class Companion:
             self._detections.append(batch)
             if batch.vehicle_id == self.vid:  # the own sensor's heartbeat (empty batches too)
                 self._own_batch_s = max(self._own_batch_s, batch.t_s)
+
+    def _on_perception(self, batch: wire.DetectionBatch) -> None:
+        """A batch of a source that is not a vehicle: its obstacles count where this vehicle's
+        own sensing region reaches (they are checked against it, as the own sensor's are), and
+        it is no heartbeat of the own sensor."""
+        own = dataclasses.replace(batch, vehicle_id=self.vid)
+        with self._lock:
+            if len(self._detections) == DETECTION_QUEUE:
+                self.counters.reject("detections_queue_full")
+            self._detections.append(own)
+        self._perception_batches += 1
 
     def _on_local_report(self, batch: wire.DetectionBatch, heartbeat: bool) -> None:
         """A report of a source on the autopilot link (:class:`LocalSources`), as a batch of
@@ -570,6 +586,7 @@ class Companion:
             ),
             tracker_updates=self._tracker_updates,
             sources=list(self.sc.sensing.sources),
+            perception_batches=self._perception_batches,
             sources_received=dict(self.local_sources.received),
             sources_rejected=dict(self.local_sources.rejected),
         )

@@ -481,10 +481,13 @@ class SwarmBus:
         payload = wire.encode_state_values(vehicle_id=self.vehicle_id, **values)
         self._publisher(self._state_key).put(payload)
 
-    def publish_detections(self, batch: DetectionBatch) -> None:
-        """Publish one sensor batch on the sensing vehicle's detections key."""
+    def publish_detections(self, batch: DetectionBatch, perception: bool = False) -> None:
+        """Publish one sensor batch on the sensing vehicle's detections key (``perception``:
+        on the perception key of the source ``batch.vehicle_id``)."""
         self._check_open()
-        key = wire.detections_key(self.swarm, batch.vehicle_id)
+        key = (wire.perception_key if perception else wire.detections_key)(
+            self.swarm, batch.vehicle_id
+        )
         self._publisher(key).put(wire.encode_detections(batch))
 
     def declare_alive(self, vehicle_id: int | None = None) -> None:
@@ -571,6 +574,7 @@ class SwarmBus:
         include_local: bool = False,
         wanted: Callable[[int], bool] | None = None,
         check_time: bool = False,
+        perception: bool = False,
     ) -> None:
         """``callback(batch)`` (on a zenoh thread) for every valid detection batch: of one
         vehicle's sensor (``vehicle_id``, e.g. this vehicle's simulated sensor), or of all.
@@ -586,18 +590,27 @@ class SwarmBus:
         ``wanted(sensor_id)``, asked before a batch is decoded (the sensor's id is in the key):
         False skips it unparsed and counts it in ``received["detections_skipped"]``. With it a
         companion pays only for the sensors whose detections can reach its own sensing region,
-        not for every vehicle of the swarm."""
+        not for every vehicle of the swarm.
+
+        ``perception``: the batches of the sources that are not vehicles
+        (``flowswarm/<swarm>/perception/<id>/detections``, :func:`companion.wire.perception_key`)
+        instead of the vehicles' sensors; ``vehicle_id`` then names one such source."""
         self._check_open()
-        key = (
-            wire.detections_key_all(self.swarm)
-            if vehicle_id is None
-            else wire.detections_key(self.swarm, vehicle_id)
-        )
+        if perception:
+            key = wire.perception_key(self.swarm, "*" if vehicle_id is None else vehicle_id)
+            parse = wire.parse_perception_key
+        else:
+            key = (
+                wire.detections_key_all(self.swarm)
+                if vehicle_id is None
+                else wire.detections_key(self.swarm, vehicle_id)
+            )
+            parse = wire.parse_detections_key
 
         def on_sample(sample: zenoh.Sample) -> None:
             t0 = time.thread_time()
             try:
-                self._on_detections(sample, callback, wanted, check_time)
+                self._on_detections(sample, callback, wanted, check_time, parse)
             except Exception:
                 self._reject("callback_error", "detections handler")
                 log.exception("bus detections handler")
@@ -612,13 +625,14 @@ class SwarmBus:
         callback: DetectionsCallback,
         wanted: Callable[[int], bool] | None = None,
         check_time: bool = False,
+        parse: Callable[[Any, str], int] = wire.parse_detections_key,
     ) -> None:
         key = str(sample.key_expr)
         if sample.kind != zenoh.SampleKind.PUT:
             self._reject("bad_kind", key)
             return
         try:
-            key_id = wire.parse_detections_key(key, self.swarm)
+            key_id = parse(key, self.swarm)
             if wanted is not None and not wanted(key_id):
                 with self._lock:
                     self._received["detections_skipped"] += 1

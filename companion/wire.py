@@ -724,6 +724,14 @@ def detections_key(swarm: str, vehicle_id: int) -> str:
     return _vehicle_key(swarm, vehicle_id, "detections")
 
 
+def perception_key(swarm: str, source_id: int | str) -> str:
+    """``flowswarm/<swarm>/perception/<id>/detections``: the detections of a source that is not
+    a vehicle of the swarm (a ground radar, a test obstacle); ``source_id`` 0..65534 is the
+    batch's ``vehicle_id`` field. ``"*"``: every source."""
+    sid = source_id if source_id == "*" else str(_vehicle_id(source_id))
+    return f"{_PREFIX}/{validate_swarm(swarm)}/perception/{sid}/detections"
+
+
 def alive_key(swarm: str, vehicle_id: int) -> str:
     """``flowswarm/<swarm>/alive/<id>`` (liveliness token)."""
     return f"{_PREFIX}/{validate_swarm(swarm)}/alive/{_vehicle_id(vehicle_id)}"
@@ -773,6 +781,11 @@ def parse_state_key(key: Any, swarm: str) -> int:
 def parse_detections_key(key: Any, swarm: str) -> int:
     """The vehicle id of a detections key of ``swarm`` (else WireError('bad_key'))."""
     return _parse(key, swarm, "vehicle", "detections")
+
+
+def parse_perception_key(key: Any, swarm: str) -> int:
+    """The source id of a perception key of ``swarm`` (else WireError('bad_key'))."""
+    return _parse(key, swarm, "perception", "detections")
 
 
 def parse_alive_key(key: Any, swarm: str) -> int:

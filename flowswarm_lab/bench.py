@@ -341,6 +341,52 @@ def wire_rows(cfg: BenchConfig) -> list[Row]:
     ]
 
 
+def source_rows(cfg: BenchConfig) -> list[Row]:
+    """The obstacle sources' adapters, per message as received (pymavlink's decoding not
+    included): one ADSB_VEHICLE, and one OBSTACLE_DISTANCE of 72 sectors holding two
+    obstacles (the simulator's range scan of two spheres)."""
+    from pymavlink.dialects.v20 import common as mav
+
+    from companion import frames
+    from companion import obstacle_sources as src
+    from companion.scenario import ObstacleSpec
+    from sim_bridge.sources import SourcePresenter
+    from sim_bridge.world import ObstacleWorld
+
+    g = "obstacle sources"
+    home = frames.MapProjection(47.397742, 8.545594, 488.0)
+    enc = mav.MAVLink(None, 1, 1)
+    world = ObstacleWorld(
+        [
+            ObstacleSpec(f"s{k}", "sphere", np.ones(3), np.eye(3), np.array(p), np.zeros(3),
+                         traffic=True, icao_address=0xABC000 + k)  # fmt: skip
+            for k, p in enumerate(([4.0, 3.0, 0.0], [-2.0, -6.0, 0.5]))
+        ]
+    )
+    pres = SourcePresenter(world, ("adsb", "range"), home, 10.0, 0.05, np.random.default_rng(0))
+
+    def decoded(msg):
+        return mav.MAVLink(None).decode(bytearray(msg.pack(enc)))
+
+    adsb = decoded(enc.adsb_vehicle_encode(*pres.adsb_fields(0.0)[0]))
+    cm = pres.range_distances_cm(np.zeros((1, 3)), np.zeros(1), 0.0)[0]
+    rng_msg = decoded(
+        enc.obstacle_distance_encode(
+            0, mav.MAV_DISTANCE_SENSOR_LASER, cm.tolist(), 5, 20, 1000, 5.0, 0.0,
+            src.MAV_FRAME_BODY_FRD,
+        )
+    )  # fmt: skip
+    acfg, rcfg = src.AdsbConfig(), src.RangeConfig()
+    assert len(src.range_report(rng_msg, np.zeros(3), 0.0, 0.0, rcfg)) == 2
+    return [
+        Row(g, "adsb_report (ADSB_VEHICLE)", "1 aircraft",
+            _time(lambda: src.adsb_report(adsb, home, 0.0, acfg), cfg), UNIT_S),
+        Row(g, "range_report (OBSTACLE_DISTANCE)", "72 sectors, 2 obstacles",
+            _time(lambda: src.range_report(rng_msg, np.zeros(3), 0.0, 0.0, rcfg), cfg),
+            UNIT_S),
+    ]  # fmt: skip
+
+
 def formation_rows(cfg: BenchConfig) -> list[Row]:
     """Algorithm 1 for the whole formation (``formation_command``) on an N-vehicle 3-D lattice
     with a few obstacles in range (``Formation.from_slots`` outside the timed loop)."""
@@ -942,6 +988,7 @@ def _builders(cfg: BenchConfig) -> list[tuple[str, Callable[[], list[Row]]]]:
     out: list[tuple[str, Callable[[], list[Row]]]] = [
         ("guidance kernels", lambda: guidance_rows(cfg)),
         ("wire format", lambda: wire_rows(cfg)),
+        ("obstacle sources", lambda: source_rows(cfg)),
         ("formation_command scaling", lambda: formation_rows(cfg)),
         ("VRB solve", lambda: vrb_rows(cfg)),
         ("slot allocation", lambda: slot_rows(cfg)),

@@ -29,7 +29,7 @@ from companion.guidance.law import Formation
 from companion.guidance.setpoints import SETPOINT_MODES
 from companion.mission import MissionTimeline
 from companion.records import read_ticks, write_atomic
-from companion.scenario import Scenario, load_scenario
+from companion.scenario import Scenario, load_scenario, with_sources
 from flowswarm_lab.metrics import (
     REFORM_THRESHOLD_M,
     encounter_reach_m,
@@ -206,6 +206,8 @@ class Launch:
         speed: float = 1.0,
         companion_args: tuple[str, ...] = (),
         gcs_port: int = 0,
+        obstacle_sources: str | None = None,
+        vehicle_args: dict[int, tuple[str, ...]] | None = None,
     ):
         """``setpoint_modes``: one mode for every companion, or a mode per vehicle id (the
         others fly the scenario's ``setpoints.mode``); None: the scenario's.
@@ -217,7 +219,13 @@ class Launch:
         vehicles at 50 Hz: 45-56 % of a core as peers, 34-37 % through the router).
 
         ``gcs_port``: the simulator's GCS link sends every vehicle to UDP 127.0.0.1 on it (as to
-        QGroundControl on 14550); 0 (default): no GCS link."""
+        QGroundControl on 14550); 0 (default): no GCS link.
+
+        ``obstacle_sources``: ``sensing.sources`` for the simulator and every companion
+        (comma-separated: zenoh, adsb, range); None: the scenario's.
+
+        ``vehicle_args``: more arguments for one companion (vehicle id -> arguments), after
+        ``companion_args`` (e.g. its own ``--obstacle-sources``)."""
         self.gcs_port = int(gcs_port)
         if not (math.isfinite(speed) and 0.0 < speed <= 10.0):
             raise ValueError(f"speed must be in (0, 10], got {speed}")
@@ -225,11 +233,15 @@ class Launch:
         #: it through the autopilots' clock)
         self.speed = float(speed)
         self.extra_companion_args = tuple(companion_args)  # appended to every companion's
+        self.vehicle_args = {int(k): tuple(v) for k, v in (vehicle_args or {}).items()}
         if zenoh not in ("peer", "router"):
             raise ValueError(f"zenoh must be 'peer' or 'router', got {zenoh!r}")
         self.zenoh = zenoh
         self.scenario_path = str(scenario)
         self.sc: Scenario = load_scenario(scenario)
+        self.obstacle_sources = obstacle_sources
+        if obstacle_sources is not None:
+            self.sc = with_sources(self.sc, obstacle_sources)  # checked here, not in 9 logs
         self.out = Path(out_dir)
         self.out.mkdir(parents=True, exist_ok=True)
         self.autopilot = autopilot
@@ -300,6 +312,7 @@ class Launch:
             repr(self._t_launch),
             "--wait-for-clients",
             repr(CLIENT_WAIT_S),
+            *self._sources_args(),
         ]
         self.procs.sim = self._spawn(sim_args, "sim.log")
         for k in range(self.n):
@@ -330,8 +343,15 @@ class Launch:
                 "-v",
             ]
             + (["--setpoint-mode", self.setpoint_modes[k]] if k in self.setpoint_modes else [])
+            + self._sources_args()
             + list(self.extra_companion_args)
+            + list(self.vehicle_args.get(k, ()))
         )
+
+    def _sources_args(self) -> list[str]:
+        if self.obstacle_sources is None:
+            return []
+        return ["--obstacle-sources", self.obstacle_sources]
 
     def start_companion(self, k: int) -> subprocess.Popen:
         p = self._spawn(self.companion_args(k), f"companion_{k}.log")
@@ -626,6 +646,7 @@ def up(args: argparse.Namespace) -> int:
         setpoint_modes=args.setpoint_mode,
         zenoh=args.zenoh,
         speed=speed,
+        obstacle_sources=args.obstacle_sources,
     )
     print(
         f"flowswarm up: {launch.sc.name}, {launch.n} vehicles ({args.autopilot}), MAVLink UDP "
@@ -635,6 +656,11 @@ def up(args: argparse.Namespace) -> int:
         file=sys.stderr,
     )
     print(f"  speed factor {speed:g} ({how})", file=sys.stderr)
+    print(
+        f"  obstacle sources: {', '.join(launch.sc.sensing.sources)}"
+        + ("" if args.obstacle_sources else " (the scenario's)"),
+        file=sys.stderr,
+    )
     tl = launch.timeline
     print(
         f"  mission: take-off at {tl.takeoff_at_s:.0f} s, form up at {tl.offboard_at_s:.0f} s, "
@@ -688,9 +714,25 @@ def main(argv: list[str] | None = None) -> int:
         help="peer: a mesh of the companions and the simulator (default); router: the "
         "simulator's session routes, every companion is its client",
     )
+    p_up.add_argument(
+        "--obstacle-sources",
+        metavar="LIST",
+        help="where obstacles come from, comma-separated: zenoh (the simulator's detections on "
+        "the bus), adsb (obstacles marked traffic as ADSB_VEHICLE), range (OBSTACLE_DISTANCE "
+        "from a 360 degree range sensor); default: the scenario's sensing.sources",
+    )
+    p_obs = sub.add_parser(
+        "publish-obstacle",
+        help="inject a test obstacle into a running swarm (a perception source over Zenoh)",
+    )
+    from flowswarm_lab import publish_obstacle
+
+    publish_obstacle.add_arguments(p_obs)
     args = ap.parse_args(argv)
     if args.cmd == "up":
         return up(args)
+    if args.cmd == "publish-obstacle":
+        return publish_obstacle.run(args, log=lambda s: print(s, file=sys.stderr))
     return 2
 
 

@@ -61,6 +61,7 @@ def fly(
     zenoh: str = "peer",
     speed: float = LIVE_SPEED,
     gcs_port: int = 0,
+    vehicle_args: dict[int, tuple[str, ...]] | None = None,
 ) -> tuple[dict, Launch]:
     """One live run: ``during(launch)`` runs while it flies; every process has ended after."""
     with Launch(
@@ -71,6 +72,7 @@ def fly(
         zenoh=zenoh,
         speed=speed,
         gcs_port=gcs_port,
+        vehicle_args=vehicle_args,
     ) as launch:
         launch.start()
         if during is not None:
