@@ -797,6 +797,7 @@ class Companion:
         return {vid: (pos[j], vel[j]) for j, vid in enumerate(peers)}
 
     def _drain_detections(self, positions: dict[int, np.ndarray]) -> None:
+        self.local_sources.flush()  # this tick's OBSTACLE_DISTANCE_3D points, clustered
         with self._lock:
             batches = list(self._detections)
             self._detections.clear()

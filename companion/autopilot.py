@@ -295,7 +295,9 @@ class AutopilotLink:
     def on_message(self, mtype: str, callback: Callable) -> None:
         """``callback(msg)`` for every ``mtype`` message from the vehicle's system (any of its
         components: an ADS-B receiver or a proximity sensor may have their own), during
-        :meth:`poll`. One that raises is counted in :attr:`callback_errors`."""
+        :meth:`poll`. One that raises is counted in :attr:`callback_errors`. A message outside
+        the common dialect is ``UNKNOWN_<id>``, pymavlink's undecoded frame (``get_msgbuf()``),
+        from any system: its listener checks the frame itself."""
         self._listeners.setdefault(mtype, []).append(callback)
 
     def _fire(self, callback: Callable | None, result: object) -> None:
@@ -364,6 +366,13 @@ class AutopilotLink:
         if self._tlog is not None:
             usec = int(time.time() * 1e6) & ~3
             self._tlog.write(struct.pack(">Q", usec) + msg.get_msgbuf())
+        if mtype.startswith("UNKNOWN_"):  # not in the common dialect: pymavlink's raw frame
+            if (listeners := self._listeners.get(mtype)) is None:
+                self._count("unknown_message")
+                return
+            for cb in listeners:  # the listener checks the frame (CRC, system id) itself
+                self._fire(cb, msg)
+            return
         if msg.get_srcSystem() != self.target_system:
             self._count("other_system")
             return

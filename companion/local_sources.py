@@ -1,5 +1,6 @@
 """The obstacle sources a companion hears on its autopilot link (``sensing.sources``: ``adsb``,
-``range``), bound to the link: each ``ADSB_VEHICLE`` / ``OBSTACLE_DISTANCE`` is converted
+``range``, ``range3d``), bound to the link: each ``ADSB_VEHICLE`` / ``OBSTACLE_DISTANCE`` /
+``OBSTACLE_DISTANCE_3D`` (the points of a tick together) is converted
 (:mod:`companion.obstacle_sources`), counted by source and by reason when dropped, and handed on
 as a detection batch of this vehicle, exactly as the swarm bus's batches are. ADS-B velocities,
 which the batch format does not carry, are kept by track id for the tracker
@@ -24,6 +25,11 @@ from companion.wire import DetectionBatch, WireError
 
 #: An ADS-B velocity older than this (swarm time) is no longer given to the tracker, s.
 ADSB_VELOCITY_MAX_AGE_S = 2.0
+#: OBSTACLE_DISTANCE_3D points taken per tick (the rest: ``range3d_overflow``): clustering
+#: grows with their square.
+MAX_POINTS_PER_TICK = 256
+#: Points not flushed within this (swarm time, s) are dropped unused.
+POINTS_MAX_AGE_S = 0.1
 
 
 class LocalSources:
@@ -40,7 +46,7 @@ class LocalSources:
         now: Callable[[], float],
         deliver: Callable[[DetectionBatch, bool], None],
     ) -> None:
-        self.sources = tuple(s for s in sensing.sources if s in ("adsb", "range"))
+        self.sources = tuple(s for s in sensing.sources if s in ("adsb", "range", "range3d"))
         self._sensing, self._link, self._vid = sensing, link, int(vehicle_id)
         self._projection, self._now, self._deliver = projection, now, deliver
         self.received: Counter = Counter()  # reports per source
@@ -51,6 +57,10 @@ class LocalSources:
             link.on_message("ADSB_VEHICLE", self._on_adsb)
         if "range" in self.sources:
             link.on_message("OBSTACLE_DISTANCE", self._on_range)
+        self._points: list[tuple[np.ndarray, int]] = []  # this tick's OBSTACLE_DISTANCE_3D
+        self._points_t = math.nan
+        if "range3d" in self.sources:
+            link.on_message(f"UNKNOWN_{src.OBSTACLE_DISTANCE_3D_ID}", self._on_point)
 
     def _on_adsb(self, msg) -> None:
         t = self._now()
@@ -82,6 +92,45 @@ class LocalSources:
             self.rejected[report] += 1
             return
         self._hand_on(report, heartbeat=True)
+
+    def _on_point(self, msg) -> None:
+        point = src.decode_obstacle_distance_3d(msg.get_msgbuf())
+        if isinstance(point, str):
+            self.rejected[point] += 1
+            return
+        if point.system_id != self._link.target_system:
+            self.rejected["range3d_other_system"] += 1
+            return
+        st, t = self._link.state, self._now()
+        if not (math.isfinite(t) and st.valid):
+            self.rejected["range3d_no_pose"] += 1
+            return
+        origin = self._link.origin_offset_enu_m  # known once the vehicle's state is valid
+        enu = src.point_enu(point, st.position_m, st.quaternion_wxyz, origin)
+        if isinstance(enu, str):
+            self.rejected[enu] += 1
+            return
+        if self._points and t - self._points_t > POINTS_MAX_AGE_S:
+            self._points = []  # nobody flushed them (guidance is not running): old news
+        if len(self._points) >= MAX_POINTS_PER_TICK:
+            self.rejected["range3d_overflow"] += 1
+            return
+        self._points.append((enu, point.obstacle_id))
+        self._points_t = t
+
+    def flush(self) -> None:
+        """The OBSTACLE_DISTANCE_3D points heard since the last call, clustered into one
+        report (the companion calls it once a tick, before it reads its detections)."""
+        if not self._points:
+            return
+        pts = np.array([p for p, _ in self._points])
+        ids = np.array([i for _, i in self._points])
+        self._points = []
+        centres, radii, track_ids = src.cluster_points(pts, ids, self._sensing.range_sensor)
+        k = len(radii)
+        report = src.Report("range3d", self._points_t, track_ids, centres, radii,
+                            np.full((k, 3), np.nan))  # fmt: skip
+        self._hand_on(report, heartbeat=False)
 
     def _hand_on(self, report: src.Report, heartbeat: bool) -> None:
         k = len(report)

@@ -8,6 +8,12 @@ detections the tracker takes (:class:`Report`), in the swarm's ENU frame, with a
   speed, the validity flags honoured, a protected sphere per aircraft, stale traffic (the
   message's ``tslc``) dropped. The ICAO address is the track id (plus :data:`ADSB_ID_BASE`),
   so an aircraft keeps its track whatever else is seen.
+* ``range3d``: ArduPilot's ``OBSTACLE_DISTANCE_3D``, one obstacle point per message (a depth
+  camera's or a companion's perception, in ``MAV_FRAME_BODY_FRD`` or ``MAV_FRAME_LOCAL_NED``),
+  with an obstacle id when the sender tracks it. The companion speaks MAVLink's common dialect,
+  where pymavlink passes this ArduPilot message on undecoded: :func:`decode_obstacle_distance_3d`
+  checks its CRC and unpacks it. The points of one tick are clustered into spheres (by id, and
+  the anonymous ones by distance), whose velocities the tracker estimates.
 * ``range``: ``OBSTACLE_DISTANCE``, the 72 sectors of distances a 360 degree LiDAR, a depth
   camera driver or the autopilot's own proximity library publishes (PX4 Collision Prevention,
   ArduPilot proximity). Each sector's return is a point on an obstacle's surface in the
@@ -26,18 +32,23 @@ the returned reason). Units SI, angles in radians inside.
 from __future__ import annotations
 
 import math
+import struct
 from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import NDArray
+from pymavlink.generator.mavcrc import x25crc
 
 from companion import frames
+from companion.guidance.rotations import quat_to_dcm
 
 #: Track ids of ADS-B aircraft: the 24-bit ICAO address plus this (clear of the simulator's
 #: obstacle ids, the ghosts' 10_000 + k and the outsiders' 20_000 + k).
 ADSB_ID_BASE = 1 << 30
+#: Track ids of OBSTACLE_DISTANCE_3D obstacles the sender identifies: its id plus this.
+RANGE3D_ID_BASE = 1 << 29
 #: The sources a scenario or the command line can turn on.
-SOURCES = ("zenoh", "adsb", "range")
+SOURCES = ("zenoh", "adsb", "range", "range3d")
 
 # ADSB_FLAGS (MAVLink common)
 ADSB_VALID_COORDS = 1
@@ -321,3 +332,106 @@ def _split(run: list[int], d_m: NDArray, inc_rad: float, max_radius_m: float) ->
 def _mid_bearing(b: NDArray) -> float:
     """The circular mean of bearings (rad)."""
     return float(math.atan2(np.mean(np.sin(b)), np.mean(np.cos(b))))
+
+
+# ------------------------------------------------------------------- OBSTACLE_DISTANCE_3D
+OBSTACLE_DISTANCE_3D_ID = 11037
+OBSTACLE_DISTANCE_3D_CRC_EXTRA = 130
+_OD3D = struct.Struct("<IfffffHBB")  # time_boot_ms, x, y, z, min, max, obstacle_id, type, frame
+
+
+@dataclass(frozen=True)
+class ObstaclePoint:
+    """One ``OBSTACLE_DISTANCE_3D`` as sent: the sender's system id, the point (m) in
+    ``frame``, the sensor's range limits (m) and the obstacle id (``UINT16_MAX``: unknown)."""
+
+    system_id: int
+    frame: int
+    xyz: tuple[float, float, float]
+    min_distance_m: float
+    max_distance_m: float
+    obstacle_id: int
+
+
+def decode_obstacle_distance_3d(frame: bytes) -> ObstaclePoint | str:
+    """A raw MAVLink 2 frame of ``OBSTACLE_DISTANCE_3D``: its checksum verified with the
+    message's CRC_EXTRA and its payload (trailing zeros trimmed by MAVLink 2) unpacked; or
+    the reason it is refused (``range3d_bad_frame``, ``range3d_bad_crc``)."""
+    buf = bytes(frame)
+    if len(buf) < 12 or buf[0] != 0xFD:
+        return "range3d_bad_frame"
+    n = buf[1]
+    if len(buf) < 12 + n or (buf[7] | buf[8] << 8 | buf[9] << 16) != OBSTACLE_DISTANCE_3D_ID:
+        return "range3d_bad_frame"
+    crc = x25crc(buf[1 : 10 + n])
+    crc.accumulate(bytes([OBSTACLE_DISTANCE_3D_CRC_EXTRA]))
+    if crc.crc != (buf[10 + n] | buf[11 + n] << 8) or n > _OD3D.size:
+        return "range3d_bad_crc"
+    _, x, y, z, lo, hi, oid, _, fr = _OD3D.unpack(buf[10 : 10 + n].ljust(_OD3D.size, b"\0"))
+    return ObstaclePoint(buf[5], fr, (x, y, z), lo, hi, oid)
+
+
+def point_enu(
+    p: ObstaclePoint,
+    position_enu_m: NDArray,
+    quat_enu_flu: NDArray,
+    local_origin_enu_m: NDArray,
+) -> NDArray | str:
+    """The point in the swarm's ENU frame, or why it is dropped (``range3d_bad_frame``,
+    ``range3d_bad_value``, ``range3d_out_of_range``): ``MAV_FRAME_BODY_FRD`` is relative to
+    the vehicle (its attitude ``quat_enu_flu``, its position), ``MAV_FRAME_LOCAL_NED`` the
+    vehicle's local frame (its origin ``local_origin_enu_m`` in the swarm frame); the distance
+    from the vehicle must be within the message's min and max."""
+    xyz = np.array(p.xyz, dtype=float)
+    if not (np.all(np.isfinite(xyz)) and math.isfinite(p.min_distance_m + p.max_distance_m)):
+        return "range3d_bad_value"
+    if p.frame == MAV_FRAME_BODY_FRD:
+        rel = quat_to_dcm(np.asarray(quat_enu_flu, float)) @ frames.frd_to_flu(xyz)
+        world = np.asarray(position_enu_m, float) + rel
+    elif p.frame == MAV_FRAME_LOCAL_NED:
+        world = np.asarray(local_origin_enu_m, float) + frames.ned_to_enu(xyz)
+        rel = world - np.asarray(position_enu_m, float)
+    else:
+        return "range3d_bad_frame"
+    d = float(np.linalg.norm(rel))
+    if not p.min_distance_m <= d <= p.max_distance_m:
+        return "range3d_out_of_range"
+    return world
+
+
+def cluster_points(
+    points: NDArray, obstacle_ids: NDArray, cfg: RangeConfig
+) -> tuple[NDArray, NDArray, NDArray]:
+    """Obstacle points (K, 3) into spheres: ``(centres (M, 3), radii (M,), track ids (M,))``.
+    Points sharing a known obstacle id are one obstacle (track id ``RANGE3D_ID_BASE + id``);
+    the others are joined while within ``cluster_gap_m`` of a point of the cluster (anonymous,
+    -1). A sphere is centred on its points' mean, as large as its farthest point plus
+    ``inflation_m``, at least ``min_radius_m``."""
+    points = np.asarray(points, dtype=float).reshape(-1, 3)
+    oid = np.asarray(obstacle_ids, dtype=np.int64).reshape(-1)
+    groups: list[tuple[NDArray, int]] = []
+    for i in np.unique(oid[oid != UINT16_MAX]):
+        groups.append((points[oid == i], RANGE3D_ID_BASE + int(i)))
+    free = points[oid == UINT16_MAX]
+    label = np.full(len(free), -1)
+    for start in range(len(free)):  # single linkage by breadth-first growth
+        if label[start] >= 0:
+            continue
+        label[start] = start
+        queue = [start]
+        while queue:
+            j = queue.pop()
+            near = np.flatnonzero(
+                (label < 0) & (np.linalg.norm(free - free[j], axis=1) <= cfg.cluster_gap_m)
+            )
+            label[near] = start
+            queue.extend(near.tolist())
+    groups += [(free[label == g], -1) for g in np.unique(label)]
+    centres = np.array([g.mean(axis=0) for g, _ in groups]).reshape(-1, 3)
+    radii = np.array(
+        [
+            max(float(np.max(np.linalg.norm(g - c, axis=1))) + cfg.inflation_m, cfg.min_radius_m)
+            for (g, _), c in zip(groups, centres, strict=True)
+        ]
+    )
+    return centres, radii, np.array([i for _, i in groups], dtype=np.int64)

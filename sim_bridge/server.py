@@ -296,6 +296,8 @@ class SimServer:
             self.sense_noise_m,
             self.rng,
         )
+        if "range3d" in sources:
+            log.warning("the simulator presents no OBSTACLE_DISTANCE_3D (range3d): use range")
         #: with ADS-B on, traffic obstacles are reported by ADS-B, not in the Zenoh detections
         self._traffic = self.presenter.traffic if "adsb" in sources else None
         self._next_sense = 0.0

@@ -5,6 +5,7 @@ aircraft's own velocity, a range sensor's returns become tracks and its silence 
 from __future__ import annotations
 
 import numpy as np
+import pytest
 from pymavlink.dialects.v20 import common as mav
 from test_app_safety import MISSION, rig  # noqa: F401  (the fixture)
 
@@ -92,3 +93,29 @@ def test_a_range_sensor_gives_tracks_and_its_silence_is_a_lost_sensor(rig):  # n
     beating = False
     assert r.fly(1.0, until=lambda: r.comp._sensor_lost)
     assert r.events("sensor_lost")
+
+
+def test_obstacle_distance_3d_points_of_a_tick_become_one_obstacle(rig):  # noqa: F811
+    """ArduPilot's OBSTACLE_DISTANCE_3D (not in the common dialect the companion speaks): three
+    points of obstacle 5, 5 m ahead, each tick; one from another system is refused."""
+    from pymavlink.dialects.v20 import ardupilotmega as apm
+
+    r = rig("ardupilot", sensing={**SENSING, "sources": ["range3d"]})
+    enc = apm.MAVLink(None, 1, 1)
+    other = apm.MAVLink(None, 9, 1)
+
+    def points():
+        for dy in (-0.5, 0.0, 0.5):
+            m = enc.obstacle_distance_3d_encode(0, 0, src.MAV_FRAME_BODY_FRD, 5, 5.0, dy, 0.0,
+                                                0.2, 20.0)  # fmt: skip
+            r.ap.sock.sendto(m.pack(enc), r.ap.peer)
+        m = other.obstacle_distance_3d_encode(0, 0, src.MAV_FRAME_BODY_FRD, 6, 5.0, 0, 0, 0.2, 20)
+        r.ap.sock.sendto(m.pack(other), r.ap.peer)
+
+    r.fly_to(MISSION["trajectory_at_s"] + 1.0, each=points)
+    obs = r.comp._obstacles(r.comp.tau())
+    assert obs.ids.tolist() == [src.RANGE3D_ID_BASE + 5]
+    d = np.linalg.norm(obs.position[0] - r.comp.link.state.position_m)
+    assert 4.0 < d < 6.0 and obs.semi_axes[0][0] == pytest.approx(0.7, abs=0.01)
+    assert r.comp.local_sources.rejected["range3d_other_system"] > 50
+    assert r.comp.local_sources.received["range3d"] > 50

@@ -235,3 +235,69 @@ def test_simulated_range_sensor_geometry():
     inside = range_scan(world, np.array([[0.0, 5.0, 0.0]]), np.zeros(1), 0.0,
                         np.random.default_rng(0), 10.0)  # fmt: skip
     assert np.all(inside == 0.0)
+
+
+# ------------------------------------------------------------------- OBSTACLE_DISTANCE_3D
+def od3d_frame(x, y, z, frame=src.MAV_FRAME_BODY_FRD, oid=src.UINT16_MAX, lo=0.2, hi=30.0,
+               sysid=1):  # fmt: skip
+    """ArduPilot's OBSTACLE_DISTANCE_3D as it arrives (packed by its own dialect)."""
+    from pymavlink.dialects.v20 import ardupilotmega as apm
+
+    enc = apm.MAVLink(None, sysid, 1)
+    return bytes(enc.obstacle_distance_3d_encode(0, 0, frame, oid, x, y, z, lo, hi).pack(enc))
+
+
+def test_obstacle_distance_3d_is_decoded_from_the_raw_frame_with_its_crc():
+    p = src.decode_obstacle_distance_3d(od3d_frame(1.5, -2.0, 0.25, oid=7, sysid=3))
+    f32 = float(np.float32(0.2))  # a float on the wire
+    assert p == src.ObstaclePoint(3, src.MAV_FRAME_BODY_FRD, (1.5, -2.0, 0.25), f32, 30.0, 7)
+    # a trailing-zero-trimmed payload (MAVLink 2) still unpacks
+    z = src.decode_obstacle_distance_3d(od3d_frame(0.0, 0.0, 0.0, frame=0, oid=0, lo=0, hi=0))
+    assert z.xyz == (0.0, 0.0, 0.0) and z.frame == 0 and z.obstacle_id == 0
+    good = bytearray(od3d_frame(1.0, 2.0, 3.0))
+    bad = good.copy()
+    bad[14] ^= 0x01  # one bit of the payload
+    assert src.decode_obstacle_distance_3d(bytes(bad)) == "range3d_bad_crc"
+    assert src.decode_obstacle_distance_3d(bytes(good[:-3])) == "range3d_bad_frame"
+    assert src.decode_obstacle_distance_3d(b"\xfe" + bytes(good[1:])) == "range3d_bad_frame"
+    # the common dialect's pymavlink hands it on undecoded, with the raw frame
+    msg = mav.MAVLink(None).parse_char(bytearray(good))
+    assert msg.get_type() == f"UNKNOWN_{src.OBSTACLE_DISTANCE_3D_ID}"
+    assert src.decode_obstacle_distance_3d(msg.get_msgbuf()).xyz == (1.0, 2.0, 3.0)
+
+
+def test_obstacle_distance_3d_frames_and_limits():
+    pose = np.array([10.0, 20.0, 5.0])
+    yaw90 = np.array([math.cos(math.pi / 4), 0.0, 0.0, math.sin(math.pi / 4)])  # nose north
+    ahead = src.decode_obstacle_distance_3d(od3d_frame(3.0, 1.0, -0.5))  # FRD: right, up
+    np.testing.assert_allclose(src.point_enu(ahead, pose, yaw90, np.zeros(3)),
+                               [11.0, 23.0, 5.5], atol=1e-12)  # fmt: skip
+    origin = np.array([100.0, 0.0, 0.0])
+    local = src.decode_obstacle_distance_3d(od3d_frame(23.0, -88.0, -5.0, frame=1))  # NED
+    np.testing.assert_allclose(src.point_enu(local, pose, yaw90, origin), [12.0, 23.0, 5.0])
+    far = src.decode_obstacle_distance_3d(od3d_frame(31.0, 0.0, 0.0))
+    assert src.point_enu(far, pose, yaw90, origin) == "range3d_out_of_range"
+    near = src.decode_obstacle_distance_3d(od3d_frame(0.1, 0.0, 0.0))
+    assert src.point_enu(near, pose, yaw90, origin) == "range3d_out_of_range"
+    other = src.decode_obstacle_distance_3d(od3d_frame(3.0, 0.0, 0.0, frame=8))
+    assert src.point_enu(other, pose, yaw90, origin) == "range3d_bad_frame"
+    nan = src.decode_obstacle_distance_3d(od3d_frame(float("nan"), 0.0, 0.0))
+    assert src.point_enu(nan, pose, yaw90, origin) == "range3d_bad_value"
+
+
+def test_obstacle_points_cluster_by_id_and_by_distance():
+    cfg = src.RangeConfig(cluster_gap_m=1.0, min_radius_m=0.3, inflation_m=0.0)
+    pts = np.array([
+        [0.0, 0.0, 0.0], [0.8, 0.0, 0.0], [1.6, 0.0, 0.0],  # a chain 0.8 m apart: one
+        [10.0, 0.0, 0.0],  # alone: the smallest sphere
+        [5.0, 5.0, 0.0], [5.0, 9.0, 0.0],  # far apart, but one identified obstacle
+    ])  # fmt: skip
+    ids = np.array([src.UINT16_MAX] * 4 + [42, 42])
+    centres, radii, tids = src.cluster_points(pts, ids, cfg)
+    got = {int(t): (c, r) for t, c, r in zip(tids, centres, radii, strict=True) if t >= 0}
+    c42, r42 = got[src.RANGE3D_ID_BASE + 42]
+    np.testing.assert_allclose(c42, [5.0, 7.0, 0.0])
+    assert r42 == pytest.approx(2.0)
+    anon = sorted((float(c[0]), float(r)) for t, c, r in zip(tids, centres, radii, strict=True)
+                  if t < 0)  # fmt: skip
+    assert anon == [pytest.approx((0.8, 0.8)), pytest.approx((10.0, 0.3))]
