@@ -69,6 +69,7 @@ from companion.mavconst import (
     PX4_SUB_AUTO_TAKEOFF,
     mode_name,
 )
+from companion.mavsign import read_key
 from companion.mission import Membership, MissionTimeline, Phase, formation_reference
 from companion.records import TickRecorder
 from companion.scenario import Scenario, load_scenario, with_sources
@@ -193,6 +194,8 @@ class CompanionConfig:
     # Geodetic origin (lat deg, lon deg, alt m AMSL) of the swarm's shared ENU frame: the
     # scenario's frame. Default: PX4 SITL's home, which the built-in simulator also uses.
     home: tuple[float, float, float] = (47.397742, 8.545594, 488.0)
+    #: MAVLink 2 signing key of the autopilot link (32 bytes); None: unsigned
+    signing_key: bytes | None = None
 
 
 @dataclass
@@ -302,6 +305,7 @@ class Companion:
             tlog_path=f"{stem}.tlog",
             swarm_origin=MapProjection(*cfg.home),
             clock=cfg.clock,
+            signing_key=cfg.signing_key,
         )
         self.clock = self.link.autopilot_clock
         # ADS-B traffic and range sensors heard on the autopilot link (sensing.sources)
@@ -1124,6 +1128,13 @@ def build_parser() -> argparse.ArgumentParser:
         "floor make bench measures a companion against",
     )
     ap.add_argument(
+        "--mavlink-signing-key",
+        metavar="FILE",
+        help="MAVLink 2 signing on the autopilot link: sign what is sent, drop what the "
+        "autopilot sends unsigned or signed otherwise (32 bytes or 64 hex digits; make one "
+        "with: python -m companion.mavsign FILE)",
+    )
+    ap.add_argument(
         "--obstacle-sources",
         metavar="LIST",
         help="where obstacles come from, comma-separated: zenoh (the swarm bus's detections), "
@@ -1143,6 +1154,15 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--out", default="runs/companion", help="folder for logs and records")
     ap.add_argument("-v", "--verbose", action="store_true")
     return ap
+
+
+def _signing_key(path: str | None) -> bytes | None:
+    if path is None:
+        return None
+    try:
+        return read_key(path)
+    except (OSError, ValueError) as exc:
+        raise SystemExit(f"flowswarm-companion: {exc}") from exc
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -1185,6 +1205,7 @@ def main(argv: list[str] | None = None) -> int:
         guidance=not args.no_guidance,
         state_rate_hz=args.state_rate,
         home=tuple(float(x) for x in args.home.split(",")),
+        signing_key=_signing_key(args.mavlink_signing_key),
     )
     comp = Companion(cfg)
     signal.signal(signal.SIGTERM, lambda *_: comp.stop())

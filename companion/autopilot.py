@@ -40,7 +40,7 @@ import numpy as np
 os.environ.setdefault("MAVLINK20", "1")
 from pymavlink import mavutil  # noqa: E402
 
-from companion import frames  # noqa: E402
+from companion import frames, mavsign  # noqa: E402
 from companion.clock import AutopilotClock  # noqa: E402
 from companion.guidance.setpoints import SetpointBatch  # noqa: E402
 from companion.mavconst import (  # noqa: E402
@@ -67,6 +67,8 @@ MAV = mavutil.mavlink
 NO_ACK = -1
 #: the tlog is flushed when this long (s, link clock) has passed since the last flush
 TLOG_FLUSH_S = 0.5
+#: the signing link id of the companion's frames (one link per companion process)
+SIGNING_LINK_ID = 1
 #: ArduPilot GUID_OPTIONS bit 3: SET_ATTITUDE_TARGET's thrust field is thrust, not climb rate
 GUID_OPTIONS_THRUST_IS_THRUST = 1 << 3
 
@@ -182,6 +184,7 @@ class AutopilotLink:
         clock: Callable[[], float] = time.monotonic,
         swarm_origin: frames.MapProjection | None = None,
         progress_timeout_s: float = 3.0,
+        signing_key: bytes | None = None,
     ):
         self.connection = connection
         # The swarm's shared ENU frame. PX4 (and the built-in simulator, as PX4 SITL does) puts
@@ -230,6 +233,10 @@ class AutopilotLink:
         )
         if self._tlog is not None:
             self.master.mav.set_send_callback(self._log_sent)
+        #: MAVLink 2 signing (companion.mavsign): with a key, everything sent is signed and a
+        #: frame from the autopilot that is not signed with it is dropped (``signing_<why>``)
+        self.verifier = mavsign.Verifier(signing_key, clock=time.time)
+        mavsign.configure_sender(self.master.mav, signing_key, SIGNING_LINK_ID, time.time)
 
     # --- lifecycle ----------------------------------------------------------------------------
     def close(self) -> None:
@@ -345,6 +352,7 @@ class AutopilotLink:
             n += 1
             self._handle(msg)
         n = max(n, 0)
+        mavsign.keep_timestamp(self.master.mav, time.time)
         self._service_commands()
         self._service_params()
         now = self.clock()
@@ -362,6 +370,9 @@ class AutopilotLink:
         mtype = msg.get_type()
         if mtype == "BAD_DATA":
             self._count("bad_data")
+            return
+        if self.verifier.on and (why := self.verifier.check(msg.get_msgbuf())) is not None:
+            self._count(f"signing_{why}")
             return
         if self._tlog is not None:
             usec = int(time.time() * 1e6) & ~3

@@ -27,6 +27,7 @@ import numpy as np
 
 from companion.guidance.law import Formation
 from companion.guidance.setpoints import SETPOINT_MODES
+from companion.mavsign import read_key
 from companion.mission import MissionTimeline
 from companion.records import read_ticks, write_atomic
 from companion.scenario import Scenario, load_scenario, with_sources
@@ -208,6 +209,7 @@ class Launch:
         gcs_port: int = 0,
         obstacle_sources: str | None = None,
         vehicle_args: dict[int, tuple[str, ...]] | None = None,
+        signing_key_file: str | Path | None = None,
     ):
         """``setpoint_modes``: one mode for every companion, or a mode per vehicle id (the
         others fly the scenario's ``setpoints.mode``); None: the scenario's.
@@ -225,7 +227,10 @@ class Launch:
         (comma-separated: zenoh, adsb, range); None: the scenario's.
 
         ``vehicle_args``: more arguments for one companion (vehicle id -> arguments), after
-        ``companion_args`` (e.g. its own ``--obstacle-sources``)."""
+        ``companion_args`` (e.g. its own ``--obstacle-sources``).
+
+        ``signing_key_file``: MAVLink 2 signing on every autopilot link (the simulator's and
+        every companion's ``--mavlink-signing-key``)."""
         self.gcs_port = int(gcs_port)
         if not (math.isfinite(speed) and 0.0 < speed <= 10.0):
             raise ValueError(f"speed must be in (0, 10], got {speed}")
@@ -234,6 +239,9 @@ class Launch:
         self.speed = float(speed)
         self.extra_companion_args = tuple(companion_args)  # appended to every companion's
         self.vehicle_args = {int(k): tuple(v) for k, v in (vehicle_args or {}).items()}
+        self.signing_key_file = None if signing_key_file is None else str(signing_key_file)
+        if self.signing_key_file is not None:
+            read_key(self.signing_key_file)  # a bad file fails here, not in nine logs
         if zenoh not in ("peer", "router"):
             raise ValueError(f"zenoh must be 'peer' or 'router', got {zenoh!r}")
         self.zenoh = zenoh
@@ -349,9 +357,11 @@ class Launch:
         )
 
     def _sources_args(self) -> list[str]:
-        if self.obstacle_sources is None:
-            return []
-        return ["--obstacle-sources", self.obstacle_sources]
+        """The options the simulator and every companion share."""
+        out = [] if self.obstacle_sources is None else ["--obstacle-sources", self.obstacle_sources]
+        if self.signing_key_file is not None:
+            out += ["--mavlink-signing-key", self.signing_key_file]
+        return out
 
     def start_companion(self, k: int) -> subprocess.Popen:
         p = self._spawn(self.companion_args(k), f"companion_{k}.log")
@@ -647,6 +657,7 @@ def up(args: argparse.Namespace) -> int:
         zenoh=args.zenoh,
         speed=speed,
         obstacle_sources=args.obstacle_sources,
+        signing_key_file=args.mavlink_signing_key,
     )
     print(
         f"flowswarm up: {launch.sc.name}, {launch.n} vehicles ({args.autopilot}), MAVLink UDP "
@@ -720,6 +731,12 @@ def main(argv: list[str] | None = None) -> int:
         help="where obstacles come from, comma-separated: zenoh (the simulator's detections on "
         "the bus), adsb (obstacles marked traffic as ADSB_VEHICLE), range (OBSTACLE_DISTANCE "
         "from a 360 degree range sensor); default: the scenario's sensing.sources",
+    )
+    p_up.add_argument(
+        "--mavlink-signing-key",
+        metavar="FILE",
+        help="MAVLink 2 signing on every autopilot link, the simulator's and the companions' "
+        "(make a key with: python -m companion.mavsign FILE)",
     )
     p_obs = sub.add_parser(
         "publish-obstacle",

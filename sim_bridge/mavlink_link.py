@@ -58,6 +58,7 @@ import math
 import os
 import socket
 import struct
+import time
 from collections import Counter
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -73,6 +74,12 @@ from companion.mavconst import (  # noqa: E402
     px4_main_sub,
 )
 from companion.mavparam import decode_param_value, encode_param_value  # noqa: E402
+from companion.mavsign import (  # noqa: E402
+    UNSIGNED_OK,
+    Verifier,
+    configure_sender,
+    keep_timestamp,
+)
 from sim_bridge.commander import AckResult, Commander, FailureType, FailureUnit  # noqa: E402
 from sim_bridge.flight_stack import (  # noqa: E402
     ControllerSetpoint,
@@ -274,6 +281,7 @@ class VehicleEndpoint:
         params: SimParams,
         sim: VehicleSim,
         stream_rates: dict[str, dict[int, float]] | None = None,
+        signing_key: bytes | None = None,
     ) -> None:
         self.index = index
         self.sysid = index + 1
@@ -329,6 +337,14 @@ class VehicleEndpoint:
         #: MAVLink signal loss injected: every received message but MAV_CMD_INJECT_FAILURE
         #: is dropped (counted in each link's ``stats["rx_blocked"]``).
         self.mavlink_blocked = False
+        #: MAVLink 2 signing (companion.mavsign): with a key every link signs what it sends
+        #: and drops what is not signed with it (but what the autopilot takes unsigned), as
+        #: PX4 with MAV_SIGN_CFG 2 (the simulator has no USB link) and ArduPilot do; one
+        #: stream table for all its links. SETUP_SIGNING (signed, or while signing is off)
+        #: replaces the key, all zeros turns signing off.
+        self.verifier = Verifier(signing_key, UNSIGNED_OK[self.flavour], clock=time.time)
+        self._handlers[MAV.MAVLINK_MSG_ID_SETUP_SIGNING] = self._on_setup_signing
+        self._links_made = 0
 
     # --- links ---------------------------------------------------------------------------
     def add_udp_link(
@@ -400,6 +416,9 @@ class VehicleEndpoint:
         if link.cut or (self.mavlink_blocked and not self._is_inject_failure(msg)):
             link.stats["rx_blocked"] += 1
             return
+        if self.verifier.on and (why := self.verifier.check(msg.get_msgbuf())) is not None:
+            link.reject(f"signing_{why}", msg.get_type())
+            return
         h = self._handlers.get(msg.get_msgId())
         if h is None:
             link.stats["rx_unhandled"] += 1
@@ -409,6 +428,24 @@ class VehicleEndpoint:
         except Exception as exc:  # noqa: BLE001 - the boundary: bad input never stops the sim
             link.reject("handler_error", f"{msg.get_type()}: {exc}")
             log.exception("vehicle %d: error handling %s", self.sysid, msg.get_type())
+
+    def next_link_id(self) -> int:
+        """The signing link id of a new link (its order among the vehicle's links)."""
+        self._links_made += 1
+        return (self._links_made - 1) & 0xFF
+
+    def _on_setup_signing(self, link: Link, msg: Any) -> None:
+        if not self._for_me(msg.target_system, msg.target_component):
+            return
+        key = bytes(msg.secret_key)
+        self.verifier.set_key(key)
+        for lk in self.links:
+            lk.sign_with(self.verifier.key, msg.initial_timestamp)
+        state = "on" if self.verifier.on else "off"
+        log.warning("vehicle %d: MAVLink signing %s (SETUP_SIGNING on %s)", self.sysid, state,
+                    link.name)  # fmt: skip
+        link.statustext(f"MAVLink signing {state}", SEVERITY_WARNING if not self.verifier.on
+                        else 6)  # fmt: skip
 
     def _for_me(self, target_system: int, target_component: int | None = None) -> bool:
         if target_system not in (0, self.sysid):
@@ -863,7 +900,15 @@ class Link:
         #: MAVLink signal loss of this link injected (MAV_CMD_INJECT_FAILURE, instance >= 1):
         #: nothing is received or sent (counted in ``stats["rx_blocked"]`` / ``["tx_blocked"]``)
         self.cut = False
+        self.link_id = endpoint.next_link_id()
+        self.sign_with(endpoint.verifier.key)
         self.sock: socket.socket
+
+    def sign_with(self, key: bytes | None, initial_timestamp: int = 0) -> None:
+        """Sign what this link sends with ``key`` (None: unsigned)."""
+        configure_sender(self.mav, key, self.link_id, time.time)
+        if key is not None:
+            self.mav.signing.timestamp = max(self.mav.signing.timestamp, int(initial_timestamp))
 
     # --- output --------------------------------------------------------------------------
     def write(self, buf: bytes) -> None:
@@ -930,6 +975,7 @@ class Link:
     # --- streams -------------------------------------------------------------------------
     def service(self, t_s: float) -> None:
         """Queue every stream due at ``t_s`` and a burst of a pending parameter list."""
+        keep_timestamp(self.mav, time.time)
         if t_s >= self._next_any - 1e-9:
             snap = None
             nxt = math.inf

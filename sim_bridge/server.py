@@ -108,6 +108,7 @@ import numpy as np
 
 from companion import frames
 from companion.config import VehicleParams, load_vehicle
+from companion.mavsign import read_key
 from companion.scenario import Scenario, load_scenario, with_sources
 from sim_bridge.commander import Commander
 from sim_bridge.contacts import Collision, ContactMonitor
@@ -187,7 +188,7 @@ class ServerConfig:
     n_vehicles: int | None = None
     autopilot: str = "px4"
     remote_host: str = "127.0.0.1"
-    bind_host: str = "0.0.0.0"
+    bind_host: str = "127.0.0.1"
     base_port: int = 14540
     api_local_port_base: int = 14580
     gcs_port: int = 14550
@@ -217,6 +218,8 @@ class ServerConfig:
     #: API/TCP (onboard) link stream rates, message name -> Hz (0: off), over PX4's defaults.
     stream_rates: dict[str, float] = field(default_factory=dict)
     out_dir: Path | None = None
+    #: MAVLink 2 signing key (32 bytes) of every vehicle's links; None: unsigned
+    signing_key: bytes | None = None
 
 
 class SimServer:
@@ -338,7 +341,9 @@ class SimServer:
     def _make_endpoint(self, i: int) -> VehicleEndpoint:
         cfg = self.config
         rates = {"onboard": {STREAM_IDS[k]: float(v) for k, v in cfg.stream_rates.items()}}
-        ep = VehicleEndpoint(i, self.commanders[i], self.params[i], self, rates)
+        ep = VehicleEndpoint(
+            i, self.commanders[i], self.params[i], self, rates, signing_key=cfg.signing_key
+        )
 
         def local(base: int) -> int:
             return 0 if base == 0 else base + i
@@ -908,7 +913,18 @@ def build_arg_parser() -> argparse.ArgumentParser:
         help="also listen for TCP clients on (base+i) (tcpin)",
     )
     ap.add_argument("--remote-host", default="127.0.0.1", help="where the UDP links send")
-    ap.add_argument("--bind", default="0.0.0.0", help="local address the links bind")
+    ap.add_argument(
+        "--bind",
+        default="127.0.0.1",
+        help="local address the MAVLink links bind (default 127.0.0.1: this computer only; "
+        "0.0.0.0 or an interface's address opens them to the network)",
+    )
+    ap.add_argument(
+        "--mavlink-signing-key",
+        metavar="FILE",
+        help="MAVLink 2 signing: sign every frame and drop what is not signed with this key "
+        "(32 bytes or 64 hex digits; make one with: python -m companion.mavsign FILE)",
+    )
     ap.add_argument(
         "--speed",
         type=float,
@@ -1055,6 +1071,7 @@ def config_from_args(args: argparse.Namespace) -> ServerConfig:
         params=dict(args.param),
         stream_rates=dict(args.stream),
         out_dir=args.out,
+        signing_key=read_key(args.mavlink_signing_key) if args.mavlink_signing_key else None,
     )
 
 

@@ -521,5 +521,16 @@ def _raw_frame(mav: MAV.MAVLink, msg_id: int, crc_extra: int, payload: bytes) ->
         msg_id & 0xFFFF,
         msg_id >> 16,
     )
+    signing = mav.signing
+    if signing.sign_outgoing:  # as pymavlink signs what it packs (companion.mavsign)
+        header = header[:2] + bytes([0x01]) + header[3:]
     crc = x25crc(header[1:] + body + bytes([crc_extra])).crc
-    return header + body + struct.pack("<H", crc)
+    frame = header + body + struct.pack("<H", crc)
+    if signing.sign_outgoing:
+        from companion.mavsign import signature
+
+        ts = signing.timestamp  # then counted up, as pymavlink's sign_packet does
+        signing.timestamp += 1
+        frame += bytes([signing.link_id]) + ts.to_bytes(6, "little")
+        frame += signature(signing.secret_key, frame[:-7], signing.link_id, ts)
+    return frame

@@ -62,6 +62,7 @@ def fly(
     speed: float = LIVE_SPEED,
     gcs_port: int = 0,
     vehicle_args: dict[int, tuple[str, ...]] | None = None,
+    signing_key_file: Path | None = None,
 ) -> tuple[dict, Launch]:
     """One live run: ``during(launch)`` runs while it flies; every process has ended after."""
     with Launch(
@@ -73,6 +74,7 @@ def fly(
         speed=speed,
         gcs_port=gcs_port,
         vehicle_args=vehicle_args,
+        signing_key_file=signing_key_file,
     ) as launch:
         launch.start()
         if during is not None:

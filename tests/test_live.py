@@ -35,7 +35,7 @@ from live_flights import (
     scenario,
 )
 
-from companion import wire
+from companion import mavsign, wire
 from companion.guidance.setpoints import SETPOINT_MODES
 from companion.records import read_ticks
 from flowswarm_lab.launcher import Launch
@@ -57,9 +57,12 @@ def test_single_vehicle_figure_eight(tmp_path, autopilot, speed):
     """The paper's single quadcopter live: behind PX4 at half of real time, behind ArduPilot
     at twice real time. Both agree with the batch run of the same file (the trajectory phase,
     where the obstacles are met, does not depend on the flavour), so with each other: the
-    companion flies on the simulator's clock whatever its speed, a factor of 4 apart here."""
+    companion flies on the simulator's clock whatever its speed, a factor of 4 apart here.
+    The autopilot link is MAVLink 2 signed, both ways."""
     path = scenario(tmp_path, "single_figure_eight", duration_s=42.0, mission=FAST_SINGLE)
-    res, _ = fly(path, tmp_path / "run", autopilot, speed=speed)
+    key = tmp_path / "swarm.key"
+    mavsign.write_new_key(key)
+    res, _ = fly(path, tmp_path / "run", autopilot, speed=speed, signing_key_file=key)
     assert res["mission_completed"], res
     assert res["collisions"] == 0, res["collision_events"]
     # both obstacles met (the moving one at t ~ 37.5 s of the trajectory), both cleared;
@@ -81,6 +84,17 @@ def test_single_vehicle_figure_eight(tmp_path, autopilot, speed):
         types.add(msg.get_type())
     assert {"HEARTBEAT", "LOCAL_POSITION_NED", "COMMAND_ACK"} <= types
     assert "SET_POSITION_TARGET_LOCAL_NED" in types  # what we sent is in the log too
+    # signed both ways: the companion refused nothing, and every frame in the log carries
+    # a signature that checks with the key (the autopilot's and the companion's own)
+    stop = [e for e in events(run, 0) if e["event"] == "stop"][-1]
+    assert not any(k.startswith("signing") for k in stop["link_rejected"]), stop
+    check = mavsign.Verifier(mavsign.read_key(key), clock=lambda: 0.0)  # (read later)
+    log = mavutil.mavlink_connection(str(run / "vehicle_0.tlog"))
+    n = 0
+    while (msg := log.recv_match()) is not None:
+        n += 1
+        assert check.check(msg.get_msgbuf()) is None, (msg, check.rejected)
+    assert n > 1000
     kinds = [e["event"] for e in events(run, 0)]
     assert kinds[0] == "start" and "landed" in kinds and kinds[-1] == "stop"
     ticks = read_ticks(run / "vehicle_0")

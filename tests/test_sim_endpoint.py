@@ -67,12 +67,14 @@ class Vehicle:
     """One simulated vehicle behind its endpoint: :meth:`run` steps the commander (50 Hz), the
     physics (1 kHz) and the endpoint's streams; :meth:`send` is a client (sysid 255)."""
 
-    def __init__(self, flavour: str = "px4", overrides: dict | None = None) -> None:
+    def __init__(
+        self, flavour: str = "px4", overrides: dict | None = None, signing_key=None
+    ) -> None:
         self.params = SimParams(flavour, overrides)
         self.cmd = Commander(self.params)
         self.swarm = Swarm(load_vehicle(), n=1, gains=gains_from_params(self.params))
         self.builder = tl.SnapshotBuilder(frames.MapProjection(*DEFAULT_HOME), np.zeros((1, 3)))
-        self.ep = ml.VehicleEndpoint(0, self.cmd, self.params, self)
+        self.ep = ml.VehicleEndpoint(0, self.cmd, self.params, self, signing_key=signing_key)
         self.link = MemoryLink(self.ep)
         self.ep.links.append(self.link)
         self.client = mav2.MAVLink(None, 255, 190)
