@@ -20,6 +20,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import yaml
 from live_flights import (
     FAST,
     FAST_SINGLE,
@@ -36,6 +37,7 @@ from live_flights import (
 )
 
 from companion import mavsign, wire
+from companion.config import CONFIG_DIR
 from companion.guidance.setpoints import SETPOINT_MODES
 from companion.records import read_ticks
 from flowswarm_lab.launcher import Launch
@@ -133,14 +135,24 @@ FORGED = 3
 def test_table_3_delta_live_every_setpoint_mode(tmp_path):
     """Table 3 live, with vehicles k and k + 4 in the k-th setpoint mode: every mode flies the
     paper's scenario against the sim over MAVLink (the batch twin is tests/test_setpoints.py).
-    The swarm talks through the simulator's Zenoh router here (``flowswarm up --zenoh
+    The obstacles are seen through the sources real vehicles have, not the simulator's Zenoh
+    detections: both are ADS-B traffic, which the simulator reports as ADSB_VEHICLE, and every
+    vehicle carries a 360 degree range sensor (OBSTACLE_DISTANCE); vehicles 0-3 take obstacles
+    from ADS-B only, 4-7 from their range sensor only, so every setpoint mode flies with each
+    source. The swarm talks through the simulator's Zenoh router here (``flowswarm up --zenoh
     router``: every companion a client); the kill test flies the default peer mesh. Into the
     climb-out a participant of the open network publishes forged states of vehicle 3 (stamped
     an hour ahead, a replay, the largest sequence number): each peer rejects and counts them,
     and vehicle 3 stays a member."""
     # 40 s of trajectory: the encounter ends at about 22 s, re-formed about 9 s later, and the
     # "after" figure is the last 5 s before landing
-    path = scenario(tmp_path, "paper_delta_obstacles", mission=FAST, duration_s=40.0)
+    raw = yaml.safe_load((CONFIG_DIR / "paper_delta_obstacles.yaml").read_text())
+    obstacles = [dict(o, traffic=True) for o in raw["obstacles"]]
+    # an aircraft of radius 1 m protected by a 1 m margin (the default 4 m sphere is for real
+    # traffic; with it the ADS-B half of the delta gives way by 7 m and re-forms in 14 s)
+    sensing = dict(raw["sensing"], sources=["adsb", "range"], adsb={"radius_m": 2.0})
+    path = scenario(tmp_path, "paper_delta_obstacles", mission=FAST, duration_s=40.0,
+                    obstacles=obstacles, sensing=sensing)  # fmt: skip
     out = tmp_path / "run"
     forged: list[str] = []
 
@@ -165,7 +177,10 @@ def test_table_3_delta_live_every_setpoint_mode(tmp_path):
         finally:
             obs.close()
 
-    res, _ = fly(path, out, during=forge, setpoint_modes=MIXED_MODES, zenoh="router")
+    per_vehicle = {k: ("--obstacle-sources", "adsb") for k in ADSB_HALF}
+    per_vehicle |= {k: ("--obstacle-sources", "range") for k in RANGE_HALF}
+    res, _ = fly(path, out, during=forge, setpoint_modes=MIXED_MODES, zenoh="router",
+                 vehicle_args=per_vehicle)  # fmt: skip
     from pymavlink import mavutil
 
     assert forged == ["done"]
@@ -203,6 +218,40 @@ def test_table_3_delta_live_every_setpoint_mode(tmp_path):
     # make demo flies it, 0.005 m)
     assert res["formation_rms_after_max_m"] < REFORM_THRESHOLD_M, res
     assert res["reform_time_s"] is not None, res
+    _each_source_was_used_and_kept_its_margin(out)
+
+
+#: The halves of the Table 3 flight by obstacle source.
+ADSB_HALF, RANGE_HALF = (0, 1, 2, 3), (4, 5, 6, 7)
+
+
+def _each_source_was_used_and_kept_its_margin(out: Path) -> None:
+    for k in range(8):
+        stop = [e for e in events(out, k) if e["event"] == "stop"][-1]
+        mine = "adsb" if k in ADSB_HALF else "range"
+        assert stop["sources"] == [mine], (k, stop["sources"])
+        assert set(stop["sources_received"]) == {mine}, (k, stop)
+        # ADS-B at 2 Hz per aircraft, the range sensor at the sensing rate (20 Hz)
+        assert stop["sources_received"][mine] > (100 if mine == "adsb" else 1000), (k, stop)
+        # nothing dropped but what came before the vehicle's clock and pose were known
+        assert set(stop["sources_rejected"]) <= {"range_no_pose", "adsb_no_clock"}, (k, stop)
+        assert stop["bus_received"]["detections"] == 0  # no Zenoh detections subscribed
+    clear = surface_clearance(out)
+    # Both halves met the obstacles (each has a vehicle within 6 m of a surface) and kept
+    # their margins: the ADS-B half a 2 m sphere around an aircraft of radius 1 m, so about
+    # 1 m off its surface; the range half the spheres its sensor measures.
+    assert clear[list(ADSB_HALF)].min() < 6.0 and clear[list(RANGE_HALF)].min() < 6.0, clear
+    assert clear[list(ADSB_HALF)].min() > 0.5, clear
+    assert clear[list(RANGE_HALF)].min() > 0.3, clear
+
+
+def surface_clearance(out: Path) -> np.ndarray:
+    """Each vehicle's smallest distance (m) from its centre to an obstacle's surface over the
+    whole flight, from the simulator's ground truth (spheres)."""
+    z = np.load(out / "sim_run.npz")
+    p, o = z["position_enu_m"], z["obstacle_position_enu_m"]
+    d = np.linalg.norm(p[:, :, None, :] - o[:, None, :, :], axis=-1)
+    return (d - z["obstacle_semi_axes_m"][None, None, :, 0]).min(axis=(0, 2))
 
 
 #: The kill test's pyramid of five at the 8-vehicle flights' load (speed x vehicles).
