@@ -48,6 +48,7 @@ from pathlib import Path
 import numpy as np
 
 from companion import wire
+from companion.acl import add_security_arguments, security_kwargs
 from companion.authority import Authority, ModeKind, Observation, Transition, VehicleAuthority
 from companion.autopilot import GUID_OPTIONS_THRUST_IS_THRUST, AutopilotLink, LinkError
 from companion.bus import BusConfig, SwarmBus
@@ -1107,12 +1108,7 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--zenoh-mode", default="peer", choices=("peer", "client"))
     ap.add_argument("--zenoh-listen", action="append", default=[], help="endpoint to listen on")
     ap.add_argument("--zenoh-connect", action="append", default=[], help="endpoint to connect to")
-    ap.add_argument("--zenoh-tls-root-ca", help="PEM file: CA that signs the swarm's certificates")
-    ap.add_argument("--zenoh-tls-cert", help="PEM file: this companion's certificate (tls/ links)")
-    ap.add_argument("--zenoh-tls-key", help="PEM file: the private key of --zenoh-tls-cert")
-    ap.add_argument(
-        "--zenoh-tls-mutual", action="store_true", help="mutual TLS: present and require certs"
-    )
+    add_security_arguments(ap)
     ap.add_argument("--no-zenoh", action="store_true", help="fly alone, without the swarm bus")
     ap.add_argument(
         "--state-rate",
@@ -1187,10 +1183,7 @@ def main(argv: list[str] | None = None) -> int:
                 mode=args.zenoh_mode,
                 listen=tuple(args.zenoh_listen),
                 connect=tuple(args.zenoh_connect),
-                tls_root_ca=args.zenoh_tls_root_ca,
-                tls_cert=args.zenoh_tls_cert,
-                tls_key=args.zenoh_tls_key,
-                tls_mutual=args.zenoh_tls_mutual,
+                **security_kwargs(args, args.swarm, sc.n_vehicles),
             )
         except ValueError as exc:
             raise SystemExit(f"flowswarm-companion: {exc}") from exc

@@ -94,6 +94,8 @@ class BusConfig:
         tls_root_ca, tls_cert, tls_key: PEM file paths for ``tls/`` endpoints (the certificate
             and key serve both listening and connecting).
         tls_mutual: require and present client certificates (mutual TLS).
+        access_control: Zenoh's ``access_control`` section, applied to what arrives on this
+            session's links (:func:`companion.acl.swarm_access_control`); None: none.
         extra: more zenoh config entries, key path -> JSON5 text, inserted last.
     """
 
@@ -111,6 +113,7 @@ class BusConfig:
     tls_cert: str | None = None
     tls_key: str | None = None
     tls_mutual: bool = False
+    access_control: dict | None = None
     extra: dict[str, str] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
@@ -172,6 +175,8 @@ class BusConfig:
             ]
         if self.tls_mutual:
             out.append(("transport/link/tls/enable_mtls", "true"))
+        if self.access_control is not None:
+            out.append(("access_control", j(self.access_control)))
         out += list(self.extra.items())
         return out
 

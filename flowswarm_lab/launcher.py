@@ -25,6 +25,7 @@ from pathlib import Path
 
 import numpy as np
 
+from companion.acl import SIMULATOR_CN, vehicle_cn
 from companion.guidance.law import Formation
 from companion.guidance.setpoints import SETPOINT_MODES
 from companion.mavsign import read_key
@@ -210,6 +211,7 @@ class Launch:
         obstacle_sources: str | None = None,
         vehicle_args: dict[int, tuple[str, ...]] | None = None,
         signing_key_file: str | Path | None = None,
+        secure: bool = False,
     ):
         """``setpoint_modes``: one mode for every companion, or a mode per vehicle id (the
         others fly the scenario's ``setpoints.mode``); None: the scenario's.
@@ -230,7 +232,11 @@ class Launch:
         ``companion_args`` (e.g. its own ``--obstacle-sources``).
 
         ``signing_key_file``: MAVLink 2 signing on every autopilot link (the simulator's and
-        every companion's ``--mavlink-signing-key``)."""
+        every companion's ``--mavlink-signing-key``).
+
+        ``secure``: the swarm's Zenoh network with mutual TLS and access control
+        (:mod:`companion.acl`): credentials made for this run in ``<out>/credentials``, every
+        endpoint ``tls/``, every session applying the swarm's access control."""
         self.gcs_port = int(gcs_port)
         if not (math.isfinite(speed) and 0.0 < speed <= 10.0):
             raise ValueError(f"speed must be in (0, 10], got {speed}")
@@ -255,7 +261,10 @@ class Launch:
         self.autopilot = autopilot
         self.n = self.sc.n_vehicles
         self.base_port = base_port or free_udp_block(self.n)
-        self.sim_zenoh = f"tcp/127.0.0.1:{free_tcp_port()}"
+        self.secure = bool(secure)
+        self._proto = "tls" if self.secure else "tcp"
+        self.sim_zenoh = f"{self._proto}/127.0.0.1:{free_tcp_port()}"
+        self.credentials: dict[str, dict[str, str]] = {}
         self.timeline = MissionTimeline.from_dict(self.sc.raw.get("mission"), self.sc.duration_s)
         # The simulator holds its clock until every companion has said hello (a companion
         # spends about 2 CPU-s starting: imports, kernels, Zenoh; N of them take N s or more
@@ -283,6 +292,10 @@ class Launch:
 
     def start(self) -> None:
         clear_run(self.out)
+        if self.secure:
+            from flowswarm_lab.credentials import make_credentials, swarm_names
+
+            self.credentials = make_credentials(self.out / "credentials", swarm_names(self.n))
         warm_up_kernel()
         # The epoch is on the swarm clock (the simulator's, started at about this instant and
         # running at ``speed``): the margin is wall time for the processes to start.
@@ -321,6 +334,7 @@ class Launch:
             "--wait-for-clients",
             repr(CLIENT_WAIT_S),
             *self._sources_args(),
+            *self._security_args(SIMULATOR_CN),
         ]
         self.procs.sim = self._spawn(sim_args, "sim.log")
         for k in range(self.n):
@@ -342,8 +356,9 @@ class Launch:
                 *(
                     ["--zenoh-mode", "client"]
                     if self.zenoh == "router"
-                    else ["--zenoh-listen", f"tcp/127.0.0.1:{free_tcp_port()}"]
+                    else ["--zenoh-listen", f"{self._proto}/127.0.0.1:{free_tcp_port()}"]
                 ),
+                *self._security_args(vehicle_cn(k)),
                 "--zenoh-connect",
                 self.sim_zenoh,
                 "--out",
@@ -355,6 +370,16 @@ class Launch:
             + list(self.extra_companion_args)
             + list(self.vehicle_args.get(k, ()))
         )
+
+    def _security_args(self, name: str) -> list[str]:
+        """Mutual TLS with ``name``'s certificate and the swarm's access control (secure)."""
+        if not self.secure:
+            return []
+        c = self.credentials[name]
+        return [
+            "--zenoh-tls-root-ca", c["tls_root_ca"], "--zenoh-tls-cert", c["tls_cert"],
+            "--zenoh-tls-key", c["tls_key"], "--zenoh-tls-mutual", "--zenoh-access-control",
+        ]  # fmt: skip
 
     def _sources_args(self) -> list[str]:
         """The options the simulator and every companion share."""
@@ -658,6 +683,7 @@ def up(args: argparse.Namespace) -> int:
         speed=speed,
         obstacle_sources=args.obstacle_sources,
         signing_key_file=args.mavlink_signing_key,
+        secure=args.secure,
     )
     print(
         f"flowswarm up: {launch.sc.name}, {launch.n} vehicles ({args.autopilot}), MAVLink UDP "
@@ -738,6 +764,18 @@ def main(argv: list[str] | None = None) -> int:
         help="MAVLink 2 signing on every autopilot link, the simulator's and the companions' "
         "(make a key with: python -m companion.mavsign FILE)",
     )
+    p_up.add_argument(
+        "--secure",
+        action="store_true",
+        help="the swarm's Zenoh network with mutual TLS and access control: credentials made "
+        "for the run (<out>/credentials), each vehicle allowed to publish only its own keys",
+    )
+    p_cred = sub.add_parser(
+        "credentials", help="make a swarm's TLS credentials (a CA, a certificate per vehicle)"
+    )
+    from flowswarm_lab import credentials
+
+    credentials.add_arguments(p_cred)
     p_obs = sub.add_parser(
         "publish-obstacle",
         help="inject a test obstacle into a running swarm (a perception source over Zenoh)",
@@ -748,6 +786,8 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     if args.cmd == "up":
         return up(args)
+    if args.cmd == "credentials":
+        return credentials.run(args)
     if args.cmd == "publish-obstacle":
         return publish_obstacle.run(args, log=lambda s: print(s, file=sys.stderr))
     return 2

@@ -107,6 +107,7 @@ from typing import Protocol
 import numpy as np
 
 from companion import frames
+from companion.acl import add_security_arguments, security_kwargs
 from companion.config import VehicleParams, load_vehicle
 from companion.mavsign import read_key
 from companion.scenario import Scenario, load_scenario, with_sources
@@ -151,6 +152,7 @@ class ZenohDetectionPublisher:
         listen: Sequence[str] = (),
         connect: Sequence[str] = (),
         multicast: bool = False,
+        security: dict | None = None,
     ) -> None:
         from companion.bus import BusConfig, SwarmBus
         from companion.wire import DetectionBatch
@@ -163,6 +165,7 @@ class ZenohDetectionPublisher:
                 listen=tuple(listen),
                 connect=tuple(connect),
                 multicast_scouting=multicast,
+                **(security or {}),
             )
         )
         self.errors = 0
@@ -1035,6 +1038,7 @@ def build_arg_parser() -> argparse.ArgumentParser:
     )
     ap.add_argument("--zenoh-connect", action="append", default=[], metavar="ENDPOINT")
     ap.add_argument("--zenoh-multicast", action="store_true", help="zenoh multicast scouting")
+    add_security_arguments(ap)
     ap.add_argument("-v", "--verbose", action="store_true")
     return ap
 
@@ -1083,9 +1087,15 @@ def _make_publisher(args: argparse.Namespace) -> DetectionPublisher | None:
         listen = (
             [] if (args.zenoh_connect or args.zenoh_mode == "client") else ["tcp/127.0.0.1:7447"]
         )
+    n = args.vehicles or (load_scenario(args.config).n_vehicles if args.config else 1)
     try:
         return ZenohDetectionPublisher(
-            args.zenoh_swarm, args.zenoh_mode, listen, args.zenoh_connect, args.zenoh_multicast
+            args.zenoh_swarm,
+            args.zenoh_mode,
+            listen,
+            args.zenoh_connect,
+            args.zenoh_multicast,
+            security=security_kwargs(args, args.zenoh_swarm, n),
         )
     except ImportError as exc:
         log.warning("zenoh bus not available (%s): detections not published", exc)

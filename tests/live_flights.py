@@ -63,6 +63,7 @@ def fly(
     gcs_port: int = 0,
     vehicle_args: dict[int, tuple[str, ...]] | None = None,
     signing_key_file: Path | None = None,
+    secure: bool = False,
 ) -> tuple[dict, Launch]:
     """One live run: ``during(launch)`` runs while it flies; every process has ended after."""
     with Launch(
@@ -75,6 +76,7 @@ def fly(
         gcs_port=gcs_port,
         vehicle_args=vehicle_args,
         signing_key_file=signing_key_file,
+        secure=secure,
     ) as launch:
         launch.start()
         if during is not None:

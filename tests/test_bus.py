@@ -383,59 +383,11 @@ def test_client_started_before_its_router_then_talks_through_it(bus_factory):
 
 
 def _private_ca(tmp_path) -> dict[str, str]:
-    """A private CA and a vehicle certificate it signed (EC P-256, one day, for 127.0.0.1 and
-    localhost, server and client use), as PEM files: the bus's TLS settings."""
-    import datetime
-    import ipaddress
+    """A private CA and a vehicle certificate it signed (``flowswarm credentials``' own):
+    the bus's TLS settings."""
+    from flowswarm_lab.credentials import make_credentials
 
-    from cryptography import x509
-    from cryptography.hazmat.primitives import hashes, serialization
-    from cryptography.hazmat.primitives.asymmetric import ec
-    from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID
-
-    now = datetime.datetime.now(datetime.UTC)
-
-    def name(cn: str) -> x509.Name:
-        return x509.Name([x509.NameAttribute(NameOID.COMMON_NAME, cn)])
-
-    def signed(subject, key, issuer, issuer_key, extensions) -> x509.Certificate:
-        b = x509.CertificateBuilder().subject_name(name(subject)).issuer_name(name(issuer))
-        b = b.public_key(key.public_key()).serial_number(x509.random_serial_number())
-        b = b.not_valid_before(now - datetime.timedelta(minutes=5))
-        b = b.not_valid_after(now + datetime.timedelta(days=1))
-        for ext, critical in extensions:
-            b = b.add_extension(ext, critical=critical)
-        return b.sign(issuer_key, hashes.SHA256())
-
-    ca_key, key = ec.generate_private_key(ec.SECP256R1()), ec.generate_private_key(ec.SECP256R1())
-    ca = signed("test-ca", ca_key, "test-ca", ca_key, [(x509.BasicConstraints(True, None), True)])
-    alt = [x509.IPAddress(ipaddress.ip_address("127.0.0.1")), x509.DNSName("localhost")]
-    usage = [ExtendedKeyUsageOID.SERVER_AUTH, ExtendedKeyUsageOID.CLIENT_AUTH]
-    cert = signed(
-        "vehicle",
-        key,
-        "test-ca",
-        ca_key,
-        [
-            (x509.SubjectAlternativeName(alt), False),
-            (x509.BasicConstraints(False, None), True),
-            (x509.ExtendedKeyUsage(usage), False),
-        ],
-    )
-    pem = serialization.Encoding.PEM
-    files = {"tls_root_ca": ("ca.pem", ca.public_bytes(pem))}
-    files["tls_cert"] = ("vehicle.pem", cert.public_bytes(pem))
-    files["tls_key"] = (
-        "vehicle.key",
-        key.private_bytes(
-            pem, serialization.PrivateFormat.PKCS8, serialization.NoEncryption()
-        ),
-    )
-    out = {}
-    for setting, (filename, data) in files.items():
-        (tmp_path / filename).write_bytes(data)
-        out[setting] = str(tmp_path / filename)
-    return out
+    return make_credentials(tmp_path, ["vehicle"])["vehicle"]
 
 
 def test_tls_endpoints_with_a_private_ca(bus_factory, tmp_path):

@@ -261,7 +261,8 @@ KILL_SPEED = LIVE_SPEED * 8 / 5
 def test_kill_one_companion_then_restart_it(tmp_path):
     """SIGKILL the pyramid's apex companion mid-flight: its vehicle goes to the offboard-loss
     failsafe, the others see it leave within a second and fly on without it; restarted, it
-    rejoins."""
+    rejoins. The swarm flies secure (``flowswarm up --secure``): a peer mesh of mutual TLS
+    links, every peer applying the swarm's access control."""
     path = scenario(
         tmp_path,
         "pyramid_obstacle",
@@ -285,8 +286,12 @@ def test_kill_one_companion_then_restart_it(tmp_path):
         marks["restart_wall"] = time.time()
 
     out = tmp_path / "run"
-    res, _launch = fly(path, out, during=during, speed=KILL_SPEED)
+    res, launch = fly(path, out, during=during, speed=KILL_SPEED, secure=True)
     assert res["collisions"] == 0, res["collision_events"]
+    assert launch.sim_zenoh.startswith("tls/")
+    for k in range(n):  # every companion heard every other one through the secured mesh
+        stop = [e for e in events(out, k) if e["event"] == "stop"][-1]
+        assert stop["bus_received"]["state"] > 0 and stop["bus_received"]["join"] >= n - 1
     # every other companion noticed the leave within 1 s (liveliness over Zenoh)
     for k in others:
         leaves = [e for e in events(out, k) if e["event"] == "peer_leave" and e["peer"] == victim]
