@@ -1134,8 +1134,8 @@ def build_parser() -> argparse.ArgumentParser:
         "--obstacle-sources",
         metavar="LIST",
         help="where obstacles come from, comma-separated: zenoh (the swarm bus's detections), "
-        "adsb (ADSB_VEHICLE traffic), range (OBSTACLE_DISTANCE); default: the scenario's "
-        "sensing.sources, else zenoh",
+        "adsb (ADSB_VEHICLE traffic), range (OBSTACLE_DISTANCE), range3d (ArduPilot's "
+        "OBSTACLE_DISTANCE_3D); default: the scenario's sensing.sources, else zenoh",
     )
     ap.add_argument(
         "--setpoint-mode",

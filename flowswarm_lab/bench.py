@@ -343,8 +343,9 @@ def wire_rows(cfg: BenchConfig) -> list[Row]:
 
 def source_rows(cfg: BenchConfig) -> list[Row]:
     """The obstacle sources' adapters, per message as received (pymavlink's decoding not
-    included): one ADSB_VEHICLE, and one OBSTACLE_DISTANCE of 72 sectors holding two
-    obstacles (the simulator's range scan of two spheres)."""
+    included): one ADSB_VEHICLE; one OBSTACLE_DISTANCE of 72 sectors holding two obstacles
+    (the simulator's range scan of two spheres); one OBSTACLE_DISTANCE_3D frame decoded and put
+    in the swarm frame, and a tick's 20 points clustered."""
     from pymavlink.dialects.v20 import common as mav
 
     from companion import frames
@@ -378,12 +379,30 @@ def source_rows(cfg: BenchConfig) -> list[Row]:
     )  # fmt: skip
     acfg, rcfg = src.AdsbConfig(), src.RangeConfig()
     assert len(src.range_report(rng_msg, np.zeros(3), 0.0, 0.0, rcfg)) == 2
+    from pymavlink.dialects.v20 import ardupilotmega as apm
+
+    apm_enc = apm.MAVLink(None, 1, 1)
+    point = bytes(
+        apm_enc.obstacle_distance_3d_encode(0, 0, src.MAV_FRAME_BODY_FRD, 65535, 4.0, 1.0, 0.0,
+                                            0.2, 20.0).pack(apm_enc)
+    )  # fmt: skip
+    quat, zero = np.array([1.0, 0.0, 0.0, 0.0]), np.zeros(3)
+
+    def one_point():
+        p = src.decode_obstacle_distance_3d(point)
+        return src.point_enu(p, zero, quat, zero)
+
+    cloud = np.random.default_rng(1).normal(0.0, 0.3, (20, 3)) + [4.0, 1.0, 0.0]
+    cloud_ids = np.full(20, src.UINT16_MAX)
     return [
         Row(g, "adsb_report (ADSB_VEHICLE)", "1 aircraft",
             _time(lambda: src.adsb_report(adsb, home, 0.0, acfg), cfg), UNIT_S),
         Row(g, "range_report (OBSTACLE_DISTANCE)", "72 sectors, 2 obstacles",
             _time(lambda: src.range_report(rng_msg, np.zeros(3), 0.0, 0.0, rcfg), cfg),
             UNIT_S),
+        Row(g, "OBSTACLE_DISTANCE_3D decode + frame", "1 point", _time(one_point, cfg), UNIT_S),
+        Row(g, "cluster_points (OBSTACLE_DISTANCE_3D)", "20 points, 1 obstacle",
+            _time(lambda: src.cluster_points(cloud, cloud_ids, rcfg), cfg), UNIT_S),
     ]  # fmt: skip
 
 

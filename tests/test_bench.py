@@ -50,7 +50,7 @@ def _check(rows: list[bench.Row], n_expected: int) -> None:
 def test_kernel_rows():
     _check(bench.guidance_rows(TINY), 7)
     _check(bench.wire_rows(TINY), 3)
-    _check(bench.source_rows(TINY), 2)
+    _check(bench.source_rows(TINY), 4)
     _check(bench.formation_rows(TINY), 2)
     vrb = bench.vrb_rows(TINY)
     _check(vrb, 2)

@@ -65,3 +65,20 @@ def test_the_wheel_installs_and_runs_outside_the_checkout(tmp_path):
     for script in ("flowswarm-companion", "flowswarm-sim", "flowswarm"):
         out = run([str(venv / "bin" / script), "--help"], cwd=tmp_path, env=env)
         assert "usage:" in out.stdout
+
+
+def test_the_readmes_table_of_companion_options_is_the_program():
+    """Every option of ``flowswarm-companion`` is in the README's table, and every option the
+    table names exists."""
+    import re
+
+    from companion.app import build_parser
+
+    text = (REPO / "README.md").read_text()
+    start = text.index("The companion's options (`flowswarm-companion --help`")
+    table = text[start : text.index("\n\n", text.index("| option | what |", start))]
+    named = set(re.findall(r"`(-{1,2}[a-z0-9-]+)", table))
+    actual = {
+        o for a in build_parser()._actions for o in a.option_strings if o not in ("-h", "--help")
+    }
+    assert named == actual, (sorted(actual - named), sorted(named - actual))
