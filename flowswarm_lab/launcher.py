@@ -212,6 +212,7 @@ class Launch:
         vehicle_args: dict[int, tuple[str, ...]] | None = None,
         signing_key_file: str | Path | None = None,
         secure: bool = False,
+        sim_params: dict[str, float] | None = None,
     ):
         """``setpoint_modes``: one mode for every companion, or a mode per vehicle id (the
         others fly the scenario's ``setpoints.mode``); None: the scenario's.
@@ -236,7 +237,9 @@ class Launch:
 
         ``secure``: the swarm's Zenoh network with mutual TLS and access control
         (:mod:`companion.acl`): credentials made for this run in ``<out>/credentials``, every
-        endpoint ``tls/``, every session applying the swarm's access control."""
+        endpoint ``tls/``, every session applying the swarm's access control.
+
+        ``sim_params``: autopilot parameters set on every simulated vehicle (``--param``)."""
         self.gcs_port = int(gcs_port)
         if not (math.isfinite(speed) and 0.0 < speed <= 10.0):
             raise ValueError(f"speed must be in (0, 10], got {speed}")
@@ -262,6 +265,7 @@ class Launch:
         self.n = self.sc.n_vehicles
         self.base_port = base_port or free_udp_block(self.n)
         self.secure = bool(secure)
+        self.sim_params = dict(sim_params or {})
         self._proto = "tls" if self.secure else "tcp"
         self.sim_zenoh = f"{self._proto}/127.0.0.1:{free_tcp_port()}"
         self.credentials: dict[str, dict[str, str]] = {}
@@ -335,6 +339,7 @@ class Launch:
             repr(CLIENT_WAIT_S),
             *self._sources_args(),
             *self._security_args(SIMULATOR_CN),
+            *(a for k, v in self.sim_params.items() for a in ("--param", f"{k}={v!r}")),
         ]
         self.procs.sim = self._spawn(sim_args, "sim.log")
         for k in range(self.n):

@@ -27,6 +27,13 @@ from flowswarm_lab.ports import free_udp_block
 #: chooses for them on an idle 2-core machine (about 0.95 of the 2 cores).
 LIVE_SPEED = 0.6
 FAST = {"takeoff_at_s": 1.0, "offboard_at_s": 5.0, "trajectory_at_s": 18.0}
+#: The landing phase of the live flights at three times PX4's default descent rates (and
+#: ArduCopter's twice): it proves nothing the default rates would, and a 20 m descent takes
+#: about 8 s of the simulator's clock instead of 18.
+FAST_LANDING = {
+    "px4": {"MPC_Z_V_AUTO_DN": 3.0, "MPC_LAND_SPEED": 1.5},
+    "ardupilot": {"WPNAV_SPEED_DN": 300.0, "LAND_SPEED": 100.0},
+}
 #: One vehicle forms up faster than eight (its slot is straight above its take-off point).
 FAST_SINGLE = {"takeoff_at_s": 1.0, "offboard_at_s": 4.0, "trajectory_at_s": 12.0}
 
@@ -77,6 +84,7 @@ def fly(
         vehicle_args=vehicle_args,
         signing_key_file=signing_key_file,
         secure=secure,
+        sim_params=FAST_LANDING[autopilot],
     ) as launch:
         launch.start()
         if during is not None:
