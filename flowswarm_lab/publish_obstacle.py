@@ -22,6 +22,10 @@ import numpy as np
 from companion import wire
 from companion.bus import BusConfig, SwarmBus
 
+#: How long to wait for a vehicle's state (the swarm's clock) before stamping batches with this
+#: computer's Unix time, s.
+STATE_WAIT_S = 3.0
+
 
 class SwarmClock:
     """The swarm's time, s, followed from the send stamps of the vehicles' states: a line
@@ -130,6 +134,9 @@ def run(args: argparse.Namespace, stop: threading.Event | None = None, log=print
     sent = 0
     try:
         bus.subscribe_states(clock.observe)  # the swarm's time, from its vehicles' states
+        waited = time.monotonic()
+        while not clock.following and time.monotonic() - waited < STATE_WAIT_S:
+            stop.wait(0.05)  # a swarm is flying: take its clock, not this computer's
         t_wall0 = time.monotonic()
         period = 1.0 / args.rate
         t0 = None
