@@ -1,5 +1,5 @@
 """``python -m companion``: the per-vehicle companion process."""
 
-from companion.app import main
+from companion.cli import main
 
 raise SystemExit(main())

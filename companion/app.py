@@ -29,16 +29,12 @@ restarted process, never truncated.
 
 from __future__ import annotations
 
-import argparse
 import collections
 import dataclasses
 import gc
 import json
 import logging
 import math
-import os
-import signal
-import sys
 import threading
 import time
 from collections.abc import Callable
@@ -48,7 +44,6 @@ from pathlib import Path
 import numpy as np
 
 from companion import wire
-from companion.acl import add_security_arguments, security_kwargs
 from companion.authority import Authority, ModeKind, Observation, Transition, VehicleAuthority
 from companion.autopilot import GUID_OPTIONS_THRUST_IS_THRUST, AutopilotLink, LinkError
 from companion.bus import BusConfig, SwarmBus
@@ -60,7 +55,7 @@ from companion.guidance.law import formation_command
 from companion.guidance.peers import extrapolate_peers
 from companion.guidance.reference import trajectory_from_dict
 from companion.guidance.rotations import quat_to_dcm, yaw_from_quat
-from companion.guidance.setpoints import SETPOINT_MODES, SetpointShaper
+from companion.guidance.setpoints import SetpointShaper
 from companion.guidance.tracking import ObstacleTracker, TrackerConfig
 from companion.local_sources import LocalSources
 from companion.mavconst import (
@@ -70,10 +65,9 @@ from companion.mavconst import (
     PX4_SUB_AUTO_TAKEOFF,
     mode_name,
 )
-from companion.mavsign import read_key
 from companion.mission import Membership, MissionTimeline, Phase, formation_reference
 from companion.records import TickRecorder
-from companion.scenario import Scenario, load_scenario, with_sources
+from companion.scenario import Scenario
 
 log = logging.getLogger("flowswarm.companion")
 
@@ -1086,133 +1080,3 @@ class Companion:
         if not st.armed and not st.in_air:
             return int(wire.Mode.STANDBY)
         return _WIRE_MODE[self._mode_kind()]
-
-
-def build_parser() -> argparse.ArgumentParser:
-    ap = argparse.ArgumentParser(prog="flowswarm-companion", description=__doc__.split("\n")[0])
-    ap.add_argument("--config", required=True, help="scenario file (configs/<scenario>.yaml)")
-    ap.add_argument("--id", type=int, required=True, help="vehicle id, 0-based (sysid = id + 1)")
-    ap.add_argument(
-        "--fc",
-        help="flight controller connection (pymavlink/MAVProxy syntax; default "
-        "udpin:127.0.0.1:<14540 + id>, where the simulator and PX4 SITL send)",
-    )
-    ap.add_argument("--baud", type=int, default=57600, help="serial baud rate")
-    ap.add_argument(
-        "--epoch",
-        type=float,
-        help="swarm time (the autopilot's Unix time, s) of mission time 0 (default: this "
-        "computer's clock now)",
-    )
-    ap.add_argument("--swarm", default="flowswarm", help="swarm name (Zenoh key prefix)")
-    ap.add_argument("--zenoh-mode", default="peer", choices=("peer", "client"))
-    ap.add_argument("--zenoh-listen", action="append", default=[], help="endpoint to listen on")
-    ap.add_argument("--zenoh-connect", action="append", default=[], help="endpoint to connect to")
-    add_security_arguments(ap)
-    ap.add_argument("--no-zenoh", action="store_true", help="fly alone, without the swarm bus")
-    ap.add_argument(
-        "--state-rate",
-        type=float,
-        metavar="HZ",
-        help=f"how often the state goes to the peers (default: the scenario's swarm."
-        f"state_rate_hz, else {STATE_RATE_HZ:g}); peers are extrapolated in between",
-    )
-    ap.add_argument(
-        "--no-guidance",
-        action="store_true",
-        help="I/O only (streams, Zenoh traffic, a position hold instead of the law): the CPU "
-        "floor make bench measures a companion against",
-    )
-    ap.add_argument(
-        "--mavlink-signing-key",
-        metavar="FILE",
-        help="MAVLink 2 signing on the autopilot link: sign what is sent, drop what the "
-        "autopilot sends unsigned or signed otherwise (32 bytes or 64 hex digits; make one "
-        "with: python -m companion.mavsign FILE)",
-    )
-    ap.add_argument(
-        "--obstacle-sources",
-        metavar="LIST",
-        help="where obstacles come from, comma-separated: zenoh (the swarm bus's detections), "
-        "adsb (ADSB_VEHICLE traffic), range (OBSTACLE_DISTANCE), range3d (ArduPilot's "
-        "OBSTACLE_DISTANCE_3D); default: the scenario's sensing.sources, else zenoh",
-    )
-    ap.add_argument(
-        "--setpoint-mode",
-        choices=SETPOINT_MODES,
-        help="override the scenario's setpoints.mode (default: the scenario's)",
-    )
-    ap.add_argument(
-        "--home",
-        default="47.397742,8.545594,488.0",
-        help="LAT,LON,ALT of the swarm frame's origin (the simulator's --home)",
-    )
-    ap.add_argument("--out", default="runs/companion", help="folder for logs and records")
-    ap.add_argument("-v", "--verbose", action="store_true")
-    return ap
-
-
-def _signing_key(path: str | None) -> bytes | None:
-    if path is None:
-        return None
-    try:
-        return read_key(path)
-    except (OSError, ValueError) as exc:
-        raise SystemExit(f"flowswarm-companion: {exc}") from exc
-
-
-def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
-    logging.basicConfig(
-        level=logging.INFO if args.verbose else logging.WARNING,
-        format="%(asctime)s %(name)s %(levelname)s %(message)s",
-        stream=sys.stderr,
-    )
-    sc = load_scenario(args.config)
-    if args.obstacle_sources is not None:
-        sc = with_sources(sc, args.obstacle_sources)
-    if args.setpoint_mode is not None:
-        sc = dataclasses.replace(
-            sc, setpoints=dataclasses.replace(sc.setpoints, mode=args.setpoint_mode)
-        )
-    bus = None
-    if not args.no_zenoh:
-        try:
-            bus = BusConfig(
-                swarm=args.swarm,
-                mode=args.zenoh_mode,
-                listen=tuple(args.zenoh_listen),
-                connect=tuple(args.zenoh_connect),
-                **security_kwargs(args, args.swarm, sc.n_vehicles),
-            )
-        except ValueError as exc:
-            raise SystemExit(f"flowswarm-companion: {exc}") from exc
-    cfg = CompanionConfig(
-        scenario=sc,
-        vehicle_id=args.id,
-        fc=args.fc or f"udpin:127.0.0.1:{14540 + args.id}",
-        epoch_s=args.epoch if args.epoch is not None else time.time(),
-        bus=bus,
-        out_dir=Path(args.out),
-        baud=args.baud,
-        guidance=not args.no_guidance,
-        state_rate_hz=args.state_rate,
-        home=tuple(float(x) for x in args.home.split(",")),
-        signing_key=_signing_key(args.mavlink_signing_key),
-    )
-    comp = Companion(cfg)
-    signal.signal(signal.SIGTERM, lambda *_: comp.stop())
-    signal.signal(signal.SIGINT, lambda *_: comp.stop())
-    if os.environ.get("FLOWSWARM_PROFILE"):  # developer aid: a cProfile dump per companion
-        import cProfile
-
-        prof = cProfile.Profile(time.process_time)  # CPU time, not wall time
-        try:
-            return prof.runcall(comp.run)
-        finally:
-            prof.dump_stats(str(cfg.out_dir / f"vehicle_{cfg.vehicle_id}.prof"))
-    return comp.run()
-
-
-if __name__ == "__main__":
-    raise SystemExit(main())

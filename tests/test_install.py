@@ -72,7 +72,7 @@ def test_the_readmes_table_of_companion_options_is_the_program():
     table names exists."""
     import re
 
-    from companion.app import build_parser
+    from companion.cli import build_parser
 
     text = (REPO / "README.md").read_text()
     start = text.index("The companion's options (`flowswarm-companion --help`")
