@@ -25,6 +25,9 @@ from companion.wire import DetectionBatch, WireError
 
 #: An ADS-B velocity older than this (swarm time) is no longer given to the tracker, s.
 ADSB_VELOCITY_MAX_AGE_S = 2.0
+#: ADS-B aircraft whose velocities are kept at once (those heard within
+#: ADSB_VELOCITY_MAX_AGE_S; beyond: ``adsb_too_many_aircraft``, the report dropped)
+MAX_AIRCRAFT = 256
 #: OBSTACLE_DISTANCE_3D points taken per tick (the rest: ``range3d_overflow``): clustering
 #: grows with their square.
 MAX_POINTS_PER_TICK = 256
@@ -73,6 +76,15 @@ class LocalSources:
             return
         if np.isfinite(report.velocity_enu_mps[0, 0]):
             with self._lock:
+                if len(self._velocities) >= MAX_AIRCRAFT:  # a busy sky: forget the old ones
+                    self._velocities = {
+                        k: v
+                        for k, v in self._velocities.items()
+                        if t - v[0] <= ADSB_VELOCITY_MAX_AGE_S
+                    }
+                    if len(self._velocities) >= MAX_AIRCRAFT:
+                        self.rejected["adsb_too_many_aircraft"] += 1
+                        return
                 self._velocities[int(report.ids[0])] = (
                     t,
                     report.velocity_enu_mps[0].copy(),

@@ -40,7 +40,6 @@ from numpy.typing import NDArray
 from pymavlink.generator.mavcrc import x25crc
 
 from companion import frames
-from companion.guidance.rotations import quat_to_dcm
 
 #: Track ids of ADS-B aircraft: the 24-bit ICAO address plus this (clear of the simulator's
 #: obstacle ids, the ghosts' 10_000 + k and the outsiders' 20_000 + k).
@@ -382,21 +381,34 @@ def point_enu(
     the vehicle (its attitude ``quat_enu_flu``, its position), ``MAV_FRAME_LOCAL_NED`` the
     vehicle's local frame (its origin ``local_origin_enu_m`` in the swarm frame); the distance
     from the vehicle must be within the message's min and max."""
-    xyz = np.array(p.xyz, dtype=float)
-    if not (np.all(np.isfinite(xyz)) and math.isfinite(p.min_distance_m + p.max_distance_m)):
+    x, y, z = p.xyz
+    if not all(math.isfinite(v) for v in (x, y, z, p.min_distance_m, p.max_distance_m)):
         return "range3d_bad_value"
-    if p.frame == MAV_FRAME_BODY_FRD:
-        rel = quat_to_dcm(np.asarray(quat_enu_flu, float)) @ frames.frd_to_flu(xyz)
-        world = np.asarray(position_enu_m, float) + rel
-    elif p.frame == MAV_FRAME_LOCAL_NED:
-        world = np.asarray(local_origin_enu_m, float) + frames.ned_to_enu(xyz)
-        rel = world - np.asarray(position_enu_m, float)
+    px, py, pz = (float(v) for v in position_enu_m)
+    if p.frame == MAV_FRAME_BODY_FRD:  # FRD -> FLU, then the attitude (scalar: per message)
+        rx, ry, rz = _rotate(quat_enu_flu, x, -y, -z)
+        world = (px + rx, py + ry, pz + rz)
+    elif p.frame == MAV_FRAME_LOCAL_NED:  # NED -> ENU, from the vehicle's local origin
+        ox, oy, oz = (float(v) for v in local_origin_enu_m)
+        world = (ox + y, oy + x, oz - z)
+        rx, ry, rz = world[0] - px, world[1] - py, world[2] - pz
     else:
         return "range3d_bad_frame"
-    d = float(np.linalg.norm(rel))
-    if not p.min_distance_m <= d <= p.max_distance_m:
+    if not p.min_distance_m <= math.sqrt(rx * rx + ry * ry + rz * rz) <= p.max_distance_m:
         return "range3d_out_of_range"
-    return world
+    return np.array(world)
+
+
+def _rotate(q_wxyz, x: float, y: float, z: float) -> tuple[float, float, float]:
+    """``R(q) v`` for a unit quaternion ``(w, x, y, z)`` (body -> world), in scalars."""
+    w, a, b, c = (float(v) for v in q_wxyz)
+    # v + 2 u x (u x v + w v), u = (a, b, c)
+    tx, ty, tz = b * z - c * y + w * x, c * x - a * z + w * y, a * y - b * x + w * z
+    return (
+        x + 2.0 * (b * tz - c * ty),
+        y + 2.0 * (c * tx - a * tz),
+        z + 2.0 * (a * ty - b * tx),
+    )
 
 
 def cluster_points(

@@ -119,3 +119,25 @@ def test_obstacle_distance_3d_points_of_a_tick_become_one_obstacle(rig):  # noqa
     assert 4.0 < d < 6.0 and obs.semi_axes[0][0] == pytest.approx(0.7, abs=0.01)
     assert r.comp.local_sources.rejected["range3d_other_system"] > 50
     assert r.comp.local_sources.received["range3d"] > 50
+
+
+def test_a_busy_sky_keeps_the_aircraft_table_bounded(rig):  # noqa: F811
+    """More ADS-B aircraft at once than MAX_AIRCRAFT: the rest are dropped and counted; once
+    the old ones age out, new ones are taken again."""
+    from companion import local_sources
+
+    r = rig("px4", sensing={**SENSING, "sources": ["adsb"]})
+    r.engaged()
+    here = r.comp.link.state.position_m
+    for i in range(local_sources.MAX_AIRCRAFT + 5):
+        r.ap.send(adsb_from(r, here + [50.0, 0.0, 0.0], np.array([1.0, 0.0, 0.0]), icao=i + 1))
+        if i % 50 == 0:
+            r.fly(0.02)
+    r.fly(0.1)
+    ls = r.comp.local_sources
+    assert len(ls._velocities) == local_sources.MAX_AIRCRAFT
+    assert ls.rejected["adsb_too_many_aircraft"] == 5
+    r.fly(local_sources.ADSB_VELOCITY_MAX_AGE_S + 0.5)
+    r.ap.send(adsb_from(r, here + [50.0, 0.0, 0.0], np.array([1.0, 0.0, 0.0]), icao=9999))
+    r.fly(0.1)
+    assert len(ls._velocities) == 1

@@ -301,3 +301,14 @@ def test_obstacle_points_cluster_by_id_and_by_distance():
     anon = sorted((float(c[0]), float(r)) for t, c, r in zip(tids, centres, radii, strict=True)
                   if t < 0)  # fmt: skip
     assert anon == [pytest.approx((0.8, 0.8)), pytest.approx((10.0, 0.3))]
+
+
+def test_the_scalar_rotation_of_a_point_equals_the_rotation_matrix():
+    from companion.guidance.rotations import quat_to_dcm
+
+    rng = np.random.default_rng(4)
+    for _ in range(200):
+        q = rng.normal(size=4)
+        q /= np.linalg.norm(q)
+        v = rng.normal(size=3) * 10.0
+        np.testing.assert_allclose(src._rotate(q, *v), quat_to_dcm(q) @ v, atol=1e-12)
