@@ -159,8 +159,13 @@ class Verifier:
         return reason
 
     def _judge(self, frame: bytes) -> str | None:
+        if len(frame) >= 8 and frame[0] == 0xFE:  # MAVLink 1 has no signatures
+            if frame[5] in self.accept_unsigned:  # e.g. a SiK radio's RADIO_STATUS
+                self.accepted_unsigned += 1
+                return None
+            return "unsigned"
         if len(frame) < 12 or frame[0] != 0xFD:
-            return "unsigned"  # MAVLink 1 has no signatures
+            return "bad_frame"
         msgid = frame[7] | frame[8] << 8 | frame[9] << 16
         if not frame[2] & IFLAG_SIGNED:
             if msgid in self.accept_unsigned:

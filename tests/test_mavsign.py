@@ -114,3 +114,14 @@ def test_key_files(tmp_path):
     bad.write_text("not a key\n")
     with pytest.raises(ValueError, match="32 bytes"):
         mavsign.read_key(bad)
+
+
+def test_a_mavlink_1_radio_status_is_taken_unsigned_and_anything_else_in_mavlink_1_is_not():
+    from pymavlink.dialects.v10 import common as mav1
+
+    v = verifier(accept_unsigned=mavsign.UNSIGNED_OK["ardupilot"])
+    radio = mav1.MAVLink(None, 51, 68)  # a SiK radio speaks MAVLink 1
+    frame1 = bytes(radio.radio_status_encode(1, 2, 3, 4, 5, 6, 7).pack(radio))
+    assert frame1[0] == 0xFE and v.check(frame1) is None and v.accepted_unsigned == 1
+    arm = bytes(radio.command_long_encode(1, 1, 400, 0, 1, 0, 0, 0, 0, 0, 0).pack(radio))
+    assert v.check(arm) == "unsigned"
