@@ -101,7 +101,7 @@ def add_security_arguments(ap) -> None:
     ap.add_argument(
         "--zenoh-access-control",
         action="store_true",
-        help="apply the swarm's access control to what arrives on this session's links (each "
+        help="apply the swarm's access control to what arrives on this process's Zenoh links (each "
         "vehicle may publish only its own keys; needs mutual TLS: subjects are the "
         "certificates' common names, made by flowswarm credentials)",
     )

@@ -41,7 +41,6 @@ EPOCH_2015_S = 1420070400
 NEW_STREAM_WINDOW = 6_000_000
 SIGNATURE_BYTES = 13
 IFLAG_SIGNED = 0x01
-REASONS = ("unsigned", "bad_signature", "replayed", "stale_stream", "bad_frame")
 
 MSG_RADIO_STATUS, MSG_RADIO, MSG_ADSB_VEHICLE, MSG_COLLISION = 109, 166, 246, 247
 #: the messages each autopilot accepts unsigned while signing is on

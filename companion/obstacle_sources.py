@@ -265,14 +265,12 @@ def _clusters(d_m: NDArray, hit: NDArray[np.bool_], gap_m: float, wraps: bool) -
     if not hit.any():
         return []
     start = 0
-    if not wraps:
-        pass
-    elif hit.all():
+    if wraps and hit.all():
         jumps = np.abs(np.diff(np.append(d_m, d_m[0]))) > gap_m
         if not jumps.any():
             return [list(range(n))]
-        start = (int(np.flatnonzero(jumps)[0]) + 1) % n
-    else:
+        start = (int(np.flatnonzero(jumps)[0]) + 1) % n  # begin after a jump
+    elif wraps:
         start = (int(np.flatnonzero(~hit)[-1]) + 1) % n  # begin after a clear sector
     runs: list[list[int]] = []
     cur: list[int] = []

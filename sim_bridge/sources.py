@@ -71,8 +71,6 @@ class SourcePresenter:
         self.traffic = np.array([o.traffic for o in world.specs], dtype=bool)
         self.icao = [o.icao_address for o in world.specs]
         self._next_adsb = 0.0
-        self.adsb_sent = 0
-        self.range_sent = 0
 
     def adsb_fields(self, t_obstacle_s: float) -> list[tuple]:
         """The ``ADSB_VEHICLE`` fields of every traffic obstacle at obstacle time ``t``."""
@@ -117,7 +115,6 @@ class SourcePresenter:
             for lk in ep.links:
                 for f in fields:
                     lk.send(lk.mav.adsb_vehicle_encode(*f))
-                    self.adsb_sent += 1
 
     def range_distances_cm(
         self, positions: np.ndarray, yaws_enu: np.ndarray, t_obstacle_s: float
@@ -169,4 +166,3 @@ class SourcePresenter:
                         MAV_FRAME_BODY_FRD,
                     )
                 )
-                self.range_sent += 1

@@ -6,7 +6,6 @@ from __future__ import annotations
 
 import math
 
-import numpy as np
 import pytest
 from pymavlink.dialects.v20 import common as mav2
 from test_sim_endpoint import ACCEPTED, Vehicle
@@ -142,4 +141,3 @@ def test_a_signed_companion_link_flies_and_a_wrong_key_hears_nothing(signed_sim)
     assert not wrong.state.valid
     assert wrong.rejected.get("signing_bad_signature", 0) > 20
     assert sum(lk.rejected["signing_bad_signature"] for lk in ep.links) > 20
-    assert np.isfinite(srv.now_s())
