@@ -329,9 +329,7 @@ class Companion:
                     check_time=True,  # no batch from the future, none stale
                 )
                 # and the sources that are not vehicles (a ground radar, a test obstacle)
-                self.bus.subscribe_detections(
-                    self._on_perception, check_time=True, perception=True
-                )
+                self.bus.subscribe_detections(self._on_perception, check_time=True, perception=True)
             self.bus.declare_alive(self.vid)
         self.event(
             "start", fc=cfg.fc, epoch=cfg.epoch_s, scenario=sc.name, setpoint_mode=sc.setpoints.mode
@@ -786,9 +784,9 @@ class Companion:
             return {}
         states = list(peers.values())
         pos, vel = extrapolate_peers(
-            np.array([s.position for s in states]),
-            np.array([s.velocity for s in states]),
-            np.array([s.force for s in states]) / self.vp.mass_kg,
+            np.array([s.position_enu_m for s in states]),
+            np.array([s.velocity_enu_mps for s in states]),
+            np.array([s.force_enu_n for s in states]) / self.vp.mass_kg,
             self.swarm_now() - np.array([s.send_time_s for s in states]),
             EXTRAPOLATION_PERIODS * self.share_period_s,
             max_acceleration=MAX_PEER_ACCEL_MPS2,
@@ -811,11 +809,11 @@ class Companion:
                 keep.append((b, seer))
         if not keep:
             return
-        pos = np.concatenate([b.position_enu_m for b, _ in keep])
-        seers = np.concatenate([np.broadcast_to(p, (len(b), 3)) for b, p in keep])
+        pos = np.concatenate([b.position_enu_m for b, _ in keep], dtype=float)
+        seers = np.repeat(np.array([p for _, p in keep]), [len(b) for b, _ in keep], axis=0)
         ids = np.concatenate([b.ids for b, _ in keep])
-        axes = np.concatenate([b.semi_axes_m for b, _ in keep]).astype(float)
-        quat = np.concatenate([b.quat_wxyz for b, _ in keep]).astype(float)
+        axes = np.concatenate([b.semi_axes_m for b, _ in keep], dtype=float)
+        quat = np.concatenate([b.quat_wxyz for b, _ in keep], dtype=float)
         d = pos - seers
         size = axes.max(axis=1)
         small = size <= self.sc.sensing.max_obstacle_radius_m  # a 1 km claim is no obstacle
@@ -847,12 +845,16 @@ class Companion:
         self._tracker_updates += 1
         all_ids = np.concatenate([uniq, ids[~known]])
         velocities, velocity_std = self.local_sources.velocities_for(all_ids, t_det)
+        quat = np.concatenate([quat[known][first], quat[~known]])
+        # every sphere comes with the identity, which is what no rotation means to the tracker
+        identity = not quat[:, 1:].any() and bool((quat[:, 0] > 0.0).all())
+        rotations = None if identity else quat_to_dcm(quat)
         self.tracker.update(
             t_det - self.cfg.epoch_s,
             np.concatenate([mean, pos[~known]]),
             ids=all_ids,
             semi_axes=np.concatenate([axes[known][first], axes[~known]]),
-            rotations=quat_to_dcm(np.concatenate([quat[known][first], quat[~known]])),
+            rotations=rotations,
             velocities=velocities,  # ADS-B traffic's own
             velocity_std_mps=velocity_std,
             return_tracks=False,  # _obstacles predicts them to the tick's time
@@ -860,16 +862,17 @@ class Companion:
         )
 
     def _obstacles(self, tau: float) -> ObstacleSet:
-        tracks = self.tracker.tracks_at(max(tau, self.tracker.latest_time_s or tau))
+        tracks = self.tracker.states_at(max(tau, self.tracker.latest_time_s or tau))
         sets = []
-        if len(tracks):
+        if tracks.ids.size:
+            axes = np.where(np.isfinite(tracks.semi_axes), tracks.semi_axes, 1.0)  # never reported
             sets.append(
                 ObstacleSet(
                     position=tracks.positions,
                     velocity=tracks.velocities,
-                    semi_axes=np.where(np.isfinite(tracks.semi_axes), tracks.semi_axes, 1.0),
+                    semi_axes=axes,
                     rotation=tracks.rotations,
-                    is_sphere=np.ptp(np.nan_to_num(tracks.semi_axes, nan=1.0), axis=1) == 0,
+                    is_sphere=(axes.max(axis=1) == axes.min(axis=1)),
                     ids=tracks.ids,
                 )
             )
@@ -995,9 +998,12 @@ class Companion:
         # what the vehicle can realise, not the raw law output: the constraint forces of a large
         # formation can ask for hundreds of newtons, and peers extrapolating with that (measured:
         # 32 vehicles live) feed it back into the constraint error until the formation diverges
-        a_sp = force_to_acceleration_setpoint(
-            out.f_cmd[k : k + 1], masses[k : k + 1], self.vp.gravity_mps2, self.sc.setpoints.limits
-        )[0]
+        a_sp = sp.acceleration_mps2[0]  # the limited acceleration, where the mode sends one
+        if not np.isfinite(a_sp).all():
+            limits = self.sc.setpoints.limits
+            a_sp = force_to_acceleration_setpoint(
+                out.f_cmd[k : k + 1], masses[k : k + 1], self.vp.gravity_mps2, limits
+            )[0]
         self._applied = a_sp * self.vp.mass_kg
         self._activity = float(out.state.activity[k])
         r = self._records

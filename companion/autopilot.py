@@ -756,25 +756,28 @@ class AutopilotLink:
             self.sent_setpoints += 1
             return True
         mask = TYPE_MASK[sp.mode]
-        rows = np.array(
-            [sp.position_m[i] - self._offset(), sp.velocity_mps[i], sp.acceleration_mps2[i]]
+        # plain floats: one row of three vectors (numpy on 3-vectors costs more than it does)
+        ox, oy, oz = self._offset().tolist()
+        px, py, pz = sp.position_m[i].tolist()
+        fields = (
+            (not mask & _IGNORE_POS, (px - ox, py - oy, pz - oz)),
+            (not mask & _IGNORE_VEL, tuple(sp.velocity_mps[i].tolist())),
+            (not mask & _IGNORE_ACC, tuple(sp.acceleration_mps2[i].tolist())),
         )
-        used = [not mask & _IGNORE_POS, not mask & _IGNORE_VEL, not mask & _IGNORE_ACC]
-        yaw = float(frames.yaw_enu_to_ned(sp.yaw_rad[i]))
-        if not (math.isfinite(float(rows[used].sum())) and math.isfinite(yaw)):
+        yaw = (0.5 * math.pi - float(sp.yaw_rad[i]) + math.pi) % (2.0 * math.pi) - math.pi
+        if not (all(math.isfinite(x) for used, xyz in fields if used for x in xyz)
+                and math.isfinite(yaw)):  # fmt: skip
             self._count("non_finite_setpoint")
             return False
-        # the fields the mask ignores are NaN in the batch; MAVLink gets 0 there
-        pos, vel, acc = frames.enu_to_ned(np.where(np.isnan(rows), 0.0, rows))
+        # ENU -> NED (y, x, -z); the fields the mask ignores are NaN in the batch: MAVLink gets 0
+        ned = [0.0 if math.isnan(c) else c for _, (x, y, z) in fields for c in (y, x, -z)]
         self.master.mav.set_position_target_local_ned_send(
             t_ms,
             self.target_system,
             MAV.MAV_COMP_ID_AUTOPILOT1,
             MAV.MAV_FRAME_LOCAL_NED,
             mask,
-            *(float(x) for x in pos),
-            *(float(x) for x in vel),
-            *(float(x) for x in acc),
+            *ned,
             yaw,
             0.0,
         )

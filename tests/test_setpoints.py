@@ -217,6 +217,45 @@ def test_shaper_integrates_the_commanded_acceleration_and_the_leash_bounds_it():
         shaper.setpoints(f, r0, v0, 0.0, m, VP.max_thrust_n, G, dt_s=0.0)
 
 
+@pytest.mark.parametrize("seed", range(6))
+def test_the_compiled_shaper_step_is_its_numpy_reference(seed):
+    # Random forces beyond every limit (tilt, climb, descent, a finite thrust cap), references
+    # drifting past both leashes, steps of any length, a row count that changes (seeding): the
+    # compiled step and the numpy reference give the same setpoints and state to round-off.
+    rng = np.random.default_rng(seed)
+    limits = CommandLimits(max_thrust_n=rng.uniform(15.0, 40.0), min_thrust_n=rng.uniform(0, 2))
+    leash = (rng.choice([0.0, 0.3, np.inf]), rng.choice([0.0, 0.8, np.inf]))
+    mapping = SetpointMapping(
+        limits=limits, reference_leash_m=leash[0], reference_velocity_leash_mps=leash[1]
+    )
+    fast, slow = SetpointShaper(mapping), SetpointShaper(mapping)
+    for step in range(40):
+        n = 3 if step < 20 else 2
+        m = rng.uniform(0.8, 2.0, n)
+        f = np.column_stack([rng.normal(0, 12, (n, 2)), m * G + rng.normal(0, 15, n)])
+        r, v = rng.normal(0, 5, (n, 3)), rng.normal(0, 2, (n, 3))
+        dt = rng.uniform(0.005, 0.1)
+        got = fast.setpoints(f, r, v, 0.3, m, VP.max_thrust_n, G, dt_s=dt)
+        seeded = slow._p is not None and slow._p.shape[0] == n
+        want = slow._setpoints_reference(f, r, v, m, G, dt, seeded, 0.3)
+        for a, b in (
+            (got.position_m, want.position_m),
+            (got.velocity_mps, want.velocity_mps),
+            (got.acceleration_mps2, want.acceleration_mps2),
+            (fast.reference_position_m, slow.reference_position_m),
+            (fast.reference_velocity_mps, slow.reference_velocity_mps),
+        ):
+            np.testing.assert_allclose(a, b, rtol=1e-12, atol=1e-12)
+        np.testing.assert_array_equal(fast.leashed, slow.leashed)
+        np.testing.assert_array_equal(got.yaw_rad, want.yaw_rad)
+    # a force that is not finite, or a bad mass: the reference path, which says what is wrong
+    nan_f = np.array([[np.nan, 0.0, 10.0]])
+    with pytest.raises(ValueError, match="f_cmd has non-finite"):
+        fast.setpoints(nan_f, np.zeros((1, 3)), np.zeros((1, 3)), 0.0, 1.0, 10.0, G)
+    with pytest.raises(ValueError, match="masses"):
+        fast.setpoints(np.ones((1, 3)), np.zeros((1, 3)), np.zeros((1, 3)), 0.0, -1.0, 10.0, G)
+
+
 def _fly(shaper, force, seconds, state_age_ticks=0):
     """One Table 2 quadcopter hovering at 20 m under the emulated PX4 stack, 50 Hz setpoints
     from ``force(t, r, v)`` through ``shaper`` (None: the stateless mapping), the guidance seeing

@@ -207,6 +207,29 @@ def test_tracks_at_does_not_modify_the_tracker():
     np.testing.assert_array_equal(after.position_covariances, before.position_covariances)
 
 
+def test_states_at_is_tracks_at_without_the_covariances():
+    # Identified and anonymous tracks, one with a shape, one coasting, one past the timeout:
+    # the tick's light query gives the same tracks, positions and velocities as the full one.
+    rng = np.random.default_rng(3)
+    tr = ObstacleTracker(TrackerConfig(coast_timeout_s=1.0))
+    truth = np.array([[0.0, 0.0, 5.0], [10.0, 0.0, 5.0], [0.0, 10.0, 5.0]])
+    axes = np.array([[1.0, 2.0, 1.0], [np.nan] * 3, [np.nan] * 3])
+    for k in range(20):
+        t = 0.05 * k
+        seen = 3 if k < 12 else 2  # track 3 (the second row) coasts from t = 0.6
+        rows = [0, 1, 2][:seen] if k < 12 else [0, 2]
+        pos = truth[rows] + 0.3 * t + rng.normal(0, 0.05, (seen, 3))
+        tr.update(t, pos, ids=np.array([7, 3, -1])[rows], semi_axes=axes[rows])
+    for query in (0.95, 1.3, 1.61, 2.5):
+        full, light = tr.tracks_at(query), tr.states_at(query)
+        np.testing.assert_array_equal(light.ids, full.ids)
+        np.testing.assert_allclose(light.positions, full.positions, rtol=1e-13, atol=1e-13)
+        np.testing.assert_allclose(light.velocities, full.velocities, rtol=1e-13, atol=1e-13)
+        np.testing.assert_array_equal(light.semi_axes, full.semi_axes)
+        np.testing.assert_array_equal(light.rotations, full.rotations)
+    assert tr.states_at(1.3).ids.tolist() == [-1, 3, 7] and len(tr.states_at(2.5).ids) == 0
+
+
 def test_deletion_after_the_coast_timeout():
     tr = ObstacleTracker(TrackerConfig(coast_timeout_s=1.0))
     t_last, _, _ = establish(tr)

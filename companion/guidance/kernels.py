@@ -11,7 +11,10 @@ scalar loops:
 * :func:`dense_constraint_forces` - the dense branch of :func:`vrb.constraint_forces` (damped,
   optionally edge-weighted) together with :func:`vrb.constraint_errors`;
 * :func:`blend_tail` - :func:`law.formation_command` after the avoidance field (``"blend"``):
-  activity, edge release, slot force, gravity, edge weights and the dense solve in one call.
+  activity, edge release, slot force, gravity, edge weights and the dense solve in one call;
+* :func:`shaper_step` - :meth:`setpoints.SetpointShaper.setpoints` in ``position_velocity``
+  mode: the force limited and made an acceleration, the reference state propagated, leashed
+  and looked ahead.
 
 The numpy functions remain the reference; ``tests/test_kernels.py`` checks that both give the same
 numbers (to round-off) on random problems, inside-the-body and degenerate cases included. The
@@ -367,3 +370,84 @@ def blend_tail(
     f_cmd = applied + f_g + f_c
     integral = prev_integral + c * dt
     return ok, f_cmd, f_s, f_g, f_c, c, c_dot, w_edge, integral, act, rel
+
+
+@njit(cache=True)
+def shaper_step(
+    f: np.ndarray,  # (N, 3) commanded forces
+    r: np.ndarray,  # (N, 3) measured positions
+    v: np.ndarray,  # (N, 3) measured velocities
+    mass: np.ndarray,  # (N,) kg
+    p_prev: np.ndarray,  # (N, 3) reference position of the last call (unused unless seeded)
+    v_prev: np.ndarray,  # (N, 3) its velocity
+    a_prev: np.ndarray,  # (N, 3) the acceleration setpoint of the last call
+    seeded: bool,  # False: seed the reference from the measured state
+    dt: float,  # time since the last call
+    period: float,  # the look-ahead T
+    gravity: float,
+    max_tilt_rad: float,
+    min_thrust: float,
+    max_thrust: float,
+    max_accel_up: float,
+    max_accel_down: float,
+    leash_p: float,
+    leash_v: float,
+):
+    """:meth:`SetpointShaper.setpoints` (``position_velocity``): ``ok, p_sp, v_sp, a_sp, p_ref,
+    v_ref, leashed``; ``ok`` False (nothing else meaningful) when a force, a mass or the
+    measured state is not finite or a mass not > 0, for the caller to take the numpy path."""
+    n = f.shape[0]
+    ok = True
+    for i in range(n):
+        if not (mass[i] > 0.0 and math.isfinite(mass[i])):
+            ok = False
+        for k in range(3):
+            if not (math.isfinite(f[i, k]) and math.isfinite(r[i, k]) and math.isfinite(v[i, k])):
+                ok = False
+    p_sp = np.empty((n, 3))
+    v_sp = np.empty((n, 3))
+    a_sp = np.empty((n, 3))
+    p_ref = np.empty((n, 3))
+    v_ref = np.empty((n, 3))
+    leashed = np.zeros(n, dtype=np.bool_)
+    if not ok:
+        return False, p_sp, v_sp, a_sp, p_ref, v_ref, leashed
+    tan_tilt = math.tan(max_tilt_rad)
+    for i in range(n):
+        m = mass[i]
+        # command.limit_force: vertical first, then the horizontal part scaled
+        fz = min(max(f[i, 2], m * (gravity - max_accel_down)), m * (gravity + max_accel_up))
+        fz = min(max(fz, min_thrust), max_thrust)
+        h = math.hypot(f[i, 0], f[i, 1])
+        margin = math.sqrt(max(max_thrust * max_thrust - fz * fz, 0.0))
+        h_max = min(fz * tan_tilt, margin)
+        scale = h_max / h if h > h_max else 1.0
+        a_sp[i, 0] = f[i, 0] * scale / m
+        a_sp[i, 1] = f[i, 1] * scale / m
+        a_sp[i, 2] = fz / m - gravity
+        # the reference state: propagated under the last acceleration, or seeded
+        fresh = not seeded
+        for k in range(3):
+            p_ref[i, k] = p_prev[i, k] + v_prev[i, k] * dt + 0.5 * a_prev[i, k] * dt * dt
+            v_ref[i, k] = v_prev[i, k] + a_prev[i, k] * dt
+            if not (math.isfinite(p_ref[i, k]) and math.isfinite(v_ref[i, k])):
+                fresh = True
+        if fresh:
+            for k in range(3):
+                p_ref[i, k] = r[i, k]
+                v_ref[i, k] = v[i, k]
+        for ref, meas, bound in ((p_ref, r, leash_p), (v_ref, v, leash_v)):
+            dx = ref[i, 0] - meas[i, 0]
+            dy = ref[i, 1] - meas[i, 1]
+            dz = ref[i, 2] - meas[i, 2]
+            dist = math.sqrt(dx * dx + dy * dy + dz * dz)
+            if dist > bound:
+                c = bound / dist
+                ref[i, 0] = meas[i, 0] + dx * c
+                ref[i, 1] = meas[i, 1] + dy * c
+                ref[i, 2] = meas[i, 2] + dz * c
+                leashed[i] = True
+        for k in range(3):
+            p_sp[i, k] = p_ref[i, k] + v_ref[i, k] * period + 0.5 * a_sp[i, k] * period * period
+            v_sp[i, k] = v_ref[i, k] + a_sp[i, k] * period
+    return True, p_sp, v_sp, a_sp, p_ref, v_ref, leashed

@@ -410,13 +410,16 @@ def _compiled_tail(
 
 
 def warm_up() -> None:
-    """Compile (or load from numba's cache) the kernels one tick of the law uses, on a tiny
-    case: a process calls this before its real-time loop, not in its first tick."""
+    """Compile (or load from numba's cache) the kernels one tick of the law and of its setpoint
+    use, on a tiny case: a process calls this before its real-time loop, not in its first tick."""
     from companion.guidance.reference import trajectory_from_dict
 
     slots = np.array([[0.0, 0.0, 0.0], [2.0, 0.0, 0.0], [0.0, 2.0, 0.0], [0.0, 0.0, 2.0]])
     formation = Formation.from_slots(slots)
     ref = trajectory_from_dict({"kind": "line", "start_m": [0, 0, 0], "velocity_mps": [1, 0, 0]})
     obstacle = ObstacleSet.spheres([[3.0, 0.0, 0.0]], [[-1.0, 0.0, 0.0]], 0.5)
-    formation_command(ref(0.0), slots, np.zeros((4, 3)), np.ones(4), formation, obstacle,
-                      LawGains(), 9.81, None, 0.02)  # fmt: skip
+    out = formation_command(ref(0.0), slots, np.zeros((4, 3)), np.ones(4), formation, obstacle,
+                            LawGains(), 9.81, None, 0.02)  # fmt: skip
+    from companion.guidance.setpoints import SetpointMapping, SetpointShaper
+
+    SetpointShaper(SetpointMapping()).setpoints(out.f_cmd[:1], slots[:1], slots[:1], 0.0, 1.0, 10.0)

@@ -46,6 +46,7 @@ from companion.guidance.command import (
     force_to_attitude_thrust,
     normalized_thrust,
 )
+from companion.guidance.kernels import shaper_step
 
 SETPOINT_MODES = ("position_velocity", "velocity", "acceleration", "attitude_thrust")
 
@@ -185,7 +186,8 @@ class SetpointShaper:
     So a steady commanded force accumulates into a position and velocity error the autopilot's
     loops push along, instead of being re-anchored away every tick. Row ``i`` must be the same
     vehicle from call to call. Other modes are :func:`setpoints_from_force` (no state; calling
-    in one clears the reference). Pure numpy, ENU, SI; no I/O.
+    in one clears the reference). ENU, SI; no I/O. The step is the compiled
+    :func:`kernels.shaper_step`; its numpy reference is taken when an input is not finite.
     """
 
     def __init__(self, mapping: SetpointMapping) -> None:
@@ -245,8 +247,43 @@ class SetpointShaper:
         dt = mp.period_s if dt_s is None else float(dt_s)
         if not (np.isfinite(dt) and dt > 0.0):
             raise ValueError(f"dt_s must be finite and > 0, got {dt_s}")
+        seeded = self._p is not None and self._v is not None and self._a is not None
+        seeded = seeded and self._p.shape[0] == n
+        lim = mp.limits
+        m = np.array(np.broadcast_to(np.asarray(masses, dtype=float), (n,)))
+        zero = np.zeros((n, 3))
+        ok, p_sp, v_sp, a_sp, p_ref, v_ref, leashed = shaper_step(
+            f, r, v, m,
+            self._p if seeded else zero,
+            self._v if seeded else zero,
+            self._a if seeded else zero,
+            seeded, dt, mp.period_s, float(gravity_mps2),
+            lim.max_tilt_rad, lim.min_thrust_n, lim.max_thrust_n,
+            lim.max_accel_up_mps2, lim.max_accel_down_mps2,
+            mp.reference_leash_m, mp.reference_velocity_leash_mps,
+        )  # fmt: skip
+        if ok:
+            self._p, self._v, self._a, self._leashed = p_ref, v_ref, a_sp, leashed
+            return _batch(mp.mode, p_sp, v_sp, a_sp.copy(), yaw_rad)
+        return self._setpoints_reference(f, r, v, masses, gravity_mps2, dt, seeded, yaw_rad)
+
+    def _setpoints_reference(
+        self,
+        f: np.ndarray,
+        r: np.ndarray,
+        v: np.ndarray,
+        masses: np.ndarray,
+        gravity_mps2: float,
+        dt: float,
+        seeded: bool,
+        yaw_rad: np.ndarray | float,
+    ) -> SetpointBatch:
+        """The numpy reference of :func:`kernels.shaper_step` (``tests/test_setpoints.py`` holds
+        them equal), taken when an input is not finite: it raises on a bad mass as
+        :func:`force_to_acceleration_setpoint` does."""
+        mp = self.mapping
         a_sp = force_to_acceleration_setpoint(f, masses, gravity_mps2, mp.limits)
-        if self._p is None or self._v is None or self._a is None or self._p.shape[0] != n:
+        if not seeded:
             p_ref, v_ref = r.copy(), v.copy()
         else:
             p_ref = self._p + self._v * dt + 0.5 * self._a * dt * dt
@@ -258,12 +295,21 @@ class SetpointShaper:
         self._p, self._v, self._a = p_ref, v_ref, a_sp
         self._leashed = over_p | over_v
         t = mp.period_s
-        return SetpointBatch(
-            mp.mode,
-            p_ref + v_ref * t + 0.5 * a_sp * t * t,
-            v_ref + a_sp * t,
-            a_sp.copy(),
-            np.broadcast_to(np.asarray(yaw_rad, dtype=float), (n,)).copy(),
-            np.full((n, 4), np.nan),
-            np.full(n, np.nan),
+        return _batch(
+            mp.mode, p_ref + v_ref * t + 0.5 * a_sp * t * t, v_ref + a_sp * t, a_sp.copy(), yaw_rad
         )
+
+
+def _batch(
+    mode: str, pos: np.ndarray, vel: np.ndarray, acc: np.ndarray, yaw_rad: np.ndarray | float
+) -> SetpointBatch:
+    n = pos.shape[0]
+    return SetpointBatch(
+        mode,
+        pos,
+        vel,
+        acc,
+        np.broadcast_to(np.asarray(yaw_rad, dtype=float), (n,)).copy(),
+        np.full((n, 4), np.nan),
+        np.full(n, np.nan),
+    )

@@ -54,6 +54,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from typing import NamedTuple
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -233,6 +234,17 @@ class TrackSet:
         return int(self.ids.size)
 
 
+class TrackStates(NamedTuple):
+    """The live tracks' states at one time (M tracks, ascending id): :meth:`ObstacleTracker.
+    states_at`. ``semi_axes`` are NaN where never reported, ``rotations`` identity there."""
+
+    ids: IntArray
+    positions: FloatArray
+    velocities: FloatArray
+    semi_axes: FloatArray
+    rotations: FloatArray
+
+
 @dataclass
 class _Track:
     id: int
@@ -388,6 +400,28 @@ class ObstacleTracker:
         )
 
     predict = tracks_at
+
+    def states_at(self, t_s: float) -> TrackStates:
+        """What the guidance tick needs of :meth:`tracks_at` (the same tracks, the same
+        positions and velocities to round-off, ``tests/test_tracking.py``), without the
+        covariances: a constant-velocity step of each state, a few array operations."""
+        t_s = float(t_s)
+        timeout = self.config.coast_timeout_s
+        live = [tr for _, tr in sorted(self._tracks.items()) if t_s - tr.last_update_s <= timeout]
+        if not live:
+            return TrackStates(
+                np.zeros(0, dtype=np.int64), np.zeros((0, 3)), np.zeros((0, 3)),
+                np.zeros((0, 3)), np.zeros((0, 3, 3)),
+            )  # fmt: skip
+        xs = np.array([tr.x for tr in live])
+        dt = np.array([t_s - tr.t_state_s for tr in live])
+        return TrackStates(
+            ids=np.array([tr.id for tr in live], dtype=np.int64),
+            positions=xs[:, :3] + dt[:, None] * xs[:, 3:],
+            velocities=xs[:, 3:],
+            semi_axes=np.array([tr.semi_axes for tr in live]),
+            rotations=np.array([tr.rotation for tr in live]),
+        )
 
     # ------------------------------------------------------------------ update
     def update(
