@@ -148,6 +148,29 @@ def braking(
     return p0 + v0 * t + 0.5 * a * t * t, v0 + a * t, a
 
 
+def merge_by_id(
+    pos: np.ndarray, ids: np.ndarray, axes: np.ndarray, quat: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """One tracker update per tick: the swarm's sensors see the same obstacle several times per
+    tick. The measurements of one id (>= 0) are averaged (k of them: noise / sqrt(k), so the
+    filter's sigma stays conservative), with the first one's shape; unknown ids (-1) pass one by
+    one. Returns ``(positions, ids, semi_axes, quaternions)``: the ids ascending, then the
+    unknown ones in their order."""
+    known = ids >= 0
+    uniq, first, inv = np.unique(ids[known], return_index=True, return_inverse=True)
+    mean = np.zeros((uniq.size, 3))
+    np.add.at(mean, inv, pos[known])
+    mean /= np.bincount(inv, minlength=uniq.size)[:, None]
+    if known.all():  # (the usual case: no concatenation)
+        return mean, uniq, axes[first], quat[first]
+    return (
+        np.concatenate([mean, pos[~known]]),
+        np.concatenate([uniq, ids[~known]]),
+        np.concatenate([axes[known][first], axes[~known]]),
+        np.concatenate([quat[known][first], quat[~known]]),
+    )
+
+
 def state_rate_hz(sc: Scenario, override: float | None = None) -> float:
     """The state publishing rate: ``override``, else the scenario's ``swarm.state_rate_hz``,
     else :data:`STATE_RATE_HZ`; at most the tick rate."""
@@ -782,12 +805,17 @@ class Companion:
         """Each peer's (position, velocity) flown forward from its state to now."""
         if not peers:
             return {}
-        states = list(peers.values())
+        rows = np.array(  # one conversion: (N, 10) of position, velocity, force, stamp
+            [
+                s.position_enu_m + s.velocity_enu_mps + s.force_enu_n + (s.send_time_s,)
+                for s in peers.values()
+            ]
+        )
         pos, vel = extrapolate_peers(
-            np.array([s.position_enu_m for s in states]),
-            np.array([s.velocity_enu_mps for s in states]),
-            np.array([s.force_enu_n for s in states]) / self.vp.mass_kg,
-            self.swarm_now() - np.array([s.send_time_s for s in states]),
+            rows[:, 0:3],
+            rows[:, 3:6],
+            rows[:, 6:9] / self.vp.mass_kg,
+            self.swarm_now() - rows[:, 9],
             EXTRAPOLATION_PERIODS * self.share_period_s,
             max_acceleration=MAX_PEER_ACCEL_MPS2,
         )
@@ -833,27 +861,18 @@ class Companion:
             pos, ids, axes, quat = pos[ok], ids[ok], axes[ok], quat[ok]
         if ids.size == 0:
             return
-        # One tracker update per tick: the swarm's sensors see the same obstacle several times
-        # per tick; measurements of one id are averaged (k of them: noise / sqrt(k), so the
-        # filter's sigma stays conservative), unknown ids (-1) pass one by one.
-        known = ids >= 0
-        uniq, first, inv = np.unique(ids[known], return_index=True, return_inverse=True)
-        mean = np.zeros((uniq.size, 3))
-        np.add.at(mean, inv, pos[known])
-        mean /= np.bincount(inv, minlength=uniq.size)[:, None]
+        z, ids, axes, quat = merge_by_id(pos, ids, axes, quat)
         t_det = max(b.t_s for b, _ in keep)
         self._tracker_updates += 1
-        all_ids = np.concatenate([uniq, ids[~known]])
-        velocities, velocity_std = self.local_sources.velocities_for(all_ids, t_det)
-        quat = np.concatenate([quat[known][first], quat[~known]])
+        velocities, velocity_std = self.local_sources.velocities_for(ids, t_det)
         # every sphere comes with the identity, which is what no rotation means to the tracker
         identity = not quat[:, 1:].any() and bool((quat[:, 0] > 0.0).all())
         rotations = None if identity else quat_to_dcm(quat)
         self.tracker.update(
             t_det - self.cfg.epoch_s,
-            np.concatenate([mean, pos[~known]]),
-            ids=all_ids,
-            semi_axes=np.concatenate([axes[known][first], axes[~known]]),
+            z,
+            ids=ids,
+            semi_axes=axes,
             rotations=rotations,
             velocities=velocities,  # ADS-B traffic's own
             velocity_std_mps=velocity_std,

@@ -14,9 +14,13 @@ scalar loops:
   activity, edge release, slot force, gravity, edge weights and the dense solve in one call;
 * :func:`shaper_step` - :meth:`setpoints.SetpointShaper.setpoints` in ``position_velocity``
   mode: the force limited and made an acceleration, the reference state propagated, leashed
-  and looked ahead.
+  and looked ahead;
+* :func:`cv_predict_steps`, :func:`cv_update_steps` - the constant-velocity Kalman filter of
+  :mod:`tracking` (its only implementation: ``tracking.cv_predict`` / ``cv_update`` call them;
+  ``tests/test_tracking.py`` holds them equal to filterpy's ``KalmanFilter``).
 
-The numpy functions remain the reference; ``tests/test_kernels.py`` checks that both give the same
+For the first four, the numpy functions remain the reference; ``tests/test_kernels.py`` and
+``tests/test_setpoints.py`` check that both give the same
 numbers (to round-off) on random problems, inside-the-body and degenerate cases included. The
 callers choose the kernel only where it applies (all spheres; dense solve with damping > 0).
 ``cache=True``: compiled once per machine into ``__pycache__``.
@@ -451,3 +455,142 @@ def shaper_step(
             p_sp[i, k] = p_ref[i, k] + v_ref[i, k] * period + 0.5 * a_sp[i, k] * period * period
             v_sp[i, k] = v_ref[i, k] + a_sp[i, k] * period
     return True, p_sp, v_sp, a_sp, p_ref, v_ref, leashed
+
+
+@njit(cache=True)
+def cv_predict_steps(x: np.ndarray, p: np.ndarray, dt: np.ndarray, q: float):
+    """``x' = F x``, ``P' = F P F^T + Q(|dt|)`` for M filters ``x`` (M, 6), ``P`` (M, 6, 6) over
+    ``dt`` (M,), in 3 x 3 blocks ``P = [[A, B], [B^T, C]]`` (``B^T`` taken from ``B``, as the
+    filter keeps ``P`` symmetric); new arrays."""
+    m = x.shape[0]
+    xn = x.copy()
+    pn = np.empty_like(p)
+    for t in range(m):
+        d = dt[t]
+        ad = abs(d)
+        q_pp = q * (ad * ad * ad / 3.0)
+        q_pv = q * (ad * ad / 2.0)
+        q_vv = q * ad
+        for i in range(3):
+            xn[t, i] = x[t, i] + d * x[t, i + 3]
+        for i in range(3):
+            for j in range(3):
+                a = p[t, i, j]
+                b = p[t, i, j + 3]
+                bt = p[t, j, i + 3]
+                c = p[t, i + 3, j + 3]
+                eye = 1.0 if i == j else 0.0
+                pn[t, i, j] = a + d * (b + bt) + d * d * c + q_pp * eye
+                pn[t, i, j + 3] = b + d * c + q_pv * eye
+                pn[t, j + 3, i] = b + d * c + q_pv * eye
+                pn[t, i + 3, j + 3] = c + q_vv * eye
+    return xn, pn
+
+
+@njit(cache=True)
+def cv_update_steps(x: np.ndarray, p: np.ndarray, z: np.ndarray, r: np.ndarray, block: int):
+    """M filters updated with measurements ``z`` (M, 3) of variance ``r`` (M,) of the state's
+    block ``block`` (0: position, 3: velocity): ``K = P H^T S^-1``, ``x += K (z - H x)``,
+    ``P = (I - K H) P (I - K H)^T + K R K^T`` (Joseph form, as filterpy); new arrays."""
+    m = x.shape[0]
+    xn = x.copy()
+    pn = np.empty_like(p)
+    s = np.empty((3, 3))
+    gain = np.empty((6, 3))
+    mm = np.empty((6, 6))
+    for t in range(m):
+        for i in range(3):
+            for j in range(3):
+                s[i, j] = p[t, block + i, block + j] + (r[t] if i == j else 0.0)
+        s_inv = np.linalg.inv(s)
+        for i in range(6):
+            for j in range(3):
+                g = 0.0
+                for k in range(3):
+                    g += p[t, i, block + k] * s_inv[k, j]
+                gain[i, j] = g
+        for i in range(6):
+            acc = 0.0
+            for k in range(3):
+                acc += gain[i, k] * (z[t, k] - x[t, block + k])
+            xn[t, i] = x[t, i] + acc
+        for i in range(6):  # (I - K H) P
+            for j in range(6):
+                acc = 0.0
+                for k in range(3):
+                    acc += gain[i, k] * p[t, block + k, j]
+                mm[i, j] = p[t, i, j] - acc
+        for i in range(6):
+            for j in range(6):
+                a1 = 0.0
+                a2 = 0.0
+                for k in range(3):
+                    a1 += mm[i, block + k] * gain[j, k]
+                    a2 += gain[i, k] * gain[j, k]
+                pn[t, i, j] = mm[i, j] - a1 + r[t] * a2
+    return xn, pn
+
+
+@njit(cache=True)
+def screen_detections(
+    z: np.ndarray,  # (K, 3) positions
+    ids: np.ndarray,  # (K,) int64, < 0: anonymous
+    axes: np.ndarray,  # (K, 3) semi-axes (unused unless has_axes)
+    rots: np.ndarray,  # (K, 3, 3) rotations (unused unless has_rots)
+    has_axes: bool,
+    has_rots: bool,
+    max_radius: float,
+    cap: int,
+):
+    """The screening of :meth:`tracking.ObstacleTracker.update`: ``keep (K,)``, ``shape_ok (K,)``
+    and the counts of ``non_finite`` (position), ``oversized`` (a semi-axis <= 0 or beyond
+    ``max_radius``; NaN is not), ``non_finite_shape`` (kept, its shape ignored; counted only
+    when a shape was given), ``duplicate_id`` (the later detections of an id) and ``overflow``
+    (valid ones beyond ``cap``, in batch order), in that order."""
+    k = z.shape[0]
+    keep = np.ones(k, dtype=np.bool_)
+    shape_ok = np.zeros(k, dtype=np.bool_)
+    counts = np.zeros(5, dtype=np.int64)
+    for d in range(k):
+        if not (math.isfinite(z[d, 0]) and math.isfinite(z[d, 1]) and math.isfinite(z[d, 2])):
+            keep[d] = False
+            counts[0] += 1
+            continue
+        ok = has_axes
+        if has_axes:
+            for c in range(3):
+                a = axes[d, c]
+                if a <= 0.0 or a > max_radius:
+                    keep[d] = False
+                if not math.isfinite(a):
+                    ok = False
+            if not keep[d]:
+                counts[1] += 1
+                continue
+        if has_rots:
+            for i in range(3):
+                for j in range(3):
+                    if not math.isfinite(rots[d, i, j]):
+                        ok = False
+        shape_ok[d] = ok
+        if (has_axes or has_rots) and not ok:
+            counts[2] += 1
+    order = np.argsort(ids, kind="mergesort")  # stable: equal ids in batch order
+    have, last = False, 0
+    for a in range(k):
+        d = order[a]
+        if not keep[d] or ids[d] < 0:
+            continue
+        if have and ids[d] == last:
+            keep[d] = False
+            counts[3] += 1
+        else:
+            have, last = True, ids[d]
+    n = 0
+    for d in range(k):
+        if keep[d]:
+            n += 1
+            if n > cap:
+                keep[d] = False
+                counts[4] += 1
+    return keep, shape_ok, counts

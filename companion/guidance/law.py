@@ -410,8 +410,9 @@ def _compiled_tail(
 
 
 def warm_up() -> None:
-    """Compile (or load from numba's cache) the kernels one tick of the law and of its setpoint
-    use, on a tiny case: a process calls this before its real-time loop, not in its first tick."""
+    """Compile (or load from numba's cache) the kernels one tick of the law, of its setpoint and
+    of the obstacle tracker use, on a tiny case: a process calls this before its real-time loop,
+    not in its first tick."""
     from companion.guidance.reference import trajectory_from_dict
 
     slots = np.array([[0.0, 0.0, 0.0], [2.0, 0.0, 0.0], [0.0, 2.0, 0.0], [0.0, 0.0, 2.0]])
@@ -423,3 +424,9 @@ def warm_up() -> None:
     from companion.guidance.setpoints import SetpointMapping, SetpointShaper
 
     SetpointShaper(SetpointMapping()).setpoints(out.f_cmd[:1], slots[:1], slots[:1], 0.0, 1.0, 10.0)
+    from companion.guidance.tracking import ObstacleTracker
+
+    tracker = ObstacleTracker()
+    for t in (0.0, 0.05):
+        tracker.update(t, slots[:2], ids=[0, 0], semi_axes=np.ones((2, 3)),
+                       velocities=np.zeros((2, 3)), now=t)  # fmt: skip

@@ -33,7 +33,7 @@ def _finite_vectors(name: str, x: ArrayLike) -> Array:
     a = np.asarray(x, dtype=float)
     if a.ndim < 1 or a.shape[-1] != 3:
         raise ValueError(f"{name} must be (..., 3), got shape {a.shape}")
-    if not np.all(np.isfinite(a)):
+    if not np.isfinite(a).all():
         raise ValueError(f"{name} has non-finite entries")
     return a
 
@@ -76,11 +76,11 @@ def extrapolate_peers(
     if not (math.isfinite(h) and h >= 0.0):
         raise ValueError(f"max_horizon_s must be finite and >= 0, got {max_horizon_s}")
     age = np.asarray(age_s, dtype=float)
-    if np.any(np.isnan(age)):
+    if np.isnan(age).any():
         raise ValueError("age_s has NaN entries")
     if age.ndim and age.shape != p.shape[:-1]:
         raise ValueError(f"age_s shape {age.shape} != {p.shape[:-1]} (or a scalar)")
-    tau = np.clip(age, 0.0, h)[..., None]
+    tau = np.minimum(np.maximum(age, 0.0), h)[..., None]  # (np.clip's overhead, not its result)
     if acceleration is None:
         return p + v * tau, v.copy()
     a = _finite_vectors("acceleration", acceleration)
@@ -89,6 +89,6 @@ def extrapolate_peers(
     if not max_acceleration >= 0.0:
         raise ValueError(f"max_acceleration must be >= 0, got {max_acceleration}")
     if math.isfinite(max_acceleration):
-        norm = np.linalg.norm(a, axis=-1, keepdims=True)
+        norm = np.sqrt(np.einsum("...i,...i->...", a, a))[..., None]
         a = a * np.minimum(1.0, max_acceleration / np.maximum(norm, 1e-300))
     return p + tau * (v + 0.5 * a * tau), v + a * tau

@@ -15,8 +15,9 @@ Model (per obstacle, state ``x = [p_x, p_y, p_z, v_x, v_y, v_z]``)::
 discretisation of the continuous model, predicting in two steps equals predicting in one, so tracks
 can be predicted to any query time and coasted across missed detections consistently.
 
-The filter itself is :func:`cv_predict` and :func:`cv_update`, vectorised over any number of
-tracks and written out in 3 x 3 blocks (``H = [I 0]``); the update is filterpy's Joseph form.
+The filter itself is :func:`cv_predict` and :func:`cv_update`, over any number of tracks at once
+and written out in 3 x 3 blocks (``H = [I 0]``), compiled (:mod:`kernels`); the update is
+filterpy's Joseph form.
 They are the only Kalman filter of the project (the batch campaign's tracker uses them too), held
 equal to filterpy's ``KalmanFilter`` step for step by ``tests/test_tracking.py``: filterpy is the
 readable reference, not a dependency of a flying companion.
@@ -60,6 +61,8 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 from scipy.optimize import linear_sum_assignment
 
+from companion.guidance.kernels import cv_predict_steps, cv_update_steps, screen_detections
+
 FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.int64]
 
@@ -67,6 +70,9 @@ IntArray = NDArray[np.int64]
 CHI2_3DOF_1E6 = 30.665
 
 _EYE3 = np.eye(3)
+_NO_AXES, _NO_ROTATIONS = np.zeros((0, 3)), np.zeros((0, 3, 3))
+#: The counts :func:`kernels.screen_detections` returns, in its order.
+_SCREEN_REASONS = ("non_finite", "oversized", "non_finite_shape", "duplicate_id", "overflow")
 
 #: Keys of :attr:`ObstacleTracker.rejected`.
 REJECT_REASONS = (
@@ -288,19 +294,12 @@ def cv_predict(
 ) -> tuple[FloatArray, FloatArray]:
     """Predict M constant-velocity filters by ``dt_s`` (M,) s: ``x' = F x``,
     ``P' = F P F^T + Q(dt)`` for ``x`` (M, 6), ``P`` (M, 6, 6); new arrays. ``dt = 0`` leaves a
-    filter unchanged; a negative ``dt`` extrapolates backwards with ``Q(|dt|)``."""
-    dt = np.asarray(dt_s, dtype=float).reshape(-1, 1, 1)
-    xn = x.copy()
-    xn[:, :3] += dt[:, :, 0] * x[:, 3:]
-    a, b, c = p[:, :3, :3], p[:, :3, 3:], p[:, 3:, 3:]
-    bt = b.transpose(0, 2, 1)
-    b_new = b + dt * c
-    pn = np.empty_like(p)
-    pn[:, :3, :3] = a + dt * (b + bt) + dt * dt * c
-    pn[:, :3, 3:] = b_new
-    pn[:, 3:, :3] = b_new.transpose(0, 2, 1)
-    pn[:, 3:, 3:] = c
-    return xn, pn + _process_noise_stacked(dt[:, 0, 0], q)
+    filter unchanged; a negative ``dt`` extrapolates backwards with ``Q(|dt|)``. (Compiled:
+    :func:`kernels.cv_predict_steps`.)"""
+    dt = np.ascontiguousarray(dt_s, dtype=float).reshape(-1)
+    return cv_predict_steps(
+        np.ascontiguousarray(x, dtype=float), np.ascontiguousarray(p, dtype=float), dt, float(q)
+    )
 
 
 def cv_update(
@@ -309,14 +308,17 @@ def cv_update(
     """Update M filters with measurements ``z`` (M, 3) of variance ``r_m2`` (M,) (``R = r I``)
     of their positions (``block`` 0: ``H = [I 0]``, m) or velocities (``block`` 3:
     ``H = [0 I]``, m/s): ``K = P H^T S^-1``, ``x += K (z - H x)``,
-    ``P = (I - K H) P (I - K H)^T + K R K^T`` (Joseph form, as filterpy); new arrays."""
-    b = slice(block, block + 3)
-    r = np.asarray(r_m2, dtype=float).reshape(-1, 1, 1)
-    gain = p[:, :, b] @ np.linalg.inv(p[:, b, b] + r * _EYE3)  # (M, 6, 3)
-    xn = x + np.einsum("mij,mj->mi", gain, z - x[:, b])
-    m_ = p - gain @ p[:, b, :]  # (I - K H) P
-    pn = m_ - m_[:, :, b] @ gain.transpose(0, 2, 1) + r * (gain @ gain.transpose(0, 2, 1))
-    return xn, pn
+    ``P = (I - K H) P (I - K H)^T + K R K^T`` (Joseph form, as filterpy); new arrays.
+    (Compiled: :func:`kernels.cv_update_steps`.)"""
+    if block not in (0, 3):
+        raise ValueError(f"block must be 0 (position) or 3 (velocity), got {block}")
+    return cv_update_steps(
+        np.ascontiguousarray(x, dtype=float),
+        np.ascontiguousarray(p, dtype=float),
+        np.ascontiguousarray(z, dtype=float).reshape(-1, 3),
+        np.asarray(r_m2, dtype=float).reshape(-1).copy(),
+        int(block),
+    )
 
 
 def cv_initial_covariance(r_m2: FloatArray, velocity_std_mps: float) -> FloatArray:
@@ -521,38 +523,34 @@ class ObstacleTracker:
 
     def _screen(
         self, det: Detections, z: FloatArray
-    ) -> tuple[IntArray, FloatArray, FloatArray, NDArray[np.bool_], NDArray[np.bool_]]:
-        """Ids, shapes and the mask of the detections to use (vectorised, every one counted):
-        finite position, a size within bounds, first of its id, within the per-update cap."""
+    ) -> tuple[
+        IntArray, FloatArray | None, FloatArray | None, NDArray[np.bool_], NDArray[np.bool_]
+    ]:
+        """Ids, shapes (None: not given) and the mask of the detections to use, every one
+        counted (:func:`kernels.screen_detections`): finite position, a size within bounds,
+        first of its id, within the per-update cap."""
         k = z.shape[0]
         ids = (
             np.full(k, -1, dtype=np.int64)
             if det.ids is None
-            else np.asarray(det.ids).astype(np.int64).reshape(k)
+            else np.ascontiguousarray(det.ids, dtype=np.int64).reshape(k)
         )
-        keep = np.all(np.isfinite(z), axis=1)
-        self._rejected["non_finite"] += int(np.count_nonzero(~keep))
-        axes, rots, shape_ok = self._shapes(det, k)
-        with np.errstate(invalid="ignore"):  # NaN: not oversized, a non-finite shape
-            bad_size = np.any((axes <= 0.0) | (axes > self.config.max_obstacle_radius_m), axis=1)
-        bad_size &= keep
-        self._rejected["oversized"] += int(np.count_nonzero(bad_size))
-        keep &= ~bad_size
-        if det.semi_axes is not None or det.rotations is not None:
-            self._rejected["non_finite_shape"] += int(np.count_nonzero(~shape_ok & keep))
-        # Duplicate ids inside one batch: the first one counts.
-        known = ids >= 0
-        _, first = np.unique(ids[known & keep], return_index=True)
-        dup = np.zeros(k, dtype=bool)
-        cand = np.flatnonzero(known & keep)
-        dup[cand] = True
-        dup[cand[first]] = False
-        self._rejected["duplicate_id"] += int(np.count_nonzero(dup))
-        keep &= ~dup
-        # At most max_detections_per_update of the valid ones, in batch order.
-        over = np.flatnonzero(keep)[self.config.max_detections_per_update :]
-        keep[over] = False
-        self._rejected["overflow"] += int(over.size)
+        axes = None if det.semi_axes is None else np.asarray(det.semi_axes, dtype=float)
+        rots = None if det.rotations is None else np.asarray(det.rotations, dtype=float)
+        axes = None if axes is None else np.ascontiguousarray(axes).reshape(k, 3)
+        rots = None if rots is None else np.ascontiguousarray(rots).reshape(k, 3, 3)
+        keep, shape_ok, counts = screen_detections(
+            np.ascontiguousarray(z),
+            ids,
+            _NO_AXES if axes is None else axes,
+            _NO_ROTATIONS if rots is None else rots,
+            axes is not None,
+            rots is not None,
+            self.config.max_obstacle_radius_m,
+            self.config.max_detections_per_update,
+        )
+        for reason, n in zip(_SCREEN_REASONS, counts.tolist(), strict=True):
+            self._rejected[reason] += n
         return ids, axes, rots, shape_ok, keep
 
     def _velocities(
@@ -573,20 +571,6 @@ class ObstacleTracker:
         self._rejected["bad_velocity"] += int(np.count_nonzero(given & ~ok & keep))
         vel[~ok] = np.nan
         return vel, np.where(ok, std**2, np.nan)
-
-    def _shapes(self, det: Detections, k: int) -> tuple[FloatArray, FloatArray, NDArray[np.bool_]]:
-        """Semi-axes (K, 3), rotations (K, 3, 3) and whether both are finite (K,)."""
-        axes = np.full((k, 3), np.nan)
-        rots = np.broadcast_to(np.eye(3), (k, 3, 3)).copy()
-        ok = np.zeros(k, dtype=bool)
-        if det.semi_axes is None and det.rotations is None:
-            return axes, rots, ok
-        if det.semi_axes is not None:
-            axes = np.asarray(det.semi_axes, dtype=float).reshape(k, 3)
-        if det.rotations is not None:
-            rots = np.asarray(det.rotations, dtype=float).reshape(k, 3, 3)
-        ok = np.all(np.isfinite(axes), axis=1) & np.all(np.isfinite(rots), axis=(1, 2))
-        return axes, rots, ok
 
     def _match(self, z: FloatArray, ids: IntArray, keep: NDArray[np.bool_]) -> dict[int, int]:
         """Detection index -> track id: by id (a new id maps to a track not yet open), then
@@ -638,7 +622,8 @@ class ObstacleTracker:
                 self._rejected["track_limit"] += 1
                 continue
             if shape_ok[d]:
-                tr.semi_axes, tr.rotation, tr.has_shape = axes[d].copy(), rots[d].copy(), True
+                rot = np.eye(3) if rots is None else rots[d].copy()
+                tr.semi_axes, tr.rotation, tr.has_shape = axes[d].copy(), rot, True
         if updated:  # every matched track at once (each has at most one detection)
             tracks = [tr for tr, _ in updated]
             xs, ps = cv_update(
