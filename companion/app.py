@@ -965,13 +965,9 @@ class Companion:
             self.event("formation", members=list(members))
         idx = {vid: k for k, vid in enumerate(members)}
         now_peers = self._peers_now(peers)
-        pos = np.empty((len(members), 3))
-        vel = np.empty((len(members), 3))
-        for vid, k in idx.items():
-            if vid == self.vid:
-                pos[k], vel[k] = st.position_m, st.velocity_mps
-            else:
-                pos[k], vel[k] = now_peers[vid]
+        now_peers[self.vid] = (st.position_m, st.velocity_mps)
+        pos = np.array([now_peers[vid][0] for vid in members])
+        vel = np.array([now_peers[vid][1] for vid in members])
         positions = {vid: pos[k] for vid, k in idx.items()}
         self._note_near_sensors(st.position_m, positions)
         t_sense = time.thread_time()

@@ -346,9 +346,12 @@ class ObstacleSet:
 
     @classmethod
     def concat(cls, *sets: ObstacleSet) -> ObstacleSet:
-        """Concatenate sets (ids are kept as given)."""
+        """Concatenate sets (ids are kept as given); one set is returned as it is (a set owns
+        copies of its arrays)."""
         if not sets:
             return cls.empty()
+        if len(sets) == 1:
+            return sets[0]
         return cls(
             position=np.concatenate([s.position for s in sets]),
             velocity=np.concatenate([s.velocity for s in sets]),

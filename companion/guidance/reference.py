@@ -130,8 +130,7 @@ class FormationState:
 def _yaw_state(
     t: Array, p: Array, v: Array, a: Array, yaw: Array, rate: Array, accel: Array
 ) -> FormationState:
-    zero = np.zeros_like(rate)
-    omega = np.stack([zero, zero, rate], axis=-1)
+    omega = _about_z(rate)
     return FormationState(
         t=t,
         position=p,
@@ -140,11 +139,18 @@ def _yaw_state(
         rotation=rotation_from_yaw(yaw),
         omega_local=omega,
         omega=omega.copy(),
-        alpha=np.stack([zero, zero, accel], axis=-1),
+        alpha=_about_z(accel),
         yaw=wrap_angle(yaw),
         yaw_rate=rate,
         yaw_accel=accel,
     )
+
+
+def _about_z(x: Array) -> Array:
+    """Vectors ``(0, 0, x)``, shape ``x.shape + (3,)``."""
+    out = np.zeros(np.shape(x) + (3,))
+    out[..., 2] = x
+    return out
 
 
 def _skew(w: Array) -> Array:
@@ -407,7 +413,9 @@ class Trajectory:
 
 
 def _const(vec: Array, t: Array) -> Array:
-    return np.broadcast_to(vec, t.shape + (3,)).copy()
+    out = np.empty(t.shape + (3,))
+    out[...] = vec
+    return out
 
 
 class HoverTrajectory(Trajectory):

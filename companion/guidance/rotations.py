@@ -150,10 +150,13 @@ def rotation_from_yaw(yaw: ArrayLike) -> Array:
     """
     yaw = _f(yaw)
     c, s = np.cos(yaw), np.sin(yaw)
-    z, o = np.zeros_like(yaw), np.ones_like(yaw)
-    return np.stack(
-        [np.stack([c, -s, z], -1), np.stack([s, c, z], -1), np.stack([z, z, o], -1)], axis=-2
-    )
+    r = np.zeros(yaw.shape + (3, 3))  # (filled in place: np.stack costs more than the maths)
+    r[..., 0, 0] = c
+    r[..., 0, 1] = -s
+    r[..., 1, 0] = s
+    r[..., 1, 1] = c
+    r[..., 2, 2] = 1.0
+    return r
 
 
 def quat_to_dcm(q: ArrayLike) -> Array:
