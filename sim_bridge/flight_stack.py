@@ -701,6 +701,12 @@ def _attitude_control(qw, qx, qy, qz, dw, dx, dy, dz, yaw_rate_ff, g):  # pragma
     rp += 2.0 * (qx * qz - qw * qy) * yaw_rate_ff
     rq += 2.0 * (qy * qz + qw * qx) * yaw_rate_ff
     rr += (qw * qw - qx * qx - qy * qy + qz * qz) * yaw_rate_ff
+    return _limit_rates(rp, rq, rr, g)
+
+
+@njit(cache=False, inline="always")  # inlined into (and cached with) the kernel
+def _limit_rates(rp, rq, rr, g):  # pragma: no cover - compiled
+    """A body-rate setpoint within ``MC_*RATE_MAX``."""
     lim = g[G_RATE_MAX]
     rp = min(max(rp, -lim), lim)
     lim = g[G_RATE_MAX + 1]
@@ -715,21 +721,10 @@ def _wrap_pi(a):  # pragma: no cover - compiled
     return (a + math.pi) % (2.0 * math.pi) - math.pi
 
 
-@njit(cache=False)  # compiled into (and cached with) the kernel
-def _control_vehicle(s, landed, c, kind, mask, sv, g, ph, ainv, dt, wcmd):  # pragma: no cover
-    """One controller step for one vehicle: updates controller memory ``c`` and writes the
-    motor speed commands ``wcmd`` (4,) rad/s. Mirrors :func:`_control_one_reference`."""
-    vx = s[3]
-    vy = s[4]
-    vz = s[5]
-    qw = s[6]
-    qx = s[7]
-    qy = s[8]
-    qz = s[9]
-    yaw = math.atan2(2.0 * (qw * qz + qx * qy), 1.0 - 2.0 * (qy * qy + qz * qz))
-    grav = ph[P_G]
-
-    # --- estimators: filtered derivatives of velocity and body rates ---
+@njit(cache=False, inline="always")  # inlined into (and cached with) the kernel
+def _estimate_rates(s, c, g, dt, yaw):  # pragma: no cover - compiled
+    """The estimators: filtered derivatives of velocity and body rates (seeded on the
+    first call, when the yaw hold starts at the current yaw)."""
     if c[C_INIT] == 0.0:
         for j in range(3):
             c[C_VEL_PREV + j] = s[3 + j]
@@ -748,227 +743,234 @@ def _control_vehicle(s, landed, c, kind, mask, sv, g, ph, ainv, dt, wcmd):  # pr
         c[C_OMEGA_DOT + j] += ao * (raw - c[C_OMEGA_DOT + j])
         c[C_OMEGA_PREV + j] = s[10 + j]
 
-    for j in range(3):
-        c[C_ACC_SP + j] = 0.0
-        c[C_VEL_SP + j] = 0.0
 
+@njit(cache=False, inline="always")  # inlined into (and cached with) the kernel
+def _stop_motors(s, c, kind, g, ph, yaw, wcmd):  # pragma: no cover - compiled
+    """OFF (or anything unknown): motors stopped; IDLE: ground idle. Resets the loops."""
     wmin = ph[P_WMIN]
     wmax = ph[P_WMAX]
-    if kind != KIND_TRAJECTORY and kind != KIND_ATTITUDE and kind != KIND_RATES:
-        # OFF (or anything unknown): motors stopped; IDLE: ground idle. Reset the loops.
-        for j in range(3):
-            c[C_VEL_INT + j] = 0.0
-            c[C_RATE_INT + j] = 0.0
-            c[C_RATE_SP + j] = 0.0
-            c[C_TORQUE_SP + j] = 0.0
-        for j in range(6):
-            c[C_SAT + j] = 0.0
-        c[C_YAW_HOLD] = yaw
-        c[C_Q_SP] = qw
-        c[C_Q_SP + 1] = qx
-        c[C_Q_SP + 2] = qy
-        c[C_Q_SP + 3] = qz
-        if kind == KIND_IDLE:
-            thr = g[G_THR_IDLE]
-            w = math.sqrt(thr * g[G_THRUST_MAX_N] / (4.0 * ph[P_KT]))
-            w = min(max(w, wmin), wmax)
-        else:
-            thr = 0.0
-            w = wmin
-        c[C_THRUST_SP] = thr
-        for j in range(4):
-            wcmd[j] = w
-        return
-
-    hover = g[G_THR_HOVER]
-    yaw_rate_ff = 0.0
-    dw = qw
-    dx = qx
-    dy = qy
-    dz = qz
-    thrust = 0.0
-    rsp_p = 0.0
-    rsp_q = 0.0
-    rsp_r = 0.0
-    vup = sv[SV_VZ_UP_MAX] if sv[SV_VZ_UP_MAX] > 0.0 else g[G_Z_VEL_UP]
-    vdn = sv[SV_VZ_DN_MAX] if sv[SV_VZ_DN_MAX] > 0.0 else g[G_Z_VEL_DN]
-
-    if kind == KIND_TRAJECTORY:
-        vxy_max = sv[SV_VXY_MAX] if sv[SV_VXY_MAX] > 0.0 else g[G_XY_VEL_MAX]
-        has_vxy = False
-        has_vz = False
-        vsx = 0.0
-        vsy = 0.0
-        vsz = 0.0
-        if mask & M_POS_XY:
-            vsx = g[G_XY_P] * (sv[SV_POS] - s[0])
-            vsy = g[G_XY_P] * (sv[SV_POS + 1] - s[1])
-            if mask & M_VEL_XY:
-                vsx += sv[SV_VEL]
-                vsy += sv[SV_VEL + 1]
-            has_vxy = True
-        elif mask & M_VEL_XY:
-            vsx = sv[SV_VEL]
-            vsy = sv[SV_VEL + 1]
-            has_vxy = True
-        if mask & M_POS_Z:
-            vsz = g[G_Z_P] * (sv[SV_POS + 2] - s[2])
-            if mask & M_VEL_Z:
-                vsz += sv[SV_VEL + 2]
-            has_vz = True
-        elif mask & M_VEL_Z:
-            vsz = sv[SV_VEL + 2]
-            has_vz = True
-        if has_vxy:
-            nv = math.sqrt(vsx * vsx + vsy * vsy)
-            if nv > vxy_max:
-                vsx *= vxy_max / nv
-                vsy *= vxy_max / nv
-        if has_vz:
-            vsz = min(max(vsz, -vdn), vup)
-        ax = 0.0
-        ay = 0.0
-        az = 0.0
-        if mask & M_ACC_XY:
-            ax = sv[SV_ACC]
-            ay = sv[SV_ACC + 1]
-        if mask & M_ACC_Z:
-            az = sv[SV_ACC + 2]
-        ex = 0.0
-        ey = 0.0
-        ez = 0.0
-        if has_vxy:
-            ex = vsx - vx
-            ey = vsy - vy
-            ax += g[G_XY_VEL_P] * ex + c[C_VEL_INT] - g[G_XY_VEL_D] * c[C_VEL_DOT]
-            ay += g[G_XY_VEL_P] * ey + c[C_VEL_INT + 1] - g[G_XY_VEL_D] * c[C_VEL_DOT + 1]
-        if has_vz:
-            ez = vsz - vz
-            az += g[G_Z_VEL_P] * ez + c[C_VEL_INT + 2] - g[G_Z_VEL_D] * c[C_VEL_DOT + 2]
-        # acceleration -> thrust direction (decoupled: vertical acceleration does not tilt)
-        bx = ax
-        by = ay
-        bz = grav
-        nb = math.sqrt(bx * bx + by * by + bz * bz)
-        bx /= nb
-        by /= nb
-        bz /= nb
-        tilt_max = g[G_TILT_MAX]
-        if bz < math.cos(tilt_max):
-            nh = math.sqrt(bx * bx + by * by)
-            bx = bx / nh * math.sin(tilt_max)
-            by = by / nh * math.sin(tilt_max)
-            bz = math.cos(tilt_max)
-        coll = (az + grav) * (hover / grav) / bz
-        if coll < g[G_THR_MIN]:
-            coll = g[G_THR_MIN]
-        tx = bx * coll
-        ty = by * coll
-        tz = bz * coll
-        # vertical priority, keeping a horizontal margin
-        thr_max = g[G_THR_MAX]
-        txy = math.sqrt(tx * tx + ty * ty)
-        alloc_h = min(txy, g[G_THR_XY_MARG])
-        tz_max2 = thr_max * thr_max - alloc_h * alloc_h
-        tz_max = math.sqrt(tz_max2) if tz_max2 > 0.0 else 0.0
-        if tz > tz_max:
-            tz = tz_max
-        txy_max2 = thr_max * thr_max - tz * tz
-        txy_max = math.sqrt(txy_max2) if txy_max2 > 0.0 else 0.0
-        if txy > txy_max:
-            tx = tx / txy * txy_max
-            ty = ty / txy * txy_max
-        # integrator anti-windup
-        if (tz <= g[G_THR_MIN] and ez <= 0.0) or (tz >= thr_max and ez >= 0.0):
-            ez = 0.0
-        if has_vxy:
-            apx = tx * grav / hover
-            apy = ty * grav / hover
-            if ax * ax + ay * ay > apx * apx + apy * apy:
-                lx = apx
-                ly = apy
-            else:
-                lx = ax
-                ly = ay
-            arw = 2.0 / g[G_XY_VEL_P]
-            ex -= arw * (ax - lx)
-            ey -= arw * (ay - ly)
-        if not landed:
-            if has_vxy:
-                c[C_VEL_INT] += ex * g[G_XY_VEL_I] * dt
-                c[C_VEL_INT + 1] += ey * g[G_XY_VEL_I] * dt
-            if has_vz:
-                iz = c[C_VEL_INT + 2] + ez * g[G_Z_VEL_I] * dt
-                c[C_VEL_INT + 2] = min(max(iz, -grav), grav)
-        # yaw
-        if mask & M_YAW:
-            yaw_sp = sv[SV_YAW]
-            c[C_YAW_HOLD] = yaw_sp
-        elif mask & M_YAW_RATE:
-            c[C_YAW_HOLD] = _wrap_pi(c[C_YAW_HOLD] + sv[SV_YAW_RATE] * dt)
-            yaw_sp = c[C_YAW_HOLD]
-        else:
-            yaw_sp = c[C_YAW_HOLD]
-        if mask & M_YAW_RATE:
-            yaw_rate_ff = sv[SV_YAW_RATE]
-        dw, dx, dy, dz = _bodyz_to_attitude(tx, ty, tz, yaw_sp)
-        thrust = math.sqrt(tx * tx + ty * ty + tz * tz)
-        c[C_ACC_SP] = ax
-        c[C_ACC_SP + 1] = ay
-        c[C_ACC_SP + 2] = az
-        c[C_VEL_SP] = vsx if has_vxy else 0.0
-        c[C_VEL_SP + 1] = vsy if has_vxy else 0.0
-        c[C_VEL_SP + 2] = vsz if has_vz else 0.0
-    elif kind == KIND_ATTITUDE:
-        dw = sv[SV_QUAT]
-        dx = sv[SV_QUAT + 1]
-        dy = sv[SV_QUAT + 2]
-        dz = sv[SV_QUAT + 3]
-        nq = math.sqrt(dw * dw + dx * dx + dy * dy + dz * dz)
-        dw /= nq
-        dx /= nq
-        dy /= nq
-        dz /= nq
-        if mask & M_CLIMB_RATE_THRUST:
-            u = sv[SV_THRUST]
-            vsz = (u - 0.5) * 2.0 * (vup if u >= 0.5 else vdn)
-            ez = vsz - vz
-            az = g[G_Z_VEL_P] * ez + c[C_VEL_INT + 2] - g[G_Z_VEL_D] * c[C_VEL_DOT + 2]
-            r33 = dw * dw - dx * dx - dy * dy + dz * dz
-            r33 = max(r33, math.cos(g[G_TILT_MAX]))
-            thrust = (az + grav) * (hover / grav) / r33
-            thrust = min(max(thrust, g[G_THR_MIN]), g[G_THR_MAX])
-            if (thrust <= g[G_THR_MIN] and ez <= 0.0) or (thrust >= g[G_THR_MAX] and ez >= 0.0):
-                ez = 0.0
-            if not landed:
-                iz = c[C_VEL_INT + 2] + ez * g[G_Z_VEL_I] * dt
-                c[C_VEL_INT + 2] = min(max(iz, -grav), grav)
-            c[C_ACC_SP + 2] = az
-            c[C_VEL_SP + 2] = vsz
-        else:
-            thrust = min(max(sv[SV_THRUST], 0.0), 1.0)
-        if mask & M_YAW_RATE:
-            yaw_rate_ff = sv[SV_YAW_RATE]
-        c[C_YAW_HOLD] = math.atan2(2.0 * (dw * dz + dx * dy), 1.0 - 2.0 * (dy * dy + dz * dz))
-    else:  # KIND_RATES
-        rsp_p = sv[SV_RATES]
-        rsp_q = sv[SV_RATES + 1]
-        rsp_r = sv[SV_RATES + 2]
-        thrust = min(max(sv[SV_THRUST], 0.0), 1.0)
-        c[C_YAW_HOLD] = yaw
-
-    if kind == KIND_RATES:
-        lim = g[G_RATE_MAX]
-        rsp_p = min(max(rsp_p, -lim), lim)
-        lim = g[G_RATE_MAX + 1]
-        rsp_q = min(max(rsp_q, -lim), lim)
-        lim = g[G_RATE_MAX + 2]
-        rsp_r = min(max(rsp_r, -lim), lim)
+    for j in range(3):
+        c[C_VEL_INT + j] = 0.0
+        c[C_RATE_INT + j] = 0.0
+        c[C_RATE_SP + j] = 0.0
+        c[C_TORQUE_SP + j] = 0.0
+    for j in range(6):
+        c[C_SAT + j] = 0.0
+    c[C_YAW_HOLD] = yaw
+    c[C_Q_SP] = s[6]
+    c[C_Q_SP + 1] = s[7]
+    c[C_Q_SP + 2] = s[8]
+    c[C_Q_SP + 3] = s[9]
+    if kind == KIND_IDLE:
+        thr = g[G_THR_IDLE]
+        w = math.sqrt(thr * g[G_THRUST_MAX_N] / (4.0 * ph[P_KT]))
+        w = min(max(w, wmin), wmax)
     else:
-        rsp_p, rsp_q, rsp_r = _attitude_control(qw, qx, qy, qz, dw, dx, dy, dz,
-                                                yaw_rate_ff, g)
+        thr = 0.0
+        w = wmin
+    c[C_THRUST_SP] = thr
+    for j in range(4):
+        wcmd[j] = w
 
-    # --- rate controller (normalised torque) ---
+
+@njit(cache=False, inline="always")  # inlined into (and cached with) the kernel
+def _velocity_setpoint(s, mask, sv, g, vup, vdn):  # pragma: no cover - compiled
+    """The velocity setpoint of a trajectory setpoint: the position loop's P term plus the
+    feed-forward velocity (whichever the mask uses), limited. Returns ``vsx, vsy, vsz,
+    has_vxy, has_vz``."""
+    vxy_max = sv[SV_VXY_MAX] if sv[SV_VXY_MAX] > 0.0 else g[G_XY_VEL_MAX]
+    has_vxy = False
+    has_vz = False
+    vsx = 0.0
+    vsy = 0.0
+    vsz = 0.0
+    if mask & M_POS_XY:
+        vsx = g[G_XY_P] * (sv[SV_POS] - s[0])
+        vsy = g[G_XY_P] * (sv[SV_POS + 1] - s[1])
+        if mask & M_VEL_XY:
+            vsx += sv[SV_VEL]
+            vsy += sv[SV_VEL + 1]
+        has_vxy = True
+    elif mask & M_VEL_XY:
+        vsx = sv[SV_VEL]
+        vsy = sv[SV_VEL + 1]
+        has_vxy = True
+    if mask & M_POS_Z:
+        vsz = g[G_Z_P] * (sv[SV_POS + 2] - s[2])
+        if mask & M_VEL_Z:
+            vsz += sv[SV_VEL + 2]
+        has_vz = True
+    elif mask & M_VEL_Z:
+        vsz = sv[SV_VEL + 2]
+        has_vz = True
+    if has_vxy:
+        nv = math.sqrt(vsx * vsx + vsy * vsy)
+        if nv > vxy_max:
+            vsx *= vxy_max / nv
+            vsy *= vxy_max / nv
+    if has_vz:
+        vsz = min(max(vsz, -vdn), vup)
+    return vsx, vsy, vsz, has_vxy, has_vz
+
+
+@njit(cache=False, inline="always")  # inlined into (and cached with) the kernel
+def _thrust_vector(ax, ay, az, grav, hover, g):  # pragma: no cover - compiled
+    """An acceleration setpoint as a normalised thrust vector ``tx, ty, tz``: tilt-limited,
+    at least the minimum thrust, vertical priority with a horizontal margin."""
+    # acceleration -> thrust direction (decoupled: vertical acceleration does not tilt)
+    bx = ax
+    by = ay
+    bz = grav
+    nb = math.sqrt(bx * bx + by * by + bz * bz)
+    bx /= nb
+    by /= nb
+    bz /= nb
+    tilt_max = g[G_TILT_MAX]
+    if bz < math.cos(tilt_max):
+        nh = math.sqrt(bx * bx + by * by)
+        bx = bx / nh * math.sin(tilt_max)
+        by = by / nh * math.sin(tilt_max)
+        bz = math.cos(tilt_max)
+    coll = (az + grav) * (hover / grav) / bz
+    if coll < g[G_THR_MIN]:
+        coll = g[G_THR_MIN]
+    tx = bx * coll
+    ty = by * coll
+    tz = bz * coll
+    # vertical priority, keeping a horizontal margin
+    thr_max = g[G_THR_MAX]
+    txy = math.sqrt(tx * tx + ty * ty)
+    alloc_h = min(txy, g[G_THR_XY_MARG])
+    tz_max2 = thr_max * thr_max - alloc_h * alloc_h
+    tz_max = math.sqrt(tz_max2) if tz_max2 > 0.0 else 0.0
+    if tz > tz_max:
+        tz = tz_max
+    txy_max2 = thr_max * thr_max - tz * tz
+    txy_max = math.sqrt(txy_max2) if txy_max2 > 0.0 else 0.0
+    if txy > txy_max:
+        tx = tx / txy * txy_max
+        ty = ty / txy * txy_max
+    return tx, ty, tz
+
+
+@njit(cache=False, inline="always")  # inlined into (and cached with) the kernel
+def _trajectory_control(s, landed, c, mask, sv, g, grav, hover, vup, vdn, dt):  # pragma: no cover
+    """Position, velocity and acceleration setpoints through the velocity loop (with its
+    integrators) to an attitude and thrust: ``dw, dx, dy, dz, thrust, yaw_rate_ff``. Records
+    the acceleration and velocity setpoints in ``c``."""
+    vx = s[3]
+    vy = s[4]
+    vz = s[5]
+    yaw_rate_ff = 0.0
+    vsx, vsy, vsz, has_vxy, has_vz = _velocity_setpoint(s, mask, sv, g, vup, vdn)
+    ax = 0.0
+    ay = 0.0
+    az = 0.0
+    if mask & M_ACC_XY:
+        ax = sv[SV_ACC]
+        ay = sv[SV_ACC + 1]
+    if mask & M_ACC_Z:
+        az = sv[SV_ACC + 2]
+    ex = 0.0
+    ey = 0.0
+    ez = 0.0
+    if has_vxy:
+        ex = vsx - vx
+        ey = vsy - vy
+        ax += g[G_XY_VEL_P] * ex + c[C_VEL_INT] - g[G_XY_VEL_D] * c[C_VEL_DOT]
+        ay += g[G_XY_VEL_P] * ey + c[C_VEL_INT + 1] - g[G_XY_VEL_D] * c[C_VEL_DOT + 1]
+    if has_vz:
+        ez = vsz - vz
+        az += g[G_Z_VEL_P] * ez + c[C_VEL_INT + 2] - g[G_Z_VEL_D] * c[C_VEL_DOT + 2]
+    tx, ty, tz = _thrust_vector(ax, ay, az, grav, hover, g)
+    thr_max = g[G_THR_MAX]
+    # integrator anti-windup
+    if (tz <= g[G_THR_MIN] and ez <= 0.0) or (tz >= thr_max and ez >= 0.0):
+        ez = 0.0
+    if has_vxy:
+        apx = tx * grav / hover
+        apy = ty * grav / hover
+        if ax * ax + ay * ay > apx * apx + apy * apy:
+            lx = apx
+            ly = apy
+        else:
+            lx = ax
+            ly = ay
+        arw = 2.0 / g[G_XY_VEL_P]
+        ex -= arw * (ax - lx)
+        ey -= arw * (ay - ly)
+    if not landed:
+        if has_vxy:
+            c[C_VEL_INT] += ex * g[G_XY_VEL_I] * dt
+            c[C_VEL_INT + 1] += ey * g[G_XY_VEL_I] * dt
+        if has_vz:
+            iz = c[C_VEL_INT + 2] + ez * g[G_Z_VEL_I] * dt
+            c[C_VEL_INT + 2] = min(max(iz, -grav), grav)
+    # yaw
+    if mask & M_YAW:
+        yaw_sp = sv[SV_YAW]
+        c[C_YAW_HOLD] = yaw_sp
+    elif mask & M_YAW_RATE:
+        c[C_YAW_HOLD] = _wrap_pi(c[C_YAW_HOLD] + sv[SV_YAW_RATE] * dt)
+        yaw_sp = c[C_YAW_HOLD]
+    else:
+        yaw_sp = c[C_YAW_HOLD]
+    if mask & M_YAW_RATE:
+        yaw_rate_ff = sv[SV_YAW_RATE]
+    dw, dx, dy, dz = _bodyz_to_attitude(tx, ty, tz, yaw_sp)
+    thrust = math.sqrt(tx * tx + ty * ty + tz * tz)
+    c[C_ACC_SP] = ax
+    c[C_ACC_SP + 1] = ay
+    c[C_ACC_SP + 2] = az
+    c[C_VEL_SP] = vsx if has_vxy else 0.0
+    c[C_VEL_SP + 1] = vsy if has_vxy else 0.0
+    c[C_VEL_SP + 2] = vsz if has_vz else 0.0
+    return dw, dx, dy, dz, thrust, yaw_rate_ff
+
+
+@njit(cache=False, inline="always")  # inlined into (and cached with) the kernel
+def _attitude_setpoint(s, landed, c, mask, sv, g, grav, hover, vup, vdn, dt):  # pragma: no cover
+    """An attitude setpoint with a thrust, or with a climb rate through the vertical velocity
+    loop (``M_CLIMB_RATE_THRUST``): ``dw, dx, dy, dz, thrust, yaw_rate_ff``."""
+    vz = s[5]
+    yaw_rate_ff = 0.0
+    dw = sv[SV_QUAT]
+    dx = sv[SV_QUAT + 1]
+    dy = sv[SV_QUAT + 2]
+    dz = sv[SV_QUAT + 3]
+    nq = math.sqrt(dw * dw + dx * dx + dy * dy + dz * dz)
+    dw /= nq
+    dx /= nq
+    dy /= nq
+    dz /= nq
+    if mask & M_CLIMB_RATE_THRUST:
+        u = sv[SV_THRUST]
+        vsz = (u - 0.5) * 2.0 * (vup if u >= 0.5 else vdn)
+        ez = vsz - vz
+        az = g[G_Z_VEL_P] * ez + c[C_VEL_INT + 2] - g[G_Z_VEL_D] * c[C_VEL_DOT + 2]
+        r33 = dw * dw - dx * dx - dy * dy + dz * dz
+        r33 = max(r33, math.cos(g[G_TILT_MAX]))
+        thrust = (az + grav) * (hover / grav) / r33
+        thrust = min(max(thrust, g[G_THR_MIN]), g[G_THR_MAX])
+        if (thrust <= g[G_THR_MIN] and ez <= 0.0) or (thrust >= g[G_THR_MAX] and ez >= 0.0):
+            ez = 0.0
+        if not landed:
+            iz = c[C_VEL_INT + 2] + ez * g[G_Z_VEL_I] * dt
+            c[C_VEL_INT + 2] = min(max(iz, -grav), grav)
+        c[C_ACC_SP + 2] = az
+        c[C_VEL_SP + 2] = vsz
+    else:
+        thrust = min(max(sv[SV_THRUST], 0.0), 1.0)
+    if mask & M_YAW_RATE:
+        yaw_rate_ff = sv[SV_YAW_RATE]
+    c[C_YAW_HOLD] = math.atan2(2.0 * (dw * dz + dx * dy), 1.0 - 2.0 * (dy * dy + dz * dz))
+    return dw, dx, dy, dz, thrust, yaw_rate_ff
+
+
+@njit(cache=False, inline="always")  # inlined into (and cached with) the kernel
+def _rate_control(s, landed, c, g, rsp_p, rsp_q, rsp_r, dt):  # pragma: no cover
+    """The rate controller: normalised torques ``tau0, tau1, tau2`` for the body-rate
+    setpoint; its integrators stop where the mixer saturated."""
     tau0 = 0.0
     tau1 = 0.0
     tau2 = 0.0
@@ -998,8 +1000,13 @@ def _control_vehicle(s, landed, c, kind, mask, sv, g, ph, ainv, dt, wcmd):  # pr
             tau1 = t
         else:
             tau2 = t
+    return tau0, tau1, tau2
 
-    # --- mixer: A^-1 on [T, tau], thrust/roll/pitch first, yaw scaled into what is left ---
+
+@njit(cache=False, inline="always")  # inlined into (and cached with) the kernel
+def _mix(c, thrust, tau0, tau1, tau2, g, ainv, wmin, wmax, wcmd):  # pragma: no cover
+    """The mixer: ``A^-1`` on ``[T, tau]``, thrust, roll and pitch first, yaw scaled into what
+    is left; writes the motor speed commands ``wcmd`` and the saturation flags."""
     big_t = thrust * g[G_THRUST_MAX_N]
     t_x = tau0 * g[G_TAU_SCALE]
     t_y = tau1 * g[G_TAU_SCALE + 1]
@@ -1084,6 +1091,56 @@ def _control_vehicle(s, landed, c, kind, mask, sv, g, ph, ainv, dt, wcmd):  # pr
     wcmd[2] = min(max(math.sqrt(max(f2, 0.0)), wmin), wmax)
     wcmd[3] = min(max(math.sqrt(max(f3, 0.0)), wmin), wmax)
 
+
+@njit(cache=False)  # compiled into (and cached with) the kernel
+def _control_vehicle(s, landed, c, kind, mask, sv, g, ph, ainv, dt, wcmd):  # pragma: no cover
+    """One controller step for one vehicle: updates controller memory ``c`` and writes the
+    motor speed commands ``wcmd`` (4,) rad/s. Mirrors :func:`_control_one_reference`."""
+    qw = s[6]
+    qx = s[7]
+    qy = s[8]
+    qz = s[9]
+    yaw = math.atan2(2.0 * (qw * qz + qx * qy), 1.0 - 2.0 * (qy * qy + qz * qz))
+    grav = ph[P_G]
+    _estimate_rates(s, c, g, dt, yaw)
+    for j in range(3):
+        c[C_ACC_SP + j] = 0.0
+        c[C_VEL_SP + j] = 0.0
+    if kind != KIND_TRAJECTORY and kind != KIND_ATTITUDE and kind != KIND_RATES:
+        _stop_motors(s, c, kind, g, ph, yaw, wcmd)
+        return
+    hover = g[G_THR_HOVER]
+    vup = sv[SV_VZ_UP_MAX] if sv[SV_VZ_UP_MAX] > 0.0 else g[G_Z_VEL_UP]
+    vdn = sv[SV_VZ_DN_MAX] if sv[SV_VZ_DN_MAX] > 0.0 else g[G_Z_VEL_DN]
+    rsp_p = 0.0
+    rsp_q = 0.0
+    rsp_r = 0.0
+    if kind == KIND_TRAJECTORY:
+        dw, dx, dy, dz, thrust, yaw_rate_ff = _trajectory_control(
+            s, landed, c, mask, sv, g, grav, hover, vup, vdn, dt
+        )
+    elif kind == KIND_ATTITUDE:
+        dw, dx, dy, dz, thrust, yaw_rate_ff = _attitude_setpoint(
+            s, landed, c, mask, sv, g, grav, hover, vup, vdn, dt
+        )
+    else:  # KIND_RATES: the attitude setpoint recorded is the current attitude
+        dw = qw
+        dx = qx
+        dy = qy
+        dz = qz
+        yaw_rate_ff = 0.0
+        rsp_p = sv[SV_RATES]
+        rsp_q = sv[SV_RATES + 1]
+        rsp_r = sv[SV_RATES + 2]
+        thrust = min(max(sv[SV_THRUST], 0.0), 1.0)
+        c[C_YAW_HOLD] = yaw
+    if kind == KIND_RATES:
+        rsp_p, rsp_q, rsp_r = _limit_rates(rsp_p, rsp_q, rsp_r, g)
+    else:
+        rsp_p, rsp_q, rsp_r = _attitude_control(qw, qx, qy, qz, dw, dx, dy, dz,
+                                                yaw_rate_ff, g)
+    tau0, tau1, tau2 = _rate_control(s, landed, c, g, rsp_p, rsp_q, rsp_r, dt)
+    _mix(c, thrust, tau0, tau1, tau2, g, ainv, ph[P_WMIN], ph[P_WMAX], wcmd)
     c[C_Q_SP] = dw
     c[C_Q_SP + 1] = dx
     c[C_Q_SP + 2] = dy
@@ -1246,6 +1303,190 @@ def attitude_control_reference(q: np.ndarray, qd: np.ndarray, yaw_rate_ff: float
     return np.clip(rates, -lim, lim)
 
 
+def _thrust_vector_reference(acc, grav, hover, g):
+    """Reference of :func:`_thrust_vector`: the normalised thrust vector (3,) of an
+    acceleration setpoint."""
+    # acceleration -> thrust vector: tilt from horizontal acceleration only, tilt limited
+    body_z = np.array([acc[0], acc[1], grav])
+    body_z /= np.linalg.norm(body_z)
+    tilt_max = g[G_TILT_MAX]
+    if body_z[2] < np.cos(tilt_max):
+        h = body_z[:2] / np.linalg.norm(body_z[:2])
+        body_z = np.array([h[0] * np.sin(tilt_max), h[1] * np.sin(tilt_max),
+                           np.cos(tilt_max)])
+    coll = max((acc[2] + grav) * (hover / grav) / body_z[2], g[G_THR_MIN])
+    thr = body_z * coll
+    # saturate: vertical first, keeping MPC_THR_XY_MARG of horizontal thrust
+    thr_max = g[G_THR_MAX]
+    txy = np.hypot(thr[0], thr[1])
+    alloc_h = min(txy, g[G_THR_XY_MARG])
+    thr[2] = min(thr[2], np.sqrt(max(thr_max**2 - alloc_h**2, 0.0)))
+    txy_max = np.sqrt(max(thr_max**2 - thr[2] ** 2, 0.0))
+    if txy > txy_max:
+        thr[:2] *= txy_max / txy
+    return thr
+
+
+def _trajectory_control_reference(s, landed, c, mask, sv, g, grav, hover, vup, vdn, dt):
+    """Reference of :func:`_trajectory_control`: ``qd, thrust, yaw_rate_ff``."""
+    v = s[3:6]
+    yaw_rate_ff = 0.0
+    vel_int = c[C_VEL_INT : C_VEL_INT + 3]  # view: updated in place
+    vel_dot = c[C_VEL_DOT : C_VEL_DOT + 3]
+    vxy_max = sv[SV_VXY_MAX] if sv[SV_VXY_MAX] > 0.0 else g[G_XY_VEL_MAX]
+    pos_sp, vel_ff, acc_ff = sv[SV_POS : SV_POS + 3], sv[SV_VEL : SV_VEL + 3], sv[SV_ACC :
+                                                                                  SV_ACC + 3]
+    vel_sp = np.zeros(3)
+    has_xy = bool(mask & (M_POS_XY | M_VEL_XY))
+    has_z = bool(mask & (M_POS_Z | M_VEL_Z))
+    # position P (+ velocity feed-forward) -> velocity setpoint
+    if mask & M_POS_XY:
+        vel_sp[:2] = g[G_XY_P] * (pos_sp[:2] - s[:2]) + (vel_ff[:2] if mask & M_VEL_XY else 0)
+    elif mask & M_VEL_XY:
+        vel_sp[:2] = vel_ff[:2]
+    if mask & M_POS_Z:
+        vel_sp[2] = g[G_Z_P] * (pos_sp[2] - s[2]) + (vel_ff[2] if mask & M_VEL_Z else 0)
+    elif mask & M_VEL_Z:
+        vel_sp[2] = vel_ff[2]
+    nxy = np.hypot(vel_sp[0], vel_sp[1])
+    if has_xy and nxy > vxy_max:
+        vel_sp[:2] *= vxy_max / nxy
+    if has_z:
+        vel_sp[2] = np.clip(vel_sp[2], -vdn, vup)
+    # velocity PID -> acceleration setpoint (+ feed-forward)
+    acc = np.zeros(3)
+    if mask & M_ACC_XY:
+        acc[:2] = acc_ff[:2]
+    if mask & M_ACC_Z:
+        acc[2] = acc_ff[2]
+    err = np.zeros(3)
+    if has_xy:
+        err[:2] = vel_sp[:2] - v[:2]
+        acc[:2] += g[G_XY_VEL_P] * err[:2] + vel_int[:2] - g[G_XY_VEL_D] * vel_dot[:2]
+    if has_z:
+        err[2] = vel_sp[2] - v[2]
+        acc[2] += g[G_Z_VEL_P] * err[2] + vel_int[2] - g[G_Z_VEL_D] * vel_dot[2]
+    thr = _thrust_vector_reference(acc, grav, hover, g)
+    thr_max = g[G_THR_MAX]
+    # anti-windup: vertical by saturation, horizontal by tracking (Rundqwist)
+    if (thr[2] <= g[G_THR_MIN] and err[2] <= 0) or (thr[2] >= thr_max and err[2] >= 0):
+        err[2] = 0.0
+    if has_xy:
+        produced = thr[:2] * grav / hover
+        limited = produced if acc[:2] @ acc[:2] > produced @ produced else acc[:2]
+        err[:2] -= (2.0 / g[G_XY_VEL_P]) * (acc[:2] - limited)
+    if not landed:
+        if has_xy:
+            vel_int[:2] += err[:2] * g[G_XY_VEL_I] * dt
+        if has_z:
+            vel_int[2] = np.clip(vel_int[2] + err[2] * g[G_Z_VEL_I] * dt, -grav, grav)
+    # yaw setpoint
+    if mask & M_YAW:
+        c[C_YAW_HOLD] = sv[SV_YAW]
+    elif mask & M_YAW_RATE:
+        c[C_YAW_HOLD] = (c[C_YAW_HOLD] + sv[SV_YAW_RATE] * dt + np.pi) % (2 * np.pi) - np.pi
+    yaw_sp = c[C_YAW_HOLD]
+    if mask & M_YAW_RATE:
+        yaw_rate_ff = sv[SV_YAW_RATE]
+    qd = bodyz_to_attitude_reference(thr, yaw_sp)
+    thrust = float(np.linalg.norm(thr))
+    c[C_ACC_SP : C_ACC_SP + 3] = acc
+    c[C_VEL_SP : C_VEL_SP + 3] = [vel_sp[0] if has_xy else 0.0,
+                                  vel_sp[1] if has_xy else 0.0,
+                                  vel_sp[2] if has_z else 0.0]
+    return qd, thrust, yaw_rate_ff
+
+
+def _attitude_setpoint_reference(s, landed, c, mask, sv, g, grav, hover, vup, vdn, dt):
+    """Reference of :func:`_attitude_setpoint`: ``qd, thrust, yaw_rate_ff``."""
+    v = s[3:6]
+    yaw_rate_ff = 0.0
+    vel_int = c[C_VEL_INT : C_VEL_INT + 3]  # view: updated in place
+    vel_dot = c[C_VEL_DOT : C_VEL_DOT + 3]
+    qd = sv[SV_QUAT : SV_QUAT + 4] / np.linalg.norm(sv[SV_QUAT : SV_QUAT + 4])
+    if mask & M_CLIMB_RATE_THRUST:
+        u = sv[SV_THRUST]
+        vz_sp = (u - 0.5) * 2.0 * (vup if u >= 0.5 else vdn)
+        ez = vz_sp - v[2]
+        az = g[G_Z_VEL_P] * ez + vel_int[2] - g[G_Z_VEL_D] * vel_dot[2]
+        r33 = max(rotation_matrix(qd)[0][2, 2], np.cos(g[G_TILT_MAX]))
+        thrust = float(np.clip((az + grav) * (hover / grav) / r33, g[G_THR_MIN],
+                               g[G_THR_MAX]))
+        if (thrust <= g[G_THR_MIN] and ez <= 0) or (thrust >= g[G_THR_MAX] and ez >= 0):
+            ez = 0.0
+        if not landed:
+            vel_int[2] = np.clip(vel_int[2] + ez * g[G_Z_VEL_I] * dt, -grav, grav)
+        c[C_ACC_SP + 2] = az
+        c[C_VEL_SP + 2] = vz_sp
+    else:
+        thrust = float(np.clip(sv[SV_THRUST], 0.0, 1.0))
+    if mask & M_YAW_RATE:
+        yaw_rate_ff = sv[SV_YAW_RATE]
+    c[C_YAW_HOLD] = float(yaw_from_quat(qd)[0])
+    return qd, thrust, yaw_rate_ff
+
+
+def _rate_control_reference(s, landed, c, g, rate_sp, dt):
+    """Reference of :func:`_rate_control`: the normalised torques (3,)."""
+    om = s[10:13]
+    err = rate_sp - om
+    rate_int = c[C_RATE_INT : C_RATE_INT + 3]
+    tau = (g[G_RATE_P : G_RATE_P + 3] * err + rate_int
+           - g[G_RATE_D : G_RATE_D + 3] * c[C_OMEGA_DOT : C_OMEGA_DOT + 3]
+           + g[G_RATE_FF : G_RATE_FF + 3] * rate_sp)
+    if not landed:
+        sat = c[C_SAT : C_SAT + 6]
+        e_i = err.copy()
+        e_i[(sat[0::2] > 0) & (e_i > 0)] = 0.0
+        e_i[(sat[1::2] > 0) & (e_i < 0)] = 0.0
+        i_factor = np.maximum(0.0, 1.0 - (e_i / _I_FACTOR_RATE) ** 2)
+        ilim = g[G_RATE_ILIM : G_RATE_ILIM + 3]
+        rate_int[:] = np.clip(rate_int + i_factor * g[G_RATE_I : G_RATE_I + 3] * e_i * dt,
+                              -ilim, ilim)
+
+    return tau
+
+
+def _mix_reference(c, thrust, tau, g, ainv, wmin, wmax):
+    """Reference of :func:`_mix`: the motor speed commands (4,); sets the saturation
+    flags."""
+    wrench_t = thrust * g[G_THRUST_MAX_N]
+    torque = tau * g[G_TAU_SCALE : G_TAU_SCALE + 3]
+    lo2, hi2 = wmin**2, wmax**2
+    f_thrust = ainv[:, 0] * wrench_t
+    f_rp = ainv[:, 1] * torque[0] + ainv[:, 2] * torque[1]
+    f_yaw = ainv[:, 3] * torque[2]
+    sat = np.zeros(6)
+    span = f_rp.max() - f_rp.min()
+    if span > hi2 - lo2:  # roll/pitch alone exceed the range: scale them down
+        f_rp = f_rp * ((hi2 - lo2) / span)
+        for axis in (0, 1):
+            if torque[axis] > 0:
+                sat[2 * axis] = 1.0
+            elif torque[axis] < 0:
+                sat[2 * axis + 1] = 1.0
+    f = f_thrust + f_rp
+    if f.max() > hi2:  # shift collective to fit (roll/pitch kept)
+        f = f + (hi2 - f.max())
+    elif f.min() < lo2:
+        f = f + (lo2 - f.min())
+    room = np.ones(4)
+    pos, neg = f_yaw > 0, f_yaw < 0
+    room[pos] = (hi2 - f[pos]) / f_yaw[pos]
+    room[neg] = (lo2 - f[neg]) / f_yaw[neg]
+    k_yaw = max(0.0, min(1.0, room.min()))
+    if k_yaw < 1.0:
+        if torque[2] > 0:
+            sat[4] = 1.0
+        elif torque[2] < 0:
+            sat[5] = 1.0
+    f = f + k_yaw * f_yaw
+    c[C_SAT : C_SAT + 6] = sat
+    wcmd = np.clip(np.sqrt(np.maximum(f, 0.0)), wmin, wmax)
+
+    return wcmd
+
+
 def _control_one_reference(s, landed, c, kind, mask, sv, g, ph, ainv, dt):
     """Reference of :func:`_control_vehicle` for one vehicle: returns motor commands (4,) and
     updates the controller memory ``c`` in place."""
@@ -1288,114 +1529,19 @@ def _control_one_reference(s, landed, c, kind, mask, sv, g, ph, ainv, dt):
         return np.full(4, w)
 
     hover = g[G_THR_HOVER]
-    yaw_rate_ff = 0.0
-    qd = q.copy()
-    rate_sp = np.zeros(3)
     vup = sv[SV_VZ_UP_MAX] if sv[SV_VZ_UP_MAX] > 0.0 else g[G_Z_VEL_UP]
     vdn = sv[SV_VZ_DN_MAX] if sv[SV_VZ_DN_MAX] > 0.0 else g[G_Z_VEL_DN]
-    vel_int = c[C_VEL_INT : C_VEL_INT + 3]  # view: updated in place
-    vel_dot = c[C_VEL_DOT : C_VEL_DOT + 3]
-
+    rate_sp = np.zeros(3)
     if kind == KIND_TRAJECTORY:
-        vxy_max = sv[SV_VXY_MAX] if sv[SV_VXY_MAX] > 0.0 else g[G_XY_VEL_MAX]
-        pos_sp, vel_ff, acc_ff = sv[SV_POS : SV_POS + 3], sv[SV_VEL : SV_VEL + 3], sv[SV_ACC :
-                                                                                      SV_ACC + 3]
-        vel_sp = np.zeros(3)
-        has_xy = bool(mask & (M_POS_XY | M_VEL_XY))
-        has_z = bool(mask & (M_POS_Z | M_VEL_Z))
-        # position P (+ velocity feed-forward) -> velocity setpoint
-        if mask & M_POS_XY:
-            vel_sp[:2] = g[G_XY_P] * (pos_sp[:2] - s[:2]) + (vel_ff[:2] if mask & M_VEL_XY else 0)
-        elif mask & M_VEL_XY:
-            vel_sp[:2] = vel_ff[:2]
-        if mask & M_POS_Z:
-            vel_sp[2] = g[G_Z_P] * (pos_sp[2] - s[2]) + (vel_ff[2] if mask & M_VEL_Z else 0)
-        elif mask & M_VEL_Z:
-            vel_sp[2] = vel_ff[2]
-        nxy = np.hypot(vel_sp[0], vel_sp[1])
-        if has_xy and nxy > vxy_max:
-            vel_sp[:2] *= vxy_max / nxy
-        if has_z:
-            vel_sp[2] = np.clip(vel_sp[2], -vdn, vup)
-        # velocity PID -> acceleration setpoint (+ feed-forward)
-        acc = np.zeros(3)
-        if mask & M_ACC_XY:
-            acc[:2] = acc_ff[:2]
-        if mask & M_ACC_Z:
-            acc[2] = acc_ff[2]
-        err = np.zeros(3)
-        if has_xy:
-            err[:2] = vel_sp[:2] - v[:2]
-            acc[:2] += g[G_XY_VEL_P] * err[:2] + vel_int[:2] - g[G_XY_VEL_D] * vel_dot[:2]
-        if has_z:
-            err[2] = vel_sp[2] - v[2]
-            acc[2] += g[G_Z_VEL_P] * err[2] + vel_int[2] - g[G_Z_VEL_D] * vel_dot[2]
-        # acceleration -> thrust vector: tilt from horizontal acceleration only, tilt limited
-        body_z = np.array([acc[0], acc[1], grav])
-        body_z /= np.linalg.norm(body_z)
-        tilt_max = g[G_TILT_MAX]
-        if body_z[2] < np.cos(tilt_max):
-            h = body_z[:2] / np.linalg.norm(body_z[:2])
-            body_z = np.array([h[0] * np.sin(tilt_max), h[1] * np.sin(tilt_max),
-                               np.cos(tilt_max)])
-        coll = max((acc[2] + grav) * (hover / grav) / body_z[2], g[G_THR_MIN])
-        thr = body_z * coll
-        # saturate: vertical first, keeping MPC_THR_XY_MARG of horizontal thrust
-        thr_max = g[G_THR_MAX]
-        txy = np.hypot(thr[0], thr[1])
-        alloc_h = min(txy, g[G_THR_XY_MARG])
-        thr[2] = min(thr[2], np.sqrt(max(thr_max**2 - alloc_h**2, 0.0)))
-        txy_max = np.sqrt(max(thr_max**2 - thr[2] ** 2, 0.0))
-        if txy > txy_max:
-            thr[:2] *= txy_max / txy
-        # anti-windup: vertical by saturation, horizontal by tracking (Rundqwist)
-        if (thr[2] <= g[G_THR_MIN] and err[2] <= 0) or (thr[2] >= thr_max and err[2] >= 0):
-            err[2] = 0.0
-        if has_xy:
-            produced = thr[:2] * grav / hover
-            limited = produced if acc[:2] @ acc[:2] > produced @ produced else acc[:2]
-            err[:2] -= (2.0 / g[G_XY_VEL_P]) * (acc[:2] - limited)
-        if not landed:
-            if has_xy:
-                vel_int[:2] += err[:2] * g[G_XY_VEL_I] * dt
-            if has_z:
-                vel_int[2] = np.clip(vel_int[2] + err[2] * g[G_Z_VEL_I] * dt, -grav, grav)
-        # yaw setpoint
-        if mask & M_YAW:
-            c[C_YAW_HOLD] = sv[SV_YAW]
-        elif mask & M_YAW_RATE:
-            c[C_YAW_HOLD] = (c[C_YAW_HOLD] + sv[SV_YAW_RATE] * dt + np.pi) % (2 * np.pi) - np.pi
-        yaw_sp = c[C_YAW_HOLD]
-        if mask & M_YAW_RATE:
-            yaw_rate_ff = sv[SV_YAW_RATE]
-        qd = bodyz_to_attitude_reference(thr, yaw_sp)
-        thrust = float(np.linalg.norm(thr))
-        c[C_ACC_SP : C_ACC_SP + 3] = acc
-        c[C_VEL_SP : C_VEL_SP + 3] = [vel_sp[0] if has_xy else 0.0,
-                                      vel_sp[1] if has_xy else 0.0,
-                                      vel_sp[2] if has_z else 0.0]
+        qd, thrust, yaw_rate_ff = _trajectory_control_reference(
+            s, landed, c, mask, sv, g, grav, hover, vup, vdn, dt
+        )
     elif kind == KIND_ATTITUDE:
-        qd = sv[SV_QUAT : SV_QUAT + 4] / np.linalg.norm(sv[SV_QUAT : SV_QUAT + 4])
-        if mask & M_CLIMB_RATE_THRUST:
-            u = sv[SV_THRUST]
-            vz_sp = (u - 0.5) * 2.0 * (vup if u >= 0.5 else vdn)
-            ez = vz_sp - v[2]
-            az = g[G_Z_VEL_P] * ez + vel_int[2] - g[G_Z_VEL_D] * vel_dot[2]
-            r33 = max(rotation_matrix(qd)[0][2, 2], np.cos(g[G_TILT_MAX]))
-            thrust = float(np.clip((az + grav) * (hover / grav) / r33, g[G_THR_MIN],
-                                   g[G_THR_MAX]))
-            if (thrust <= g[G_THR_MIN] and ez <= 0) or (thrust >= g[G_THR_MAX] and ez >= 0):
-                ez = 0.0
-            if not landed:
-                vel_int[2] = np.clip(vel_int[2] + ez * g[G_Z_VEL_I] * dt, -grav, grav)
-            c[C_ACC_SP + 2] = az
-            c[C_VEL_SP + 2] = vz_sp
-        else:
-            thrust = float(np.clip(sv[SV_THRUST], 0.0, 1.0))
-        if mask & M_YAW_RATE:
-            yaw_rate_ff = sv[SV_YAW_RATE]
-        c[C_YAW_HOLD] = float(yaw_from_quat(qd)[0])
+        qd, thrust, yaw_rate_ff = _attitude_setpoint_reference(
+            s, landed, c, mask, sv, g, grav, hover, vup, vdn, dt
+        )
     else:
+        qd, yaw_rate_ff = q.copy(), 0.0
         rate_sp = sv[SV_RATES : SV_RATES + 3].copy()
         thrust = float(np.clip(sv[SV_THRUST], 0.0, 1.0))
         c[C_YAW_HOLD] = yaw
@@ -1406,57 +1552,8 @@ def _control_one_reference(s, landed, c, kind, mask, sv, g, ph, ainv, dt):
     else:
         rate_sp = attitude_control_reference(q, qd, yaw_rate_ff, g)
 
-    # rate PID (normalised torque), integrator with PX4's anti-windup
-    err = rate_sp - om
-    rate_int = c[C_RATE_INT : C_RATE_INT + 3]
-    tau = (g[G_RATE_P : G_RATE_P + 3] * err + rate_int
-           - g[G_RATE_D : G_RATE_D + 3] * c[C_OMEGA_DOT : C_OMEGA_DOT + 3]
-           + g[G_RATE_FF : G_RATE_FF + 3] * rate_sp)
-    if not landed:
-        sat = c[C_SAT : C_SAT + 6]
-        e_i = err.copy()
-        e_i[(sat[0::2] > 0) & (e_i > 0)] = 0.0
-        e_i[(sat[1::2] > 0) & (e_i < 0)] = 0.0
-        i_factor = np.maximum(0.0, 1.0 - (e_i / _I_FACTOR_RATE) ** 2)
-        ilim = g[G_RATE_ILIM : G_RATE_ILIM + 3]
-        rate_int[:] = np.clip(rate_int + i_factor * g[G_RATE_I : G_RATE_I + 3] * e_i * dt,
-                              -ilim, ilim)
-
-    # mixer (in motor-speed-squared space: A^-1 maps [T, tau] to w^2)
-    wrench_t = thrust * g[G_THRUST_MAX_N]
-    torque = tau * g[G_TAU_SCALE : G_TAU_SCALE + 3]
-    lo2, hi2 = wmin**2, wmax**2
-    f_thrust = ainv[:, 0] * wrench_t
-    f_rp = ainv[:, 1] * torque[0] + ainv[:, 2] * torque[1]
-    f_yaw = ainv[:, 3] * torque[2]
-    sat = np.zeros(6)
-    span = f_rp.max() - f_rp.min()
-    if span > hi2 - lo2:  # roll/pitch alone exceed the range: scale them down
-        f_rp = f_rp * ((hi2 - lo2) / span)
-        for axis in (0, 1):
-            if torque[axis] > 0:
-                sat[2 * axis] = 1.0
-            elif torque[axis] < 0:
-                sat[2 * axis + 1] = 1.0
-    f = f_thrust + f_rp
-    if f.max() > hi2:  # shift collective to fit (roll/pitch kept)
-        f = f + (hi2 - f.max())
-    elif f.min() < lo2:
-        f = f + (lo2 - f.min())
-    room = np.ones(4)
-    pos, neg = f_yaw > 0, f_yaw < 0
-    room[pos] = (hi2 - f[pos]) / f_yaw[pos]
-    room[neg] = (lo2 - f[neg]) / f_yaw[neg]
-    k_yaw = max(0.0, min(1.0, room.min()))
-    if k_yaw < 1.0:
-        if torque[2] > 0:
-            sat[4] = 1.0
-        elif torque[2] < 0:
-            sat[5] = 1.0
-    f = f + k_yaw * f_yaw
-    c[C_SAT : C_SAT + 6] = sat
-    wcmd = np.clip(np.sqrt(np.maximum(f, 0.0)), wmin, wmax)
-
+    tau = _rate_control_reference(s, landed, c, g, rate_sp, dt)
+    wcmd = _mix_reference(c, thrust, tau, g, ainv, wmin, wmax)
     c[C_Q_SP : C_Q_SP + 4] = qd
     c[C_THRUST_SP] = thrust
     c[C_RATE_SP : C_RATE_SP + 3] = rate_sp
