@@ -7,7 +7,8 @@ Frames and units (SI throughout)
 - Body frame: FLU (x forward, y left, z up). Thrust acts along ``+z_B``.
 - Quaternion: scalar first ``(w, x, y, z)``, rotating body vectors into the inertial frame,
   ``v_I = R(q) v_B``. The paper's inertial-to-body matrix is ``T_I^B = R(q)^T``; its row 3
-  column 1 is ``2(q1 q3 + q0 q2)`` (NOTES 13: the paper misprints ``q4``).
+  column 1 is ``2(q1 q3 + q0 q2)`` (the paper misprints ``q4``: paper note 13 in
+  ``docs/paper-notes.md``).
 - Yaw: angle of the body x axis from inertial +x (east), counter-clockwise (ENU convention).
 
 State of N vehicles: one ``(N, 17)`` float64 array (see :class:`SwarmState`)::
@@ -255,7 +256,7 @@ class SwarmState:
         return self.x[:, IX_MOTOR : IX_MOTOR + 4]
 
     def euler_rad(self) -> np.ndarray:
-        """(N, 3) roll, pitch, yaw (ZYX), rad, from ``T_I^B`` (NOTES 14 formulas)."""
+        """(N, 3) roll, pitch, yaw (ZYX), rad, from ``T_I^B`` (paper note 14 formulas)."""
         return euler_from_quat(self.quat)
 
     def tilt_rad(self) -> np.ndarray:
@@ -301,7 +302,7 @@ def rotation_matrix(q: np.ndarray) -> np.ndarray:
 
 
 def transform_inertial_to_body(q: np.ndarray) -> np.ndarray:
-    """The paper's ``T_I^B`` (N, 3, 3), written out as in the paper with NOTES 13 fixed."""
+    """The paper's ``T_I^B`` (N, 3, 3), written out as in the paper with paper note 13 fixed."""
     q = np.atleast_2d(q)
     q0, q1, q2, q3 = q[:, 0], q[:, 1], q[:, 2], q[:, 3]
     return np.stack(
@@ -318,7 +319,7 @@ def transform_inertial_to_body(q: np.ndarray) -> np.ndarray:
 
 
 def euler_from_quat(q: np.ndarray) -> np.ndarray:
-    """(N, 3) roll, pitch, yaw from ``T_I^B`` (NOTES 14): ``phi = atan2(T23, T33)``,
+    """(N, 3) roll, pitch, yaw from ``T_I^B`` (paper note 14): ``phi = atan2(T23, T33)``,
     ``theta = -asin(T13)``, ``psi = atan2(T12, T11)`` (1-based indices)."""
     t = transform_inertial_to_body(q)
     phi = np.arctan2(t[:, 1, 2], t[:, 2, 2])

@@ -76,7 +76,7 @@ def test_hover_speed_holds_the_weight():
     assert w_h == pytest.approx(VP.hover_motor_speed_radps, rel=1e-12)
     assert 4 * VP.thrust_coefficient * w_h**2 == pytest.approx(VP.mass_kg * VP.gravity_mps2,
                                                                rel=1e-12)
-    # thrust margin of NOTES 15: max thrust about 2.5 x weight
+    # thrust margin of paper note 15: max thrust about 2.5 x weight
     assert MODEL.max_thrust_n / (VP.mass_kg * VP.gravity_mps2) == pytest.approx(2.5, abs=0.03)
     s = hover_state()
     phys, alloc, _ = arrays()
@@ -143,13 +143,13 @@ def test_motor_lag_is_first_order_and_speed_is_limited():
     assert s.motor_speed[0, 0] == pytest.approx(VP.motor_speed_max_radps, rel=1e-9)
 
 
-def test_transform_matches_paper_with_notes13_fix():
+def test_transform_matches_paper_with_note_13_fixed():
     q = quat_from_euler(0.3, -0.2, 1.1)
     t = transform_inertial_to_body(q[None, :])[0]
     np.testing.assert_allclose(t, rotation_matrix(q[None, :])[0].T, atol=1e-15)
     q0, q1, q2, q3 = q
     assert t[2, 0] == pytest.approx(2 * (q1 * q3 + q0 * q2), abs=1e-15)
-    # NOTES 14 Euler extraction round-trips quat_from_euler
+    # paper note 14 Euler extraction round-trips quat_from_euler
     np.testing.assert_allclose(euler_from_quat(q[None, :])[0], [0.3, -0.2, 1.1], atol=1e-12)
 
 

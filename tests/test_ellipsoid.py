@@ -365,7 +365,7 @@ def test_rankine_tangency_on_its_dividing_surface():
     [(15.0, 0.387), (30.0, 0.667), (45.0, 0.763), (60.0, 0.348)],
 )
 def test_rankine_deviates_from_a_misaligned_ellipsoid(tilt_deg, protrusion):
-    """NOTES point 8: a body of revolution about U cannot be a tilted ellipsoid.
+    """paper note 8: a body of revolution about U cannot be a tilted ellipsoid.
 
     Ellipsoid (3, 1, 1) with its long axis tilted by ``tilt_deg`` from U (in the x-z plane).
     The ellipsoid then sticks out of the fitted Rankine body (45 deg: the doublet limit, a sphere

@@ -33,9 +33,10 @@ RNG_SEED = 20240611
 def paper_route(position, freestream, obstacle_position, obstacle_velocity, radius):
     """Eqs. (combined_flow_local), (streangth), (ItoD), (EtoD) and v_ih = v_o + T_D^I T_E^D v_c.
 
-    With the NOTES corrections: theta_EL / theta_AZ from the INERTIAL components of v_inf,o
-    (point 2), atan2 for every azimuth (point 3), mu sin(theta) / (4 pi r^3) (point 1). Vectorised
-    over a leading sample axis (K, 3); valid outside the sphere and for |U| > 0.
+    With the corrections of paper notes 1-3 (docs/paper-notes.md): theta_EL / theta_AZ from the
+    INERTIAL components of v_inf,o (point 2), atan2 for every azimuth (point 3),
+    mu sin(theta) / (4 pi r^3) (point 1). Vectorised over a leading sample axis (K, 3); valid
+    outside the sphere and for |U| > 0.
     """
     v_inf_o = freestream - obstacle_velocity
     speed = np.linalg.norm(v_inf_o, axis=-1)
@@ -659,7 +660,7 @@ def test_many_vehicles_point_mass_between_two_close_spheres_keeps_clearance():
 
 
 def _fly_point_mass(k_h, speed, literal, raw_interior=False, m=1.023, dt=0.01):
-    """NOTES point 17 scenario: static sphere R_d = 1, eps = 1, offset 0.1 m from head-on.
+    """The scenario of paper note 17: static sphere R_d = 1, eps = 1, offset 0.1 m from head-on.
 
     Force f_h only, a = f_h / m, semi-implicit Euler at 100 Hz (velocity then position), start
     15 m upstream (outside the sensing range) at the reference velocity. Returns the minimum
@@ -693,7 +694,7 @@ def _fly_point_mass(k_h, speed, literal, raw_interior=False, m=1.023, dt=0.01):
     return dmin
 
 
-def test_notes_point_17_gain_problem():
+def test_paper_note_17_gain_problem():
     # This module (bounded interior policy). Measured: K_h = 3, 2 m/s: 1.415 m (literal),
     # 0.902 m (reference); K_h = 0.3, 2 m/s, literal: -0.798 m (collision).
     assert _fly_point_mass(3.0, 2.0, literal=False) > 0.5
@@ -701,7 +702,7 @@ def test_notes_point_17_gain_problem():
     d_lit = _fly_point_mass(0.3, 2.0, literal=True)
     assert d_lit < 0.0  # the paper's gain, Algorithm 1 literally: a collision
     assert d_lit == pytest.approx(-0.798, abs=0.02)
-    # The paper's unbounded formula inside the buffer reproduces the NOTES figures
+    # The paper's unbounded formula inside the buffer reproduces the figures of paper note 17
     # (-0.18 m and 0.02 m at 2 m/s; 0.13 m and 0.32 m at 1 m/s) within 0.01 m.
     assert _fly_point_mass(0.3, 2.0, True, raw_interior=True) == pytest.approx(-0.18, abs=0.01)
     assert _fly_point_mass(0.3, 2.0, False, raw_interior=True) == pytest.approx(0.02, abs=0.01)

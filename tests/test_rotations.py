@@ -1,4 +1,5 @@
-"""Rotations: the paper's T_I^B with NOTES 13's fix, NOTES 14's Euler formulas, round trips.
+"""Rotations: the paper's T_I^B with paper note 13's fix, paper note 14's Euler formulas
+(docs/paper-notes.md), round trips.
 
 Reference values come from scipy's Rotation (independent implementation) or closed forms.
 Tolerances: 1e-14 .. 1e-12 for exact identities (double round-off), stated per test.
@@ -68,17 +69,17 @@ def test_quat_to_dcm_matches_scipy_and_is_a_rotation():
     assert np.max(np.abs(np.linalg.det(m) - 1.0)) < TOL
 
 
-def test_paper_matrix_with_notes13_fix_is_the_standard_inertial_to_body_matrix():
+def test_paper_matrix_with_note_13_fixed_is_the_standard_inertial_to_body_matrix():
     q = random_quats(200)
     t_i2b = quat_to_dcm_i2b(q)
     # Standard: T_I^B = (T_B^I)^T = scipy's inverse rotation.
     assert np.max(np.abs(t_i2b - Rotation.from_quat(q[:, [1, 2, 3, 0]]).inv().as_matrix())) < TOL
     assert np.max(np.abs(t_i2b - np.swapaxes(quat_to_dcm(q), -1, -2))) < TOL
-    # Row 3, column 1 is 2 (q1 q3 + q0 q2) (NOTES 13).
+    # Row 3, column 1 is 2 (q1 q3 + q0 q2) (paper note 13).
     assert np.max(np.abs(t_i2b[:, 2, 0] - 2 * (q[:, 1] * q[:, 3] + q[:, 0] * q[:, 2]))) < TOL
 
 
-def test_notes13_paper_literal_entry_is_not_orthogonal():
+def test_note_13_paper_literal_entry_is_not_orthogonal():
     """The printed 2(q1 q4 + q0 q2): only q4 := q3 makes the matrix orthonormal."""
     q = quat_normalize(np.array([0.7, 0.3, -0.5, 0.4]))
     for q4 in (0.0, q[0], q[1], q[2]):  # readings of the nonexistent q4 other than q3
@@ -89,7 +90,7 @@ def test_notes13_paper_literal_entry_is_not_orthogonal():
     assert np.max(np.abs(fixed - quat_to_dcm_i2b(q))) < TOL
 
 
-def test_notes14_paper_literal_euler_formulas_give_wrong_angles_fixed_ones_right():
+def test_note_14_paper_literal_euler_formulas_give_wrong_angles_fixed_ones_right():
     roll, pitch, yaw = 0.3, -0.2, 2.5
     t = Rotation.from_euler("ZYX", [yaw, pitch, roll]).inv().as_matrix()  # T_I^B, independent
     # Paper as printed (1-based): phi = atan(T33/T23), theta = -asin(T13), psi = atan(T11/T12).
@@ -99,7 +100,7 @@ def test_notes14_paper_literal_euler_formulas_give_wrong_angles_fixed_ones_right
     assert abs(phi_lit - roll) > 0.5
     assert abs(wrap_angle(psi_lit - yaw)) > 0.5
     assert abs(theta_lit - pitch) < TOL  # the pitch formula is right
-    # NOTES 14: phi = atan2(T23, T33), theta = -asin(T13), psi = atan2(T12, T11).
+    # paper note 14: phi = atan2(T23, T33), theta = -asin(T13), psi = atan2(T12, T11).
     assert np.max(np.abs(dcm_i2b_to_euler(t) - [roll, pitch, yaw])) < TOL
     assert np.max(np.abs(dcm_to_euler(t.T) - [roll, pitch, yaw])) < TOL
 

@@ -104,7 +104,7 @@ def test_generic_infinitesimal_rigidity(n):
     edges = vrb.rigid_edges(n)
     r = rng.normal(0.0, 3.0, (n, 3))
     assert np.linalg.matrix_rank(vrb.rigidity_matrix(r, edges)) == 3 * n - 6
-    # Flat: rank drops to 2N - 3 (NOTES 10), J M^-1 J^T singular for N > 3.
+    # Flat: rank drops to 2N - 3 (paper note 10), J M^-1 J^T singular for N > 3.
     r[:, 2] = 5.0
     assert np.linalg.matrix_rank(vrb.rigidity_matrix(r, edges)) == 2 * n - 3
 

@@ -5,13 +5,14 @@ numpy arrays that broadcast over leading axes:
 
 * :func:`ellipsoid_flow` - the EXACT potential flow past a translating triaxial ellipsoid of
   arbitrary orientation in a stream of arbitrary direction (Lamb, *Hydrodynamics*, 6th ed.,
-  sec. 114; NOTES point 8). The exterior integrals are Carlson's symmetric integral ``R_D``.
+  sec. 114; paper note 8 in ``docs/paper-notes.md``). The exterior integrals are Carlson's
+  symmetric integral ``R_D``.
 * :func:`rankine_flow` - the paper's "3D Rankine oval approximated as an ellipsoid": a point source
   upstream and a point sink downstream on the axis of the RELATIVE freestream, fitted so that the
   body's half-length and half-width match the ellipsoid's extents along and across the flow. A
   Rankine body is a surface of revolution about the flow axis and is always longer than wide, so
   it cannot represent an ellipsoid whose axes are not aligned with the relative velocity, nor one
-  that is blunter than a sphere along the flow (NOTES point 8). It is kept for comparison only.
+  that is blunter than a sphere along the flow (paper note 8). It is kept for comparison only.
 
 Frames and units
 ----------------
@@ -430,7 +431,7 @@ def rankine_flow(
     (strength ``m`` proportional to ``|U|``). It reproduces the ellipsoid only when an ellipsoid
     axis is along ``U`` and the cross-section is circular; for misaligned ellipsoids the body of
     revolution deviates from the ellipsoid (the ellipsoid can protrude through it: the flow then
-    crosses the obstacle surface), see NOTES point 8. When ``W >= L (1 - 1e-8)`` no Rankine body
+    crosses the obstacle surface), see paper note 8. When ``W >= L (1 - 1e-8)`` no Rankine body
     exists (they are always longer than wide); the doublet limit (``l -> 0``), a sphere of radius
     ``max(L, W)``, is used. With ``|U| = 0`` the axis is taken along the body x-axis (the flow
     is ``v_o`` anyway outside).

@@ -16,7 +16,7 @@ Contents
 * :class:`ObstacleSet`, :class:`FlowGains`, :class:`FlowResult` and :func:`induced_velocity` - the
   avoidance law for many vehicles and many obstacles (gates, buffer, sequential superposition).
 
-Sphere model (NOTES point 4)
+Sphere model (paper note 4 (docs/paper-notes.md))
 ----------------------------
 With ``U = v_inf - v_o``, ``d = r - r_o``, ``r = |d|``, ``n = d / r`` and the effective radius
 ``R = R_d + eps``::
@@ -45,14 +45,15 @@ Policies
   deterministic and independent of the flow. The same policy, with the ellipsoid's outward normal
   and ``s = sqrt(sum x^2/a^2)`` in place of ``r/R``, is used for ellipsoids.
 
-  Consequence (NOTES point 17): the paper's formula used inside the buffer is unbounded there
+  Consequence (paper note 17): the paper's formula used inside the buffer is unbounded there
   (a normal speed ``|U| (R^3/r^3 - 1)`` on the upstream half, 7 |U| at the ``R_d`` surface when
   ``eps = R_d``) and acts as a stiff barrier for a slow force-tracking loop. With the bounded
-  policy and the paper's ``K_h = 0.3``, the NOTES scenario at 2 m/s gets to -0.80 m (own-velocity
-  freestream) / -0.66 m (reference freestream) of the ``R_d`` surface instead of -0.18 / +0.02 m:
+  policy and the paper's ``K_h = 0.3``, the scenario of paper note 17 at 2 m/s gets to -0.80 m
+  (own-velocity freestream) / -0.66 m (reference freestream) of the ``R_d`` surface instead of
+  -0.18 / +0.02 m:
   both collide or nearly do either way; with ``K_h = 3`` it keeps 0.90-1.42 m. Use a fast
   velocity loop (send ``v_h`` as a velocity setpoint) or a larger gain.
-* Freestream (NOTES points 5 and 17): the caller chooses ``v_inf``. The companion passes the
+* Freestream (paper notes 5 and 17): the caller chooses ``v_inf``. The companion passes the
   formation reference velocity ``v_d``; Algorithm 1 literally uses the vehicle's own velocity
   ``v_i`` (``freestreams=None``), which feeds the tracking lag back into the flow.
 * Gating, buffer and ordering of several obstacles: see :func:`induced_velocity` (sensing
@@ -382,7 +383,7 @@ class FlowGains:
     """Parameters of the avoidance law (defaults: paper Tables 2 and 3).
 
     * ``k_h`` (N s/m): velocity-tracking gain of ``f_h = k_h (v_h - v_i)`` (Table 3: 0.3; see
-      NOTES point 17 - with ``m = 1.023 kg`` that is a 3.4 s lag and it collides at 2 m/s).
+      paper note 17 - with ``m = 1.023 kg`` that is a 3.4 s lag and it collides at 2 m/s).
     * ``buffer_m`` (m): ``eps``, added to the radius / every semi-axis.
     * ``sensing_radius_m``, ``sensing_half_height_m`` (m): the vehicle's sensing cylinder.
     * ``min_freestream_mps`` (m/s): obstacles with ``|v_inf - v_o|`` below this are skipped
@@ -463,7 +464,7 @@ def induced_velocity(
 
     * ``positions`` (N, 3) m, ``velocities`` (N, 3) m/s: vehicle states ``r_i``, ``v_i``;
     * ``freestreams`` (N, 3) m/s: the uniform flow ``v_inf`` each vehicle starts from. The
-      companion passes the formation reference velocity ``v_d`` (NOTES point 17: with a slow
+      companion passes the formation reference velocity ``v_d`` (paper note 17: with a slow
       tracking loop, Algorithm 1's literal choice ``v_inf = v_i`` feeds the vehicle's own lag back
       into the flow and collides). ``None`` means Algorithm 1 literally: ``v_inf = v_i``;
     * ``obstacles``: an :class:`ObstacleSet` of M spheres / ellipsoids;
@@ -479,7 +480,7 @@ def induced_velocity(
     * override: a vehicle inside an obstacle's buffered body (``R_d + eps``, or semi-axes + eps)
       always gets that obstacle's escape command, whatever the other gates say.
 
-    Sequential superposition (NOTES point 6): the active obstacles are applied one after another,
+    Sequential superposition (paper note 6): the active obstacles are applied one after another,
     each taking the previous result as its freestream, FARTHEST FIRST and NEAREST LAST (distance =
     centre distance minus the buffered bounding radius; exact ties broken by obstacle position, so
     the result does not depend on the input order). Tangency then holds exactly on the nearest,

@@ -1,4 +1,5 @@
-"""Optimal slot allocation for VRB formations (paper eq. total_min_slot_allocation, NOTES 11).
+"""Optimal slot allocation for VRB formations (paper eq. total_min_slot_allocation; paper
+note 11 in ``docs/paper-notes.md``).
 
 Every vehicle ``i`` is given a slot ``pi(i)`` so that the total Euclidean distance
 ``sum_i |p_i - S_pi(i)|`` is minimal. That is a linear assignment problem; it is solved exactly by

@@ -1,7 +1,8 @@
 """Obstacle tracking: one constant-velocity Kalman filter per obstacle.
 
-Paper section III (noise paragraph) and NOTES 16: obstacle positions are measured with zero-mean
-Gaussian noise of standard deviation 0.05 m and filtered with a constant-velocity Kalman filter;
+Paper section III (noise paragraph) and paper note 16 (``docs/paper-notes.md``): obstacle
+positions are measured with zero-mean Gaussian noise of standard deviation 0.05 m and filtered
+with a constant-velocity Kalman filter;
 Algorithm 1 uses the estimates ``r_o_hat, v_o_hat``. Frame: the paper's z-up inertial frame (ENU);
 units SI. Time is an argument (``t_s``, seconds on any monotonic clock), never read from a clock.
 
@@ -94,7 +95,7 @@ class TrackerConfig:
     """Tuning of :class:`ObstacleTracker`.
 
     Attributes:
-        measurement_std_m: position measurement noise standard deviation, m (NOTES 16:
+        measurement_std_m: position measurement noise standard deviation, m (paper note 16:
             the paper's "variance of sigma_meas = 0.05 m" read as a standard deviation).
         accel_psd_m2ps3: white-acceleration spectral density q, m^2/s^3 = (m/s^2)^2/Hz.
             Default 0.01, chosen for the paper's constant-velocity obstacles and the flow field's

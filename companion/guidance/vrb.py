@@ -16,7 +16,7 @@ Notation (N vehicles, m edges):
 * the rigidity Jacobian ``J = dc/dr`` is m x 3N; row k holds ``u_k`` in the columns of vehicle i
   and ``-u_k`` in those of vehicle j.
 
-Constraint force (eq. fc_final, NOTES 12)::
+Constraint force (eq. fc_final, paper note 12 (docs/paper-notes.md))::
 
     f_c = J^T lambda,   [J M^-1 J^T] lambda = b,
     b   = -J M^-1 f_applied - Jdot rdot - 2 alpha cdot - beta^2 c - gamma int(c) dt
@@ -24,13 +24,14 @@ Constraint force (eq. fc_final, NOTES 12)::
 so that, whenever ``J M^-1 J^T`` is invertible, the closed loop obeys
 ``c'' + 2 alpha c' + beta^2 c + gamma int(c) dt = 0`` exactly, edge by edge.
 
-Flat formations (NOTES 10). If every vehicle lies in one plane, every ``u_k`` lies in that plane,
-the rigidity matrix has rank <= 2N - 3 < 3N - 6 (N > 3) and ``J M^-1 J^T`` is singular: the paper's
-inverse does not exist. Near-flat formations (a "flat" delta with centimetres of altitude error) are
-the practical case: ``J M^-1 J^T`` is then invertible but its smallest eigenvalue ``s`` goes like
-``(dz / L)^2``, and the exact inverse turns any constraint demand that needs out-of-plane motion
-into a force ~ ``|b| / sqrt(s)``. This module therefore solves in the damped least-squares sense:
-``(J M^-1 J^T + mu I) lambda = b`` with ``mu = damping * trace(J M^-1 J^T) / m``.
+Flat formations (paper note 10). If every vehicle lies in one plane, every ``u_k`` lies in that
+plane, the rigidity matrix has rank <= 2N - 3 < 3N - 6 (N > 3) and ``J M^-1 J^T`` is singular:
+the paper's inverse does not exist. Near-flat formations (a "flat" delta with centimetres of
+altitude error) are the practical case: ``J M^-1 J^T`` is then invertible but its smallest
+eigenvalue ``s`` goes like ``(dz / L)^2``, and the exact inverse turns any constraint demand that
+needs out-of-plane motion into a force ~ ``|b| / sqrt(s)``. This module therefore solves in the
+damped least-squares sense: ``(J M^-1 J^T + mu I) lambda = b`` with
+``mu = damping * trace(J M^-1 J^T) / m``.
 
 * ``f_c`` is unique (the part of lambda in the null space of ``J^T`` does not reach ``f_c``) and
   tends to the minimum-norm least-squares force ``J^T [J M^-1 J^T]^+ b`` as ``mu -> 0``.
@@ -96,7 +97,7 @@ _EdgesLike = Sequence[tuple[int, int]] | ArrayLike
 
 
 def rigid_edges(n: int) -> list[tuple[int, int]]:
-    """Edges of a generically rigid 3-D framework on ``n`` vehicles (NOTES 9).
+    """Edges of a generically rigid 3-D framework on ``n`` vehicles (paper note 9).
 
     Vehicle ``i`` is connected to ``i+1``, ``i+2`` and ``i+3`` (0-based pairs ``(i, j)``, ``i < j``,
     sorted). Each vehicle from the fourth on is attached to three earlier ones (a 3-D Henneberg
@@ -142,7 +143,7 @@ def rigid_edges_for_slots(
     A slot attached to three non-collinear points is fixed up to a mirror image, so no continuous
     flex exists; for a non-flat formation every step is a non-degenerate 3-D Henneberg step, so
     the framework is infinitesimally rigid (rank 3N-6). A flat formation stays first-order
-    flexible out of plane (NOTES 10): that is geometry, not graph.
+    flexible out of plane (paper note 10): that is geometry, not graph.
 
     Set-up code (runs once per formation), not the hot path. Deterministic: the same slots in the
     same order give the same edges on every machine. For the edges between *vehicles*, pass the
