@@ -247,6 +247,16 @@ class Companion:
         self.share_every = max(1, round(1.0 / (state_rate_hz(sc, cfg.state_rate_hz) * self.tick_s)))
         self.share_period_s = self.share_every * self.tick_s
         max_age = max(cfg.max_peer_age_s, EXTRAPOLATION_PERIODS * self.share_period_s)
+        self._init_state()
+        stem = self._open_records()
+        self._connect(stem, max_age)
+        self.event(
+            "start", fc=cfg.fc, epoch=cfg.epoch_s, scenario=sc.name, setpoint_mode=sc.setpoints.mode
+        )
+
+    def _init_state(self) -> None:
+        """The companion's working state: counters, the tracker, the tick's queues and latches."""
+        sc, cfg = self.sc, self.cfg
         self._tick_k = 0
         self._published_health = -1
         self.counters = _Counters()
@@ -301,6 +311,11 @@ class Companion:
         self._hold_here: tuple[float, np.ndarray, np.ndarray] | None = None
         self._land_pending = False
         self._outsiders: dict[int, tuple[np.ndarray, np.ndarray]] = {}  # non-member peers
+
+    def _open_records(self) -> Path:
+        """The authority latch, the event log and the tick records in ``out_dir``; returns the
+        files' stem (``vehicle_<id>``)."""
+        sc, cfg = self.sc, self.cfg
         cfg.out_dir.mkdir(parents=True, exist_ok=True)
         stem = cfg.out_dir / f"vehicle_{self.vid}"
         # who has the vehicle; a latch (yielded, gave up, grounded) set by a predecessor process
@@ -316,6 +331,12 @@ class Companion:
         # appended, never truncated: a restarted process adds to its predecessor's records
         self._events = open(f"{stem}.events.jsonl", "a", encoding="utf-8")  # noqa: SIM115
         self._records = TickRecorder(stem, clock=cfg.clock)  # vehicle_<id>.ticks/<n>.npz
+        return stem
+
+    def _connect(self, stem: Path, max_age: float) -> None:
+        """The autopilot link (and its clock, the sources heard on it) and the swarm bus."""
+        sc, cfg = self.sc, self.cfg
+        sources = sc.sensing.sources
         self.link = AutopilotLink(
             cfg.fc,
             target_system=self.vid + 1,
@@ -354,9 +375,6 @@ class Companion:
                 # and the sources that are not vehicles (a ground radar, a test obstacle)
                 self.bus.subscribe_detections(self._on_perception, check_time=True, perception=True)
             self.bus.declare_alive(self.vid)
-        self.event(
-            "start", fc=cfg.fc, epoch=cfg.epoch_s, scenario=sc.name, setpoint_mode=sc.setpoints.mode
-        )
 
     # --- events and bus callbacks (zenoh threads) ------------------------------------------
     def event(self, kind: str, **fields) -> None:
@@ -989,6 +1007,13 @@ class Companion:
         )
         self.membership.law_state = out.state
         k = idx[self.vid]
+        self._fly(out, k, pos, vel, masses, float(ref.yaw), tau, t_start)
+        self._record(out, k, pos, vel, tau, len(members))
+
+    def _fly(self, out, k: int, pos, vel, masses, yaw: float, tau: float, t_start: float) -> None:
+        """Row ``k`` of the law's output to the autopilot: the setpoint (the shaper's reference
+        state restarts when the vehicle (re-)enters OFFBOARD/GUIDED or a tick was skipped), and
+        what it realises, published to the peers."""
         offboard = self.link.in_offboard
         last = self._last_guide_tau
         if (offboard and not self._was_offboard) or last is None or tau - last > 3 * self.tick_s:
@@ -999,7 +1024,7 @@ class Companion:
             out.f_cmd[k : k + 1],
             pos[k : k + 1],
             vel[k : k + 1],
-            float(ref.yaw),
+            yaw,
             masses[k : k + 1],
             self.vp.max_thrust_n,
             self.vp.gravity_mps2,
@@ -1021,9 +1046,11 @@ class Companion:
             )[0]
         self._applied = a_sp * self.vp.mass_kg
         self._activity = float(out.state.activity[k])
+
+    def _record(self, out, k: int, pos, vel, tau: float, members: int) -> None:
         r = self._records
         r["tau"].append(tau)
-        r["members"].append(len(members))
+        r["members"].append(members)
         r["position"].append(pos[k].copy())
         r["velocity"].append(vel[k].copy())
         r["r_d"].append(out.r_d[k].copy())

@@ -530,96 +530,10 @@ def induced_velocity(
         )
         return FlowResult(v, g.k_h * (v - vi), active, inside, deflection, order)
 
-    eps = g.buffer_m
-    d = p[:, None, :] - obstacles.position[None, :, :]  # (N, M, 3)
-    r2 = _dot(d, d)
-    bound = obstacles.bounding_radius  # (M,) physical
-    sensed = np.hypot(d[..., 0], d[..., 1]) - bound <= g.sensing_radius_m
-    sensed &= np.abs(d[..., 2]) - bound <= g.sensing_half_height_m
-
-    # Geometry-only operators: v_h = v_o + F @ U + max(|U|, v_esc) * e (e None: nobody inside).
-    # Sphere operators are computed for every column (cheap) and replaced for ellipsoids.
-    sph = obstacles.is_sphere
-    all_sph = bool(sph.all())
-    eff_bound = bound + eps
-    F, e, inside = _sphere_operator_r2(d, r2, np.square(eff_bound), g.escape_ramp)
-    use_rankine = g.ellipsoid_model == "rankine"
-    if not all_sph:
-        ell = ~sph
-        eff = obstacles.semi_axes[ell] + eps
-        rot = obstacles.rotation[ell]
-        if use_rankine:
-            inside[:, ell] = _ellipsoid_inside(d[:, ell], eff, rot)
-        else:
-            F[:, ell], e_ell, inside[:, ell] = ellipsoid_operator(
-                d[:, ell], eff, rot, escape_ramp=g.escape_ramp
-            )
-            if e is None:
-                e = np.zeros(d.shape)
-            e[:, ell] = e_ell
-        # (Rankine: the escape inside an ellipsoid is handled by rankine_flow itself.)
-
+    d, r2, sensed, F, e, inside, eff_bound = _flow_operators(p, obstacles, g)
     relevant = sensed | inside
-    # Order: irrelevant pairs first (never applied), then farthest first, nearest last; exact ties
-    # broken by the obstacle position so that the result does not depend on the input order.
-    shape = r2.shape
-    keys = np.empty((4, *shape))
-    keys[0] = obstacles.position[:, 2]
-    keys[1] = obstacles.position[:, 1]
-    keys[2] = obstacles.position[:, 0]
-    np.subtract(eff_bound, np.sqrt(r2), out=keys[3])  # minus the clearance
-    keys[3][~relevant] = -np.inf
-    order = np.lexsort(keys, axis=-1)
-    n_rank = int(relevant.sum(axis=1).max())
-    v = vinf.copy()
-    active = np.zeros(shape, dtype=bool)
-    if n_rank:
-        # Gather each vehicle's last n_rank obstacles, rank-major so rank slices are contiguous.
-        rows = np.arange(n_veh)[None, :]
-        sel = order[:, m_obs - n_rank :].T  # (K, N)
-        F_s = F[rows, sel]  # (K, N, 3, 3): [j, i] = F[i, sel[j, i]]
-        d_s = d[rows, sel]
-        vo_s = obstacles.velocity[sel]
-        sensed_s = sensed[rows, sel]
-        inside_s = inside[rows, sel]
-        e_s = None if e is None else e[rows, sel]
-        any_inside = inside_s.any(axis=1).tolist()
-        ell_s = (~sph)[sel] if (use_rankine and not all_sph) else None
-        act_s = np.zeros((n_rank, n_veh), dtype=bool)
-        umin2 = g.min_freestream_mps**2
-        vesc = g.min_escape_speed_mps
-        dot, matvec, less = _dot, _matvec, np.less
-        for j in range(n_rank):
-            vo = vo_s[j]
-            u = v - vo
-            uu = dot(u, u)
-            act = act_s[j]
-            less(dot(u, d_s[j]), 0.0, out=act)  # r_col < 0: closing, with the chain's freestream
-            if umin2 > 0.0:
-                act &= uu >= umin2
-            act &= sensed_s[j]
-            if any_inside[j]:
-                act |= inside_s[j]
-            vn = matvec(F_s[j], u)
-            vn += vo
-            if any_inside[j] and e_s is not None:
-                vn += np.maximum(np.sqrt(uu), vesc)[:, None] * e_s[j]
-            if ell_s is not None:
-                rk = act & ell_s[j]
-                if rk.any():
-                    k = sel[j, rk]
-                    vn[rk] = rankine_flow(
-                        p[rk],
-                        v[rk],
-                        obstacles.position[k],
-                        obstacles.velocity[k],
-                        obstacles.semi_axes[k] + eps,
-                        obstacles.rotation[k],
-                        min_escape_speed=vesc,
-                        escape_ramp=g.escape_ramp,
-                    )
-            np.copyto(v, vn, where=act[:, None])
-        active[rows, sel] = act_s
+    order = _chain_order(obstacles, r2, eff_bound, relevant)
+    v, active = _apply_chain(p, vinf, obstacles, g, d, sensed, F, e, inside, relevant, order)
     dv = v - vinf
     return FlowResult(
         velocity=v,
@@ -629,3 +543,111 @@ def induced_velocity(
         deflection=np.sqrt(_dot(dv, dv)),
         order=order,
     )
+
+
+def _flow_operators(p: FloatArray, obstacles: ObstacleSet, g: FlowGains):
+    """The geometry of every vehicle-obstacle pair, before the chain: ``d`` (N, M, 3) vehicle
+    minus centre, ``r2`` its square length, ``sensed`` (the sensing-cylinder gate), the
+    operators ``F`` (N, M, 3, 3) and escape directions ``e`` (None: nobody inside) with
+    ``v_h = v_o + F U + max(|U|, v_esc) e``, ``inside`` the buffered body, and the buffered
+    bounding radii ``eff_bound`` (M,). Sphere operators are computed for every column (cheap)
+    and replaced for ellipsoids (Lamb; Rankine bodies are evaluated in the chain itself)."""
+    eps = g.buffer_m
+    d = p[:, None, :] - obstacles.position[None, :, :]  # (N, M, 3)
+    r2 = _dot(d, d)
+    bound = obstacles.bounding_radius  # (M,) physical
+    sensed = np.hypot(d[..., 0], d[..., 1]) - bound <= g.sensing_radius_m
+    sensed &= np.abs(d[..., 2]) - bound <= g.sensing_half_height_m
+    sph = obstacles.is_sphere
+    eff_bound = bound + eps
+    F, e, inside = _sphere_operator_r2(d, r2, np.square(eff_bound), g.escape_ramp)
+    if not bool(sph.all()):
+        ell = ~sph
+        eff = obstacles.semi_axes[ell] + eps
+        rot = obstacles.rotation[ell]
+        if g.ellipsoid_model == "rankine":
+            inside[:, ell] = _ellipsoid_inside(d[:, ell], eff, rot)
+        else:
+            F[:, ell], e_ell, inside[:, ell] = ellipsoid_operator(
+                d[:, ell], eff, rot, escape_ramp=g.escape_ramp
+            )
+            if e is None:
+                e = np.zeros(d.shape)
+            e[:, ell] = e_ell
+    return d, r2, sensed, F, e, inside, eff_bound
+
+
+def _chain_order(
+    obstacles: ObstacleSet, r2: FloatArray, eff_bound: FloatArray, relevant: NDArray[np.bool_]
+) -> NDArray[np.intp]:
+    """Each vehicle's obstacles in the order of the chain (N, M): irrelevant pairs first (never
+    applied), then farthest first, nearest last; exact ties broken by the obstacle position, so
+    that the result does not depend on the input order."""
+    keys = np.empty((4, *r2.shape))
+    keys[0] = obstacles.position[:, 2]
+    keys[1] = obstacles.position[:, 1]
+    keys[2] = obstacles.position[:, 0]
+    np.subtract(eff_bound, np.sqrt(r2), out=keys[3])  # minus the clearance
+    keys[3][~relevant] = -np.inf
+    return np.lexsort(keys, axis=-1)
+
+
+def _apply_chain(p, vinf, obstacles, g, d, sensed, F, e, inside, relevant, order):
+    """Sequential superposition along ``order``: each relevant obstacle, when its gates pass
+    with the chain's current freestream, replaces the velocity by its flow. Returns ``v``
+    (N, 3) and ``active`` (N, M). Vectorised over vehicles; the loop is over the ranks."""
+    n_veh, m_obs = order.shape
+    n_rank = int(relevant.sum(axis=1).max())
+    v = vinf.copy()
+    active = np.zeros(order.shape, dtype=bool)
+    if not n_rank:
+        return v, active
+    sph = obstacles.is_sphere
+    use_rankine = g.ellipsoid_model == "rankine" and not bool(sph.all())
+    # Gather each vehicle's last n_rank obstacles, rank-major so rank slices are contiguous.
+    rows = np.arange(n_veh)[None, :]
+    sel = order[:, m_obs - n_rank :].T  # (K, N)
+    F_s = F[rows, sel]  # (K, N, 3, 3): [j, i] = F[i, sel[j, i]]
+    d_s = d[rows, sel]
+    vo_s = obstacles.velocity[sel]
+    sensed_s = sensed[rows, sel]
+    inside_s = inside[rows, sel]
+    e_s = None if e is None else e[rows, sel]
+    any_inside = inside_s.any(axis=1).tolist()
+    ell_s = (~sph)[sel] if use_rankine else None
+    act_s = np.zeros((n_rank, n_veh), dtype=bool)
+    umin2 = g.min_freestream_mps**2
+    vesc = g.min_escape_speed_mps
+    dot, matvec, less = _dot, _matvec, np.less
+    for j in range(n_rank):
+        vo = vo_s[j]
+        u = v - vo
+        uu = dot(u, u)
+        act = act_s[j]
+        less(dot(u, d_s[j]), 0.0, out=act)  # r_col < 0: closing, with the chain's freestream
+        if umin2 > 0.0:
+            act &= uu >= umin2
+        act &= sensed_s[j]
+        if any_inside[j]:
+            act |= inside_s[j]
+        vn = matvec(F_s[j], u)
+        vn += vo
+        if any_inside[j] and e_s is not None:
+            vn += np.maximum(np.sqrt(uu), vesc)[:, None] * e_s[j]
+        if ell_s is not None:
+            rk = act & ell_s[j]
+            if rk.any():
+                k = sel[j, rk]
+                vn[rk] = rankine_flow(
+                    p[rk],
+                    v[rk],
+                    obstacles.position[k],
+                    obstacles.velocity[k],
+                    obstacles.semi_axes[k] + g.buffer_m,
+                    obstacles.rotation[k],
+                    min_escape_speed=vesc,
+                    escape_ramp=g.escape_ramp,
+                )
+        np.copyto(v, vn, where=act[:, None])
+    active[rows, sel] = act_s
+    return v, active
