@@ -273,6 +273,32 @@ def scenario_from_dict(d: dict[str, Any], path: Path | None = None) -> Scenario:
     vehicle = load_vehicle(_vehicle_path(d.get("vehicle"), path))
     fd = d.get("formation") or {}
     vd = d.get("vehicles") or {}
+    slots = _slots(fd, vd, where)
+    trajectory = dict(_require_key(d, "trajectory", where))
+    return Scenario(
+        name=str(d.get("name", path.stem if path else "scenario")),
+        description=str(d.get("description", "")),
+        path=path,
+        vehicle=vehicle,
+        model=str(d.get("model", "point_mass")),
+        duration_s=float(d.get("duration_s", 30.0)),
+        dt_s=float(d.get("dt_s", 0.01)),
+        slots_local_m=slots,
+        formation_shape=fd.get("shape"),
+        initial_positions_m=_initial_positions(vd, slots, trajectory, where),
+        trajectory=trajectory,
+        guidance=_guidance(d, vehicle, where),
+        sensing=_sensing(d, where),
+        obstacles=tuple(_obstacle_from(o, k) for k, o in enumerate(d.get("obstacles") or [])),
+        setpoints=_setpoints(d, vehicle, where),
+        safety=_safety(d, where),
+        raw=d,
+    )
+
+
+def _slots(fd: dict, vd: dict, where: str) -> np.ndarray:
+    """The formation's slots (K, 3), centred: a named shape, the given ``slots_m``, or one
+    vehicle's single slot."""
     if "shape" in fd:
         slots = load_formation(fd["shape"])
     elif "slots_m" in fd:
@@ -287,7 +313,11 @@ def scenario_from_dict(d: dict[str, Any], path: Path | None = None) -> Scenario:
         raise ConfigError(
             f"{where}: vehicles.count = {vd['count']} but the formation has {slots.shape[0]} slots"
         )
-    trajectory = dict(_require_key(d, "trajectory", where))
+    return slots
+
+
+def _guidance(d: dict, vehicle: VehicleParams, where: str) -> LawGains:
+    """The ``guidance`` section: the law's gains, the sensing cylinder from the vehicle."""
     gd = dict(d.get("guidance") or {})
     unknown = set(gd) - (set(LawGains.__dataclass_fields__) - _SENSING_GAINS)
     if unknown:
@@ -303,6 +333,11 @@ def scenario_from_dict(d: dict[str, Any], path: Path | None = None) -> Scenario:
         guidance.flow_gains  # noqa: B018  (validates the flow gains)
     except (TypeError, ValueError) as exc:
         raise ConfigError(f"{where}: guidance: {exc}") from exc
+    return guidance
+
+
+def _sensing(d: dict, where: str) -> SensingSpec:
+    """The ``sensing`` section."""
     sd = d.get("sensing") or {}
     sensing = SensingSpec(
         noise_std_m=float(sd.get("noise_std_m", 0.0)),
@@ -315,42 +350,31 @@ def scenario_from_dict(d: dict[str, Any], path: Path | None = None) -> Scenario:
     )
     if not (math.isfinite(sensing.max_obstacle_radius_m) and sensing.max_obstacle_radius_m > 0):
         raise ConfigError(f"{where}: sensing.max_obstacle_radius_m must be > 0")
+    return sensing
+
+
+def _safety(d: dict, where: str) -> SafetySpec:
+    """The ``safety`` section."""
     safety_d = dict(d.get("safety") or {})
     unknown = set(safety_d) - set(SafetySpec.__dataclass_fields__)
     if unknown:
         raise ConfigError(f"{where}: unknown safety keys {sorted(unknown)}")
     try:
-        safety = SafetySpec(**safety_d)
+        return SafetySpec(**safety_d)
     except (TypeError, ValueError) as exc:
         raise ConfigError(f"{where}: safety: {exc}") from exc
-    obstacles = tuple(_obstacle_from(o, k) for k, o in enumerate(d.get("obstacles") or []))
+
+
+def _setpoints(d: dict, vehicle: VehicleParams, where: str) -> SetpointMapping:
+    """The ``setpoints`` section, its limits defaulting to the vehicle's."""
     spd = dict(d.get("setpoints") or {})
     limits = CommandLimits.from_vehicle(
         vehicle, **{k: float(v) for k, v in (spd.pop("limits", None) or {}).items()}
     )
     try:
-        setpoints = SetpointMapping(**spd, limits=limits)
+        return SetpointMapping(**spd, limits=limits)
     except (TypeError, ValueError) as exc:
         raise ConfigError(f"{where}: setpoints: {exc}") from exc
-    return Scenario(
-        name=str(d.get("name", path.stem if path else "scenario")),
-        description=str(d.get("description", "")),
-        path=path,
-        vehicle=vehicle,
-        model=str(d.get("model", "point_mass")),
-        duration_s=float(d.get("duration_s", 30.0)),
-        dt_s=float(d.get("dt_s", 0.01)),
-        slots_local_m=slots,
-        formation_shape=fd.get("shape"),
-        initial_positions_m=_initial_positions(vd, slots, trajectory, where),
-        trajectory=trajectory,
-        guidance=guidance,
-        sensing=sensing,
-        obstacles=obstacles,
-        setpoints=setpoints,
-        safety=safety,
-        raw=d,
-    )
 
 
 def _vehicle_path(vehicle: str | None, scenario_path: Path | None) -> Path:

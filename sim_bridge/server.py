@@ -239,7 +239,22 @@ class SimServer:
         publisher: DetectionPublisher | None = None,
         vehicle: VehicleParams | None = None,
     ) -> None:
-        self.config = cfg = config
+        self.config = config
+        self._init_config(vehicle)
+        self._init_vehicles()
+        self._init_frames_and_clock()
+        self._init_sensing(publisher)
+        self._init_endpoints()
+        self._init_records()
+        # load (or compile) the numba kernels now, not in the first real-time chunk
+        step_many(self.swarm, self.swarm.setpoints, self.swarm.dt_s, 0)
+        self.snapshot(0)
+        self._snapshots = None
+
+    # --- construction --------------------------------------------------------------------
+    def _init_config(self, vehicle: VehicleParams | None) -> None:
+        """Check the configuration; the vehicle model, the vehicle count, the start points."""
+        cfg = self.config
         unknown = set(cfg.stream_rates) - set(STREAM_IDS)
         if unknown:
             raise ValueError(f"unknown stream(s) {sorted(unknown)}; known: {sorted(STREAM_IDS)}")
@@ -251,8 +266,12 @@ class SimServer:
         if n < 1:
             raise ValueError("need at least one vehicle")
         self.start_enu = start_positions(sc, n)
-        yaw0 = float(frames.yaw_ned_to_enu(math.radians(cfg.heading_deg)))
 
+    def _init_vehicles(self) -> None:
+        """Every vehicle's parameters and commander; the swarm (physics, flight stack) landed
+        at the start points, facing the configured heading; the chunk length."""
+        cfg, n = self.config, self.n
+        yaw0 = float(frames.yaw_ned_to_enu(math.radians(cfg.heading_deg)))
         id_param = "MAV_SYS_ID" if cfg.autopilot == "px4" else "SYSID_THISMAV"
         self.params: list[SimParams] = []
         for i in range(n):
@@ -273,8 +292,12 @@ class SimServer:
         self.chunk_steps = max(1, int(round(cfg.chunk_ms * 1e-3 / cfg.physics_dt_s)))
         self.chunk_s = self.chunk_steps * cfg.physics_dt_s
 
+    def _init_frames_and_clock(self) -> None:
+        """The map projection, the local origins and homes, the swarm clock and (with a
+        mission epoch) the start of the obstacles' clock."""
+        cfg, sc = self.config, self.config.scenario
         self.projection = frames.MapProjection(*cfg.home)
-        self.origins = np.zeros((n, 3)) if cfg.shared_origin else self.start_enu.copy()
+        self.origins = np.zeros((self.n, 3)) if cfg.shared_origin else self.start_enu.copy()
         self.homes = self.start_enu.copy()
         #: the swarm clock: sim time t is Unix time clock_unix0_s + t for every autopilot
         self.clock_unix0_s = time.time() if cfg.clock_unix0_s is None else cfg.clock_unix0_s
@@ -284,9 +307,14 @@ class SimServer:
             tl = MissionTimeline.from_dict(sc.raw.get("mission"), sc.duration_s)
             cfg.obstacle_t0_s = cfg.epoch_s + tl.trajectory_at_s - self.clock_unix0_s
         self._snap_builder = SnapshotBuilder(self.projection, self.origins, self.clock_unix0_s)
+
+    def _init_sensing(self, publisher: DetectionPublisher | None) -> None:
+        """The obstacle world, the detection publisher, the sensor's rate and noise and the
+        ways the obstacles are presented (sensing.sources)."""
+        sc = self.config.scenario
         self.world = ObstacleWorld(sc.obstacles if sc is not None else ())
         self.publisher = publisher
-        self.rng = np.random.default_rng(cfg.seed)
+        self.rng = np.random.default_rng(self.config.seed)
         sensing = sc.sensing if sc is not None else None
         self.sense_period_s = 1.0 / sensing.rate_hz if sensing is not None else 0.05
         self.sense_noise_m = sensing.noise_std_m if sensing is not None else 0.0
@@ -313,19 +341,24 @@ class SimServer:
         self.detection_batches_nonempty = 0
         self.detections_reported = 0
 
+    def _init_endpoints(self) -> None:
+        """One MAVLink endpoint per vehicle, its links open; on a socket error, closes the
+        ones already open and raises."""
         self._snapshots: list[TelemetrySnapshot] | None = None
         self._fds: dict[int, object] | None = None
         self._fds_version = -1
         self._fd_list: list[int] = []
         self.endpoints: list[VehicleEndpoint] = []
         try:
-            for i in range(n):
+            for i in range(self.n):
                 self.endpoints.append(self._make_endpoint(i))
         except OSError:
             self.close(write=False)
             raise
 
-        self.recorder = Recorder(n, len(self.world), 1.0 / cfg.record_hz)
+    def _init_records(self) -> None:
+        """The ground-truth recorder and the collision monitor."""
+        self.recorder = Recorder(self.n, len(self.world), 1.0 / self.config.record_hz)
         self.contacts = ContactMonitor(
             self.world,
             self.vehicle_params.radius_m,
@@ -335,12 +368,7 @@ class SimServer:
         self._mode_names: list[str] = []
         self._closed = False
         self.overruns = 0
-        # load (or compile) the numba kernels now, not in the first real-time chunk
-        step_many(self.swarm, self.swarm.setpoints, self.swarm.dt_s, 0)
-        self.snapshot(0)
-        self._snapshots = None
 
-    # --- construction --------------------------------------------------------------------
     def _make_endpoint(self, i: int) -> VehicleEndpoint:
         cfg = self.config
         rates = {"onboard": {STREAM_IDS[k]: float(v) for k, v in cfg.stream_rates.items()}}
@@ -867,12 +895,8 @@ def _param(text: str) -> tuple[str, float]:
         raise argparse.ArgumentTypeError("wants NAME=VALUE") from None
 
 
-def build_arg_parser() -> argparse.ArgumentParser:
-    ap = argparse.ArgumentParser(
-        prog="flowswarm-sim",
-        description="Real-time quadcopter simulator that looks like PX4 SITL (or ArduCopter) "
-        "to MAVLink clients: one MAVLink 2 endpoint per vehicle.",
-    )
+def _add_scenario_arguments(ap: argparse.ArgumentParser) -> None:
+    """The scenario, the number of vehicles and the autopilot they imitate."""
     ap.add_argument(
         "--config",
         help="scenario file (configs/<scenario>.yaml or a bare name); "
@@ -885,6 +909,10 @@ def build_arg_parser() -> argparse.ArgumentParser:
         help="number of vehicles (default: the scenario's, else 1)",
     )
     ap.add_argument("--autopilot", choices=("px4", "ardupilot"), default="px4")
+
+
+def _add_link_arguments(ap: argparse.ArgumentParser) -> None:
+    """The MAVLink links: ports, addresses and signing."""
     ap.add_argument(
         "--base-port",
         type=int,
@@ -928,6 +956,10 @@ def build_arg_parser() -> argparse.ArgumentParser:
         help="MAVLink 2 signing: sign every frame and drop what is not signed with this key "
         "(32 bytes or 64 hex digits; make one with: python -m companion.mavsign FILE)",
     )
+
+
+def _add_start_arguments(ap: argparse.ArgumentParser) -> None:
+    """The pace of sim time, the geodetic home, the start heading and the local frames."""
     ap.add_argument(
         "--speed",
         type=float,
@@ -952,6 +984,10 @@ def build_arg_parser() -> argparse.ArgumentParser:
         help="MAVLink local frames share the ENU origin (default: each vehicle's "
         "own start point, as PX4)",
     )
+
+
+def _add_param_arguments(ap: argparse.ArgumentParser) -> None:
+    """Vehicle parameters and API-link stream rates."""
     ap.add_argument(
         "--param",
         type=_param,
@@ -969,6 +1005,10 @@ def build_arg_parser() -> argparse.ArgumentParser:
         help="API-link stream rate over PX4's onboard "
         "default, e.g. ATTITUDE=50 (0: off; repeatable)",
     )
+
+
+def _add_run_arguments(ap: argparse.ArgumentParser) -> None:
+    """How long to run, the run file, the loop chunk and the status lines."""
     ap.add_argument(
         "--duration", type=float, default=None, help="stop after this much simulated time, s"
     )
@@ -986,6 +1026,10 @@ def build_arg_parser() -> argparse.ArgumentParser:
         default=5.0,
         help="status line every this many wall seconds (0: never)",
     )
+
+
+def _add_clock_arguments(ap: argparse.ArgumentParser) -> None:
+    """The obstacles' clock, the swarm clock and the wait for the clients."""
     ap.add_argument(
         "--obstacle-t0",
         type=float,
@@ -1014,6 +1058,10 @@ def build_arg_parser() -> argparse.ArgumentParser:
         help="the autopilots' Unix time (SYSTEM_TIME) at sim time 0 (default: this "
         "computer's clock at start)",
     )
+
+
+def _add_sensing_arguments(ap: argparse.ArgumentParser) -> None:
+    """The sensing noise, how the obstacles are presented and the Zenoh swarm bus."""
     ap.add_argument("--seed", type=int, default=0, help="sensing-noise seed")
     ap.add_argument(
         "--obstacle-sources",
@@ -1038,7 +1086,25 @@ def build_arg_parser() -> argparse.ArgumentParser:
     )
     ap.add_argument("--zenoh-connect", action="append", default=[], metavar="ENDPOINT")
     ap.add_argument("--zenoh-multicast", action="store_true", help="zenoh multicast scouting")
-    add_security_arguments(ap)
+
+
+def build_arg_parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(
+        prog="flowswarm-sim",
+        description="Real-time quadcopter simulator that looks like PX4 SITL (or ArduCopter) "
+        "to MAVLink clients: one MAVLink 2 endpoint per vehicle.",
+    )
+    for add_group in (
+        _add_scenario_arguments,
+        _add_link_arguments,
+        _add_start_arguments,
+        _add_param_arguments,
+        _add_run_arguments,
+        _add_clock_arguments,
+        _add_sensing_arguments,
+        add_security_arguments,
+    ):
+        add_group(ap)
     ap.add_argument("-v", "--verbose", action="store_true")
     return ap
 

@@ -509,6 +509,64 @@ class FigureEightTrajectory(Trajectory):
         return p + self.centre, v, acc, jerk
 
 
+def _leg_headings(units: Array, yaw_rad: float) -> Array:
+    """Each leg's heading (rad, unwrapped to the shortest turns): its horizontal direction; a
+    vertical leg keeps the previous heading, an initial vertical one takes the first horizontal
+    heading found later (``yaw_rad`` if none)."""
+    headings = np.empty(len(units))
+    prev = yaw_rad
+    for k, u in enumerate(units):
+        if np.hypot(u[0], u[1]) > 1e-9:
+            h = float(np.arctan2(u[1], u[0]))
+            prev = h if k == 0 else prev + float(wrap_angle(h - prev))
+        headings[k] = prev
+    first_h = next((k for k, u in enumerate(units) if np.hypot(u[0], u[1]) > 1e-9), None)
+    if first_h is not None:
+        headings[:first_h] = headings[first_h]
+    return headings
+
+
+def _leg_speeds(
+    lengths: Array, cruise_speed: float, max_accel: float
+) -> tuple[Array, Array, Array]:
+    """Each leg's peak speed (the cruise speed, or less on a leg too short to reach it), its
+    smoothstep acceleration time and its cruise time."""
+    vp = np.full(len(lengths), cruise_speed)
+    short = lengths < _SMOOTHSTEP_PEAK_RATE * vp**2 / max_accel
+    vp[short] = np.sqrt(lengths[short] * max_accel / _SMOOTHSTEP_PEAK_RATE)
+    tau_a = _SMOOTHSTEP_PEAK_RATE * vp / max_accel
+    t_cruise = np.maximum(lengths - vp * tau_a, 0.0) / vp
+    return vp, tau_a, t_cruise
+
+
+def _leg_times(
+    durations: Array, headings: Array, t0: float, hold_s: float, max_yaw_rate: float | None
+) -> tuple[Array, Array, list[float], list[float]]:
+    """Departure and arrival times of the legs, and the yaw knots of the turns between them
+    (``max_yaw_rate`` None: no heading yaw, no turn time): ``starts, arrivals, knots_t,
+    knots_y``. A waypoint is held for ``max(hold_s, turn time)``."""
+    starts = np.empty(len(durations))
+    arrivals = np.empty(len(durations) + 1)
+    knots_t: list[float] = []
+    knots_y: list[float] = []
+    t = t0
+    arrivals[0] = t
+    for k in range(len(durations)):
+        if k > 0:
+            turn = headings[k] - headings[k - 1]
+            turn_time = (
+                _SMOOTHSTEP_PEAK_RATE * abs(turn) / max_yaw_rate if max_yaw_rate is not None else 0
+            )
+            if max_yaw_rate is not None and turn_time > 0.0:
+                knots_t += [t, t + turn_time]
+                knots_y += [headings[k - 1], headings[k]]
+            t += max(hold_s, turn_time)
+        starts[k] = t
+        t += durations[k]
+        arrivals[k + 1] = t
+    return starts, arrivals, knots_t, knots_y
+
+
 class WaypointTrajectory(Trajectory):
     """Straight legs between waypoints, stopping at each (see module docstring).
 
@@ -554,45 +612,13 @@ class WaypointTrajectory(Trajectory):
             raise ConfigError(f"waypoints: hold_s must be >= 0, got {hold_s}")
         units = d / lengths[:, None]
 
-        # Leg headings: horizontal direction; a vertical leg keeps the previous heading.
-        headings = np.empty(len(lengths))
-        prev = float(yaw_rad)
-        for k, u in enumerate(units):
-            if np.hypot(u[0], u[1]) > 1e-9:
-                h = float(np.arctan2(u[1], u[0]))
-                prev = h if k == 0 else prev + float(wrap_angle(h - prev))
-            headings[k] = prev
-        # For an initial vertical leg, take the first horizontal heading found later.
-        first_h = next((k for k, u in enumerate(units) if np.hypot(u[0], u[1]) > 1e-9), None)
-        if first_h is not None:
-            headings[:first_h] = headings[first_h]
-
-        # Speed profiles.
-        vp = np.full(len(lengths), float(cruise_speed))
-        short = lengths < _SMOOTHSTEP_PEAK_RATE * vp**2 / max_accel
-        vp[short] = np.sqrt(lengths[short] * max_accel / _SMOOTHSTEP_PEAK_RATE)
-        tau_a = _SMOOTHSTEP_PEAK_RATE * vp / max_accel
-        t_cruise = np.maximum(lengths - vp * tau_a, 0.0) / vp
+        headings = _leg_headings(units, float(yaw_rad))
+        vp, tau_a, t_cruise = _leg_speeds(lengths, float(cruise_speed), float(max_accel))
         durations = 2.0 * tau_a + t_cruise
-
         heading_mode = yaw_mode == "heading"
-        starts = np.empty(len(lengths))
-        arrivals = np.empty(len(wp))
-        knots_t: list[float] = []
-        knots_y: list[float] = []
-        t = float(t0)
-        arrivals[0] = t
-        for k in range(len(lengths)):
-            if k > 0:
-                turn = headings[k] - headings[k - 1]
-                turn_time = _SMOOTHSTEP_PEAK_RATE * abs(turn) / max_yaw_rate if heading_mode else 0
-                if heading_mode and turn_time > 0.0:
-                    knots_t += [t, t + turn_time]
-                    knots_y += [headings[k - 1], headings[k]]
-                t += max(hold_s, turn_time)
-            starts[k] = t
-            t += durations[k]
-            arrivals[k + 1] = t
+        starts, arrivals, knots_t, knots_y = _leg_times(
+            durations, headings, float(t0), hold_s, max_yaw_rate if heading_mode else None
+        )
 
         self.waypoints = wp
         self.lengths = lengths
@@ -742,6 +768,21 @@ def trajectory_from_dict(d: Mapping[str, Any]) -> Trajectory:
     yaw_rad = _num(d, "yaw_rad", 0.0)
     max_rate = _num(d, "max_yaw_rate_radps", DEFAULT_MAX_YAW_RATE_RADPS, positive=True)
     schedule = d.get("yaw_schedule")
+    mode = _yaw_mode(d, kind, schedule)
+    yaw = (mode, yaw_rad, schedule, max_rate)
+    if kind == "hover":
+        if mode == "heading":
+            raise ConfigError("trajectory (hover): no velocity heading; use fixed or schedule")
+        return HoverTrajectory(_vec(d, "position_m"), _yaw_profile_fixed_or_schedule(*yaw))
+    if kind == "line":
+        return _line_from_dict(d, t0, yaw)
+    if kind == "waypoints":
+        return _waypoints_from_dict(d, t0, yaw)
+    return _figure_eight_from_dict(d, t0, yaw)
+
+
+def _yaw_mode(d: Mapping[str, Any], kind: str, schedule: Any) -> str:
+    """The trajectory's ``yaw_mode``: given, or schedule / fixed / heading by default."""
     if "yaw_mode" in d:
         mode = str(d["yaw_mode"])
     elif schedule is not None:
@@ -754,44 +795,42 @@ def trajectory_from_dict(d: Mapping[str, Any]) -> Trajectory:
         raise ConfigError(f"trajectory: 'yaw_schedule' given but yaw_mode is '{mode}'")
     if mode not in ("heading", "fixed", "schedule"):
         raise ConfigError(f"trajectory: unknown yaw_mode '{mode}' (heading, fixed, schedule)")
+    return mode
 
-    if kind == "hover":
-        if mode == "heading":
-            raise ConfigError("trajectory (hover): no velocity heading; use fixed or schedule")
-        return HoverTrajectory(
-            _vec(d, "position_m"), _yaw_profile_fixed_or_schedule(mode, yaw_rad, schedule, max_rate)
-        )
 
-    if kind == "line":
-        vel = _vec(d, "velocity_mps")
-        if mode == "heading":
-            if np.hypot(vel[0], vel[1]) <= 1e-9:
-                raise ConfigError("trajectory (line): vertical velocity has no heading")
-            line_yaw: FixedYaw | ScheduledYaw = FixedYaw(np.arctan2(vel[1], vel[0]))
-        else:
-            line_yaw = _yaw_profile_fixed_or_schedule(mode, yaw_rad, schedule, max_rate)
-        return LineTrajectory(_vec(d, "start_m"), vel, line_yaw, t0)
+def _line_from_dict(d: Mapping[str, Any], t0: float, yaw: tuple) -> LineTrajectory:
+    vel = _vec(d, "velocity_mps")
+    if yaw[0] == "heading":
+        if np.hypot(vel[0], vel[1]) <= 1e-9:
+            raise ConfigError("trajectory (line): vertical velocity has no heading")
+        line_yaw: FixedYaw | ScheduledYaw = FixedYaw(np.arctan2(vel[1], vel[0]))
+    else:
+        line_yaw = _yaw_profile_fixed_or_schedule(*yaw)
+    return LineTrajectory(_vec(d, "start_m"), vel, line_yaw, t0)
 
-    if kind == "waypoints":
-        if "waypoints_m" not in d:
-            raise ConfigError("trajectory: missing key 'waypoints_m'")
-        try:
-            wp = np.asarray(d["waypoints_m"], dtype=float)
-        except (TypeError, ValueError) as exc:
-            raise ConfigError("trajectory: waypoints_m must be a list of [x, y, z]") from exc
-        return WaypointTrajectory(
-            wp,
-            cruise_speed=_num(d, "cruise_speed_mps", positive=True),
-            max_accel=_num(d, "max_accel_mps2", 1.0, positive=True),
-            hold_s=_num(d, "hold_s", 0.0),
-            t0=t0,
-            yaw_mode=mode,
-            yaw_rad=yaw_rad,
-            yaw_schedule=schedule,
-            max_yaw_rate=max_rate,
-        )
 
-    # figure_eight
+def _waypoints_from_dict(d: Mapping[str, Any], t0: float, yaw: tuple) -> WaypointTrajectory:
+    if "waypoints_m" not in d:
+        raise ConfigError("trajectory: missing key 'waypoints_m'")
+    try:
+        wp = np.asarray(d["waypoints_m"], dtype=float)
+    except (TypeError, ValueError) as exc:
+        raise ConfigError("trajectory: waypoints_m must be a list of [x, y, z]") from exc
+    mode, yaw_rad, schedule, max_rate = yaw
+    return WaypointTrajectory(
+        wp,
+        cruise_speed=_num(d, "cruise_speed_mps", positive=True),
+        max_accel=_num(d, "max_accel_mps2", 1.0, positive=True),
+        hold_s=_num(d, "hold_s", 0.0),
+        t0=t0,
+        yaw_mode=mode,
+        yaw_rad=yaw_rad,
+        yaw_schedule=schedule,
+        max_yaw_rate=max_rate,
+    )
+
+
+def _figure_eight_from_dict(d: Mapping[str, Any], t0: float, yaw: tuple) -> FigureEightTrajectory:
     if "centre_m" in d and np.size(d["centre_m"]) == 2:
         centre = np.append(_vec(d, "centre_m", 2), _num(d, "altitude_m"))
     else:
@@ -801,11 +840,12 @@ def trajectory_from_dict(d: Mapping[str, Any]) -> Trajectory:
     a = _num(d, "half_length_m", positive=True)
     b = _num(d, "half_width_m", a / 2.0, positive=True)
     period = _num(d, "period_s", positive=True)
+    mode, yaw_rad, _, max_rate = yaw
     profile: YawProfile
     if mode == "heading":
         profile = HeadingYaw(fallback_yaw=yaw_rad)
     else:
-        profile = _yaw_profile_fixed_or_schedule(mode, yaw_rad, schedule, max_rate)
+        profile = _yaw_profile_fixed_or_schedule(*yaw)
     traj = FigureEightTrajectory(
         centre,
         a,

@@ -115,6 +115,49 @@ def rigid_edges(n: int) -> list[tuple[int, int]]:
     return [(i, j) for i in range(n) for j in range(i + 1, min(i + 4, n))]
 
 
+def _tri_quality(s: FloatArray, dist: FloatArray, a: IntArray, b: IntArray, c: IntArray):
+    """Quality of the triangles ``(a, b, c)`` of slots ``s``: ``4 sqrt(3) area / sum(side^2)``
+    (1 equilateral, 0 collinear); ``dist`` the slots' distance matrix."""
+    area2 = np.linalg.norm(np.cross(s[b] - s[a], s[c] - s[a]), axis=-1)
+    sides = dist[a, b] ** 2 + dist[b, c] ** 2 + dist[a, c] ** 2
+    return 2.0 * np.sqrt(3.0) * area2 / sides
+
+
+def _attach(
+    s: FloatArray,
+    dist: FloatArray,
+    v: int,
+    placed: IntArray,
+    need_tet: bool,
+    candidates: int,
+    min_triangle_quality: float,
+    min_tetrahedron_quality: float,
+) -> tuple[int, ...] | None:
+    """The placed slots that slot ``v`` is attached to in :func:`rigid_edges_for_slots` (one,
+    two, or a well-shaped triple among its nearest), or None if no triple qualifies."""
+    if placed.size == 1:
+        return (int(placed[0]),)
+    if placed.size == 2:
+        q = _tri_quality(s, dist, placed[:1], placed[1:], np.array([v]))[0]
+        return (int(placed[0]), int(placed[1])) if q >= min_triangle_quality else None
+    near = placed[np.argsort(dist[v, placed], kind="stable")]
+    for pool in (near[:candidates], near[: 4 * candidates]):
+        k = pool.size
+        a, b, c = pool[np.array(list(itertools.combinations(range(k), 3))).T]
+        tri = np.stack([a, b, c], axis=1)
+        units = (s[tri] - s[v]) / dist[v, tri][..., None]
+        tet = np.abs(np.linalg.det(units))
+        quality = _tri_quality(s, dist, a, b, c)
+        ok = quality >= min_triangle_quality
+        if need_tet:
+            ok &= tet >= min_tetrahedron_quality
+        if np.any(ok):
+            score = quality * (0.25 + tet) / dist[v, tri].mean(axis=1)
+            best = int(np.argmax(np.where(ok, score, -np.inf)))
+            return int(a[best]), int(b[best]), int(c[best])
+    return None
+
+
 def rigid_edges_for_slots(
     slots: ArrayLike,
     candidates: int = 8,
@@ -173,33 +216,6 @@ def rigid_edges_for_slots(
     sv = np.linalg.svd(s - s.mean(axis=0), compute_uv=False)
     flat = sv[-1] <= 1e-6 * sv[0]
 
-    def tri_quality(a: IntArray, b: IntArray, c: IntArray) -> FloatArray:
-        area2 = np.linalg.norm(np.cross(s[b] - s[a], s[c] - s[a]), axis=-1)
-        sides = dist[a, b] ** 2 + dist[b, c] ** 2 + dist[a, c] ** 2
-        return 2.0 * np.sqrt(3.0) * area2 / sides
-
-    def attach(v: int, placed: IntArray, need_tet: bool) -> tuple[int, ...] | None:
-        if placed.size == 1:
-            return (int(placed[0]),)
-        if placed.size == 2:
-            ok = tri_quality(placed[:1], placed[1:], np.array([v]))[0] >= min_triangle_quality
-            return (int(placed[0]), int(placed[1])) if ok else None
-        near = placed[np.argsort(dist[v, placed], kind="stable")]
-        for pool in (near[:candidates], near[: 4 * candidates]):
-            k = pool.size
-            a, b, c = pool[np.array(list(itertools.combinations(range(k), 3))).T]
-            tri = np.stack([a, b, c], axis=1)
-            units = (s[tri] - s[v]) / dist[v, tri][..., None]
-            tet = np.abs(np.linalg.det(units))
-            ok = tri_quality(a, b, c) >= min_triangle_quality
-            if need_tet:
-                ok &= tet >= min_tetrahedron_quality
-            if np.any(ok):
-                score = tri_quality(a, b, c) * (0.25 + tet) / dist[v, tri].mean(axis=1)
-                best = int(np.argmax(np.where(ok, score, -np.inf)))
-                return int(a[best]), int(b[best]), int(c[best])
-        return None
-
     placed = [int(np.argmin(np.sum((s - s.mean(axis=0)) ** 2, axis=1)))]
     free = np.ones(n, dtype=bool)
     free[placed[0]] = False
@@ -211,7 +227,8 @@ def rigid_edges_for_slots(
         chosen: tuple[int, tuple[int, ...]] | None = None
         for need_tet in (True, False) if (not flat and len(placed) >= 3) else (False,):
             for v in order:
-                got = attach(int(v), p, need_tet)
+                got = _attach(s, dist, int(v), p, need_tet, candidates, min_triangle_quality,
+                              min_tetrahedron_quality)  # fmt: skip
                 if got is not None:
                     chosen = (int(v), got)
                     break
@@ -384,8 +401,17 @@ def constraint_forces(
     if method == "dense" and damping > 0.0 and compiled:
         fc = _dense_compiled(r, v, f, w, e, d, alpha, beta, gamma, integral, damping, edge_weights)
         return fc[0]
-    rows = np.arange(m)
+    return _constraint_forces_numpy(
+        r, v, f, w, e, d, alpha, beta, gamma, integral, damping, method, edge_weights
+    )
 
+
+def _constraint_forces_numpy(r, v, f, w, e, d, alpha, beta, gamma, integral, damping, method,
+                             edge_weights) -> FloatArray:  # fmt: skip
+    """:func:`constraint_forces` in numpy, dense (with the signed incidence matrix) or sparse;
+    the reference of :func:`kernels.dense_constraint_forces` in the dense damped case."""
+    n, m = r.shape[0], e.shape[0]
+    rows = np.arange(m)
     if method == "dense":
         # Signed incidence matrix B (m x N): edge differences and J^T products are matmuls.
         inc = np.zeros((m, n))
@@ -396,22 +422,7 @@ def constraint_forces(
         i, j = e[:, 0], e[:, 1]
         a0 = f * w[:, None]
         rij, vij, aij = r[i] - r[j], v[i] - v[j], a0[i] - a0[j]
-
-    dist = np.sqrt(np.einsum("ij,ij->i", rij, rij))
-    inv_dist = np.divide(1.0, dist, out=np.zeros(m), where=dist > MIN_EDGE_LENGTH_M)
-    u = rij * inv_dist[:, None]
-    u_v = np.einsum("ij,ij->i", u, vij)
-    # b = -J M^-1 f - Jdot rdot - 2 alpha cdot - beta^2 c - gamma int c, with the closed form
-    # Jdot rdot_k = (|v_ij|^2 - (u_k . v_ij)^2) / |r_ij| of a distance constraint.
-    b = (
-        -np.einsum("ij,ij->i", u, aij)
-        - (np.einsum("ij,ij->i", vij, vij) - u_v * u_v) * inv_dist
-        - 2.0 * alpha * u_v
-        - beta * beta * (dist - d)
-    )
-    if gamma != 0.0 and integral is not None:
-        b -= gamma * np.asarray(integral, dtype=float)
-
+    u, b = _baumgarte_rhs(rij, vij, aij, d, alpha, beta, gamma, integral)
     soft = None if edge_weights is None else _softness(edge_weights, m)
     if method == "dense":
         # J M^-1 J^T = (B M^-1 B^T) o (U U^T)  (Hadamard product; U = the unit vectors, m x 3).
@@ -425,13 +436,32 @@ def constraint_forces(
             a[rows, rows] += _damping_mu(damping, trace, m)
             lam = np.linalg.solve(a, b)
         return inc.T @ (lam[:, None] * u)
-
     lam = _solve_sparse(u, e, n, w, b, damping, soft)
     # f_c = J^T lambda: +lambda u at vehicle i, -lambda u at vehicle j.
     lu = lam[:, None] * u
     idx = (3 * e.T[:, :, None] + np.arange(3)).ravel()
     fc = np.bincount(idx, weights=np.concatenate([lu, -lu]).ravel(), minlength=3 * n)
     return fc.reshape(n, 3)
+
+
+def _baumgarte_rhs(rij, vij, aij, d, alpha, beta, gamma, integral) -> tuple[FloatArray, FloatArray]:
+    """The unit edge vectors ``u`` (m, 3) and the right-hand side
+    ``b = -J M^-1 f - Jdot rdot - 2 alpha cdot - beta^2 c - gamma int c`` (m,), with the closed
+    form ``Jdot rdot_k = (|v_ij|^2 - (u_k . v_ij)^2) / |r_ij|`` of a distance constraint."""
+    m = rij.shape[0]
+    dist = np.sqrt(np.einsum("ij,ij->i", rij, rij))
+    inv_dist = np.divide(1.0, dist, out=np.zeros(m), where=dist > MIN_EDGE_LENGTH_M)
+    u = rij * inv_dist[:, None]
+    u_v = np.einsum("ij,ij->i", u, vij)
+    b = (
+        -np.einsum("ij,ij->i", u, aij)
+        - (np.einsum("ij,ij->i", vij, vij) - u_v * u_v) * inv_dist
+        - 2.0 * alpha * u_v
+        - beta * beta * (dist - d)
+    )
+    if gamma != 0.0 and integral is not None:
+        b -= gamma * np.asarray(integral, dtype=float)
+    return u, b
 
 
 def constraint_forces_with_errors(
