@@ -1004,6 +1004,31 @@ def _rate_control(s, landed, c, g, rsp_p, rsp_q, rsp_r, dt):  # pragma: no cover
 
 
 @njit(cache=False, inline="always")  # inlined into (and cached with) the kernel
+def _yaw_room(f0, f1, f2, f3, y0, y1, y2, y3, lo2, hi2):  # pragma: no cover - compiled
+    """How much of the yaw part ``y`` fits on top of the motors' ``f`` within ``[lo2, hi2]``:
+    the largest ``k <= 1`` (before clipping at 0)."""
+    ks = 1.0
+    for j in range(4):
+        if j == 0:
+            fj = f0
+            yj = y0
+        elif j == 1:
+            fj = f1
+            yj = y1
+        elif j == 2:
+            fj = f2
+            yj = y2
+        else:
+            fj = f3
+            yj = y3
+        if yj > 0.0:
+            ks = min(ks, (hi2 - fj) / yj)
+        elif yj < 0.0:
+            ks = min(ks, (lo2 - fj) / yj)
+    return ks
+
+
+@njit(cache=False, inline="always")  # inlined into (and cached with) the kernel
 def _mix(c, thrust, tau0, tau1, tau2, g, ainv, wmin, wmax, wcmd):  # pragma: no cover
     """The mixer: ``A^-1`` on ``[T, tau]``, thrust, roll and pitch first, yaw scaled into what
     is left; writes the motor speed commands ``wcmd`` and the saturation flags."""
@@ -1057,24 +1082,7 @@ def _mix(c, thrust, tau0, tau1, tau2, g, ainv, wmin, wmax, wcmd):  # pragma: no 
     f1 += shift
     f2 += shift
     f3 += shift
-    ks = 1.0
-    for j in range(4):
-        if j == 0:
-            fj = f0
-            yj = y0
-        elif j == 1:
-            fj = f1
-            yj = y1
-        elif j == 2:
-            fj = f2
-            yj = y2
-        else:
-            fj = f3
-            yj = y3
-        if yj > 0.0:
-            ks = min(ks, (hi2 - fj) / yj)
-        elif yj < 0.0:
-            ks = min(ks, (lo2 - fj) / yj)
+    ks = _yaw_room(f0, f1, f2, f3, y0, y1, y2, y3, lo2, hi2)
     if ks < 0.0:
         ks = 0.0
     if ks < 1.0:

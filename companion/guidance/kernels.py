@@ -67,47 +67,8 @@ def sphere_chain(
     d = np.empty((m, 3))
     r2 = np.empty(m)
     for i in range(n):
-        for j in range(m):
-            dx = p[i, 0] - op[j, 0]
-            dy = p[i, 1] - op[j, 1]
-            dz = p[i, 2] - op[j, 2]
-            d[j, 0] = dx
-            d[j, 1] = dy
-            d[j, 2] = dz
-            rr = dx * dx + dy * dy + dz * dz
-            r2[j] = rr
-            b = bound[j]
-            s = (math.hypot(dx, dy) - b <= sensing_r) and (abs(dz) - b <= sensing_h)
-            sensed[j] = s
-            big_r = b + eps
-            ins = rr < big_r * big_r
-            inside[i, j] = ins
-            if s or ins:
-                key[j] = big_r - math.sqrt(rr)
-            else:
-                key[j] = -np.inf
-        # Order as np.lexsort((z, y, x, key)): key, then x, y, z, then index (stable).
-        for j in range(m):
-            order[i, j] = j
-        for a in range(1, m):
-            cur = order[i, a]
-            k = a - 1
-            while k >= 0:
-                prv = order[i, k]
-                if key[prv] < key[cur]:
-                    break
-                if key[prv] == key[cur]:
-                    if op[prv, 0] < op[cur, 0]:
-                        break
-                    if op[prv, 0] == op[cur, 0]:
-                        if op[prv, 1] < op[cur, 1]:
-                            break
-                        if op[prv, 1] == op[cur, 1]:
-                            if op[prv, 2] <= op[cur, 2]:
-                                break
-                order[i, k + 1] = prv
-                k -= 1
-            order[i, k + 1] = cur
+        _sphere_gates(p[i], op, bound, eps, sensing_r, sensing_h, d, r2, sensed, inside[i], key)
+        _chain_order(key, op, order[i])
         vx = vinf[i, 0]
         vy = vinf[i, 1]
         vz = vinf[i, 2]
@@ -119,42 +80,15 @@ def sphere_chain(
             uy = vy - ov[j, 1]
             uz = vz - ov[j, 2]
             uu = ux * ux + uy * uy + uz * uz
-            dx = d[j, 0]
-            dy = d[j, 1]
-            dz = d[j, 2]
-            act = (ux * dx + uy * dy + uz * dz) < 0.0
+            act = (ux * d[j, 0] + uy * d[j, 1] + uz * d[j, 2]) < 0.0
             if umin2 > 0.0:
                 act = act and uu >= umin2
-            act = act and sensed[j]
-            ins = inside[i, j]
-            act = act or ins
+            act = (act and sensed[j]) or inside[i, j]
             if not act:
                 continue
             active[i, j] = True
-            rr = r2[j]
-            big_r = bound[j] + eps
-            big_r2 = big_r * big_r
-            q = big_r2 / max(rr, big_r2)
-            kk = 0.5 * q * math.sqrt(q)
-            rn = math.sqrt(max(rr, _TINY))
-            nx = dx / rn
-            ny = dy / rn
-            nz = dz / rn
-            if ins and rr < _CENTRE * big_r2:
-                nx = 0.0
-                ny = 0.0
-                nz = 1.0
-            un = ux * nx + uy * ny + uz * nz
-            # F U = (1 + k) U - 3 k (n . U) n
-            fx = (1.0 + kk) * ux - 3.0 * kk * un * nx
-            fy = (1.0 + kk) * uy - 3.0 * kk * un * ny
-            fz = (1.0 + kk) * uz - 3.0 * kk * un * nz
-            if ins:
-                w = min(max((1.0 - math.sqrt(rr / big_r2)) / ramp, 0.0), 1.0)
-                sp = max(math.sqrt(uu), vesc) * w
-                fx = fx * (1.0 - w) + sp * nx
-                fy = fy * (1.0 - w) + sp * ny
-                fz = fz * (1.0 - w) + sp * nz
+            fx, fy, fz = _sphere_step(ux, uy, uz, uu, d[j], r2[j], bound[j] + eps, inside[i, j],
+                                      vesc, ramp)  # fmt: skip
             vx = fx + ov[j, 0]
             vy = fy + ov[j, 1]
             vz = fz + ov[j, 2]
@@ -166,6 +100,89 @@ def sphere_chain(
         ez = vz - vinf[i, 2]
         defl[i] = math.sqrt(ex * ex + ey * ey + ez * ez)
     return v_out, active, inside, defl, order
+
+
+@njit(inline="always")
+def _sphere_gates(pi, op, bound, eps, sensing_r, sensing_h, d, r2, sensed, inside_i, key):
+    """One vehicle at ``pi`` against every sphere: the offsets ``d`` and their squares ``r2``,
+    the sensing gate, whether it is inside the buffered body, and the chain's sort key (minus
+    the clearance; ``-inf`` for a sphere neither sensed nor containing the vehicle)."""
+    for j in range(op.shape[0]):
+        dx = pi[0] - op[j, 0]
+        dy = pi[1] - op[j, 1]
+        dz = pi[2] - op[j, 2]
+        d[j, 0] = dx
+        d[j, 1] = dy
+        d[j, 2] = dz
+        rr = dx * dx + dy * dy + dz * dz
+        r2[j] = rr
+        b = bound[j]
+        s = (math.hypot(dx, dy) - b <= sensing_r) and (abs(dz) - b <= sensing_h)
+        sensed[j] = s
+        big_r = b + eps
+        ins = rr < big_r * big_r
+        inside_i[j] = ins
+        if s or ins:
+            key[j] = big_r - math.sqrt(rr)
+        else:
+            key[j] = -np.inf
+
+
+@njit(inline="always")
+def _chain_order(key, op, order_i):
+    """The chain's order into ``order_i``: as ``np.lexsort((z, y, x, key))``, key first, then the
+    obstacle's x, y, z, then its index (an insertion sort, stable)."""
+    m = key.shape[0]
+    for j in range(m):
+        order_i[j] = j
+    for a in range(1, m):
+        cur = order_i[a]
+        k = a - 1
+        while k >= 0:
+            prv = order_i[k]
+            if key[prv] < key[cur]:
+                break
+            if key[prv] == key[cur]:
+                if op[prv, 0] < op[cur, 0]:
+                    break
+                if op[prv, 0] == op[cur, 0]:
+                    if op[prv, 1] < op[cur, 1]:
+                        break
+                    if op[prv, 1] == op[cur, 1]:
+                        if op[prv, 2] <= op[cur, 2]:
+                            break
+            order_i[k + 1] = prv
+            k -= 1
+        order_i[k + 1] = cur
+
+
+@njit(inline="always")
+def _sphere_step(ux, uy, uz, uu, dj, rr, big_r, ins, vesc, ramp):
+    """The relative flow past one sphere of buffered radius ``big_r`` for the relative
+    freestream ``u`` at offset ``dj`` (``r^2 = rr``): ``F U = (1 + k) U - 3 k (n . U) n``
+    outside, blended into the escape inside."""
+    big_r2 = big_r * big_r
+    q = big_r2 / max(rr, big_r2)
+    kk = 0.5 * q * math.sqrt(q)
+    rn = math.sqrt(max(rr, _TINY))
+    nx = dj[0] / rn
+    ny = dj[1] / rn
+    nz = dj[2] / rn
+    if ins and rr < _CENTRE * big_r2:
+        nx = 0.0
+        ny = 0.0
+        nz = 1.0
+    un = ux * nx + uy * ny + uz * nz
+    fx = (1.0 + kk) * ux - 3.0 * kk * un * nx
+    fy = (1.0 + kk) * uy - 3.0 * kk * un * ny
+    fz = (1.0 + kk) * uz - 3.0 * kk * un * nz
+    if ins:
+        w = min(max((1.0 - math.sqrt(rr / big_r2)) / ramp, 0.0), 1.0)
+        sp = max(math.sqrt(uu), vesc) * w
+        fx = fx * (1.0 - w) + sp * nx
+        fy = fy * (1.0 - w) + sp * ny
+        fz = fz * (1.0 - w) + sp * nz
+    return fx, fy, fz
 
 
 @njit(cache=True)
@@ -221,6 +238,26 @@ def dense_constraint_forces(
         )
         if gamma != 0.0 and integral.shape[0] == m:
             b[k] -= gamma * integral[k]
+    a = _damped_normal_matrix(e, u, w, soft, damping)
+    lam = np.linalg.solve(a, b)
+    fc = np.zeros((n, 3))
+    for k in range(m):
+        i = e[k, 0]
+        j = e[k, 1]
+        for c in range(3):
+            x = lam[k] * u[k, c]
+            fc[i, c] += x
+            fc[j, c] -= x
+    c_err = dist - lengths
+    return fc, c_err, cdot
+
+
+@njit(inline="always")
+def _damped_normal_matrix(e, u, w, soft, damping):
+    """``J M^-1 J^T`` of the edges ``e`` with unit vectors ``u`` and inverse masses ``w``, its
+    diagonal softened by ``soft`` (if given) and damped by ``damping``, both relative to the
+    mean diagonal."""
+    m = e.shape[0]
     a = np.empty((m, m))
     trace = 0.0
     for k in range(m):
@@ -247,17 +284,7 @@ def dense_constraint_forces(
     mu = damping * mean
     for k in range(m):
         a[k, k] += mu
-    lam = np.linalg.solve(a, b)
-    fc = np.zeros((n, 3))
-    for k in range(m):
-        i = e[k, 0]
-        j = e[k, 1]
-        for c in range(3):
-            x = lam[k] * u[k, c]
-            fc[i, c] += x
-            fc[j, c] -= x
-    c_err = dist - lengths
-    return fc, c_err, cdot
+    return a
 
 
 @njit(cache=True)
@@ -299,8 +326,54 @@ def blend_tail(
     input is not finite, for the caller to take the numpy path, which names the defect."""
     n = r.shape[0]
     m = e.shape[0]
-    ok = True
+    if not _blend_inputs_finite(r, v, mass, r_d, a_d, freestream, v_h, f_h, deflection,
+                                prev_activity, prev_release, prev_integral):  # fmt: skip
+        z1 = np.zeros(0)
+        z2 = np.zeros((0, 3))
+        return False, z2, z2, z2, z2, z1, z1, z1, z1, z1, z1
+    act = np.empty(n)
+    rel = np.empty(n)
+    f_s = np.empty((n, 3))
+    f_g = np.zeros((n, 3))
+    decay = math.exp(-dt / activity_decay_s)
     for i in range(n):
+        a = _activity(deflection[i], freestream[i], inside[i], prev_activity[i] * decay,
+                      activity_scale)  # fmt: skip
+        act[i] = a
+        ex = r[i, 0] - r_d[i, 0]
+        ey = r[i, 1] - r_d[i, 1]
+        ez = r[i, 2] - r_d[i, 2]
+        err = math.sqrt(ex * ex + ey * ey + ez * ez)
+        s = min(max((err - release_lo) / (release_hi - release_lo), 0.0), 1.0)
+        rel[i] = max(a, prev_release[i] * math.exp(-dt * (1.0 - s) / release_decay_s))
+        kpi = kp * (1.0 - a)
+        for k in range(3):
+            f_s[i, k] = mass[i] * (
+                a_d[i, k] + kpi * (r_d[i, k] - r[i, k]) + kd * (v_h[i, k] - v[i, k])
+            )
+        f_g[i, 2] = mass[i] * gravity
+    w_edge = np.empty(m)
+    soft = np.empty(m)
+    for k in range(m):
+        w_edge[k] = _edge_weight(r, e[k, 0], e[k, 1], rel, hold_fraction * lengths[k])
+        soft[k] = min((1.0 - w_edge[k]) / max(w_edge[k], 1e-9), 1e9)
+    applied = f_h + f_s
+    inv_mass = 1.0 / mass
+    f_c, c, c_dot = dense_constraint_forces(
+        r, v, applied, inv_mass, e, lengths, alpha, beta, gamma, prev_integral, damping, soft
+    )
+    f_cmd = applied + f_g + f_c
+    integral = prev_integral + c * dt
+    return True, f_cmd, f_s, f_g, f_c, c, c_dot, w_edge, integral, act, rel
+
+
+@njit(inline="always")
+def _blend_inputs_finite(r, v, mass, r_d, a_d, freestream, v_h, f_h, deflection, prev_activity,
+                         prev_release, prev_integral):  # fmt: skip
+    """Every input of :func:`blend_tail` finite and every mass > 0 (the dense solve would raise
+    on a NaN)."""
+    ok = True
+    for i in range(r.shape[0]):
         if not (
             mass[i] > 0.0
             and math.isfinite(deflection[i])
@@ -319,61 +392,35 @@ def blend_tail(
                 and math.isfinite(freestream[i, k])
             ):
                 ok = False
-    for k in range(m):
+    for k in range(prev_integral.shape[0]):
         if not math.isfinite(prev_integral[k]):
             ok = False
-    if not ok:  # (the dense solve would raise on a NaN)
-        z1 = np.zeros(0)
-        z2 = np.zeros((0, 3))
-        return False, z2, z2, z2, z2, z1, z1, z1, z1, z1, z1
-    act = np.empty(n)
-    rel = np.empty(n)
-    f_s = np.empty((n, 3))
-    f_g = np.zeros((n, 3))
-    decay = math.exp(-dt / activity_decay_s)
-    for i in range(n):
-        sp = math.sqrt(freestream[i, 0] ** 2 + freestream[i, 1] ** 2 + freestream[i, 2] ** 2)
-        inst = min(max(deflection[i] / (activity_scale * max(sp, 0.5)), 0.0), 1.0)
-        for j in range(inside.shape[1]):
-            if inside[i, j]:
-                inst = 1.0
-        a = max(inst, prev_activity[i] * decay)
-        act[i] = a
-        ex = r[i, 0] - r_d[i, 0]
-        ey = r[i, 1] - r_d[i, 1]
-        ez = r[i, 2] - r_d[i, 2]
-        err = math.sqrt(ex * ex + ey * ey + ez * ez)
-        s = min(max((err - release_lo) / (release_hi - release_lo), 0.0), 1.0)
-        rel[i] = max(a, prev_release[i] * math.exp(-dt * (1.0 - s) / release_decay_s))
-        kpi = kp * (1.0 - a)
-        for k in range(3):
-            f_s[i, k] = mass[i] * (
-                a_d[i, k] + kpi * (r_d[i, k] - r[i, k]) + kd * (v_h[i, k] - v[i, k])
-            )
-        f_g[i, 2] = mass[i] * gravity
-    w_edge = np.empty(m)
-    soft = np.empty(m)
-    for k in range(m):
-        i = e[k, 0]
-        j = e[k, 1]
-        weight = 1.0 - max(rel[i], rel[j])
-        dx = r[i, 0] - r[j, 0]
-        dy = r[i, 1] - r[j, 1]
-        dz = r[i, 2] - r[j, 2]
-        dist = math.sqrt(dx * dx + dy * dy + dz * dz)
-        d_hold = hold_fraction * lengths[k]
-        hold = min(max((d_hold - dist) / (0.5 * d_hold), 0.0), 1.0)
-        wk = max(weight, hold)
-        w_edge[k] = wk
-        soft[k] = min((1.0 - wk) / max(wk, 1e-9), 1e9)
-    applied = f_h + f_s
-    inv_mass = 1.0 / mass
-    f_c, c, c_dot = dense_constraint_forces(
-        r, v, applied, inv_mass, e, lengths, alpha, beta, gamma, prev_integral, damping, soft
-    )
-    f_cmd = applied + f_g + f_c
-    integral = prev_integral + c * dt
-    return ok, f_cmd, f_s, f_g, f_c, c, c_dot, w_edge, integral, act, rel
+    return ok
+
+
+@njit(inline="always")
+def _activity(deflection, freestream_i, inside_i, decayed, activity_scale):
+    """A vehicle's avoidance activity: its deflection relative to its freestream speed (at
+    least 0.5 m/s), 1 inside any buffered body, never below the decayed previous activity."""
+    sp = math.sqrt(freestream_i[0] ** 2 + freestream_i[1] ** 2 + freestream_i[2] ** 2)
+    inst = min(max(deflection / (activity_scale * max(sp, 0.5)), 0.0), 1.0)
+    for j in range(inside_i.shape[0]):
+        if inside_i[j]:
+            inst = 1.0
+    return max(inst, decayed)
+
+
+@njit(inline="always")
+def _edge_weight(r, i, j, rel, d_hold):
+    """Edge ``(i, j)``'s weight: released with the more released end, held again as the two
+    come closer than ``d_hold``."""
+    weight = 1.0 - max(rel[i], rel[j])
+    dx = r[i, 0] - r[j, 0]
+    dy = r[i, 1] - r[j, 1]
+    dz = r[i, 2] - r[j, 2]
+    dist = math.sqrt(dx * dx + dy * dy + dz * dz)
+    hold = min(max((d_hold - dist) / (0.5 * d_hold), 0.0), 1.0)
+    return max(weight, hold)
 
 
 @njit(cache=True)
