@@ -233,7 +233,6 @@ def guidance_rows(cfg: BenchConfig) -> list[Row]:
     from companion.guidance.flow import ObstacleSet, ellipsoid_flow, sphere_flow
     from companion.guidance.law import Formation, LawGains, formation_command
     from companion.guidance.reference import trajectory_from_dict, vehicle_references
-    from companion.guidance.setpoints import SetpointMapping, setpoints_from_force
     from companion.guidance.tracking import ObstacleTracker, TrackerConfig
     from companion.scenario import load_formation
 
@@ -279,6 +278,20 @@ def guidance_rows(cfg: BenchConfig) -> list[Row]:
     t = _time(lambda: formation_command(ref, r8, v_d, np.ones(8), formation, obs2, gains), cfg)
     rows.append(Row(g, "formation_command (Alg. 1)", "8 veh, 2 obst", t, UNIT_S))
 
+    rows += _tick_rows(cfg, ref, slots8, rng)
+    return rows
+
+
+def _tick_rows(cfg: BenchConfig, ref, slots8: np.ndarray, rng: np.random.Generator) -> list[Row]:
+    """The companion's guidance tick (p50, p99 back to back; p50 once every 20 ms)."""
+    from companion.guidance.flow import ObstacleSet
+    from companion.guidance.law import Formation, LawGains, formation_command
+    from companion.guidance.reference import vehicle_references
+    from companion.guidance.setpoints import SetpointMapping, setpoints_from_force
+
+    g = "guidance kernels"
+    rows: list[Row] = []
+    gains = LawGains()
     # The companion's guidance tick: one vehicle with 8 peers (9 in the formation) and 10
     # tracked obstacles, Algorithm 1 for the formation plus the setpoint of the own row.
     slots9 = np.vstack([slots8, [[-4.5, 0.0, 0.0]]])
@@ -313,6 +326,8 @@ def guidance_rows(cfg: BenchConfig) -> list[Row]:
             cold.append(time.thread_time() - t0)
         value = float(np.median(cold))
         rows.append(Row(g, "companion guidance tick p50, 50 Hz", size, value, UNIT_S))
+
+
     return rows
 
 
@@ -718,15 +733,68 @@ def _end_process(proc: subprocess.Popen) -> None:
         raise RuntimeError(f"zenoh publisher pid {proc.pid} did not end")
 
 
+def _listening_bus(swarm: str):
+    """A Zenoh peer listening on a free loopback port (another port if one was taken between
+    probing and binding): ``(bus, endpoint)``."""
+    import zenoh
+
+    from companion.bus import BusConfig, SwarmBus
+
+    for attempt in range(3):
+        endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
+        try:
+            cfg = BusConfig(swarm=swarm, listen=(endpoint,), multicast_scouting=False)
+            return SwarmBus(cfg, 0), endpoint
+        except zenoh.ZError:
+            if attempt == 2:
+                raise
+    raise AssertionError("unreachable")
+
+
+def _start_publisher(cfg, swarm, endpoint, first, err, ended) -> subprocess.Popen:
+    """The publishing child, connected to ``endpoint``, once its first state has arrived
+    (``first`` set); a child that exits first (its port taken) is reaped and another port
+    tried, three times."""
+    env = dict(os.environ)
+    env["PYTHONPATH"] = os.pathsep.join(filter(None, [str(REPO_ROOT), env.get("PYTHONPATH")]))
+    for attempt in range(3):
+        child = f"tcp/127.0.0.1:{free_tcp_port()}"
+        args = ["--swarm", swarm, "--id", "1", "--listen", child, "--connect", endpoint]
+        args += ["--rate-hz", str(cfg.latency_rate_hz), "--duration-s", str(cfg.latency_s + 60.0)]
+        err.seek(0)
+        err.truncate()
+        proc = subprocess.Popen(
+            [sys.executable, "-c", _PUBLISHER_CODE, *args],
+            stdout=subprocess.DEVNULL,
+            stderr=err,
+            env=env,
+            cwd=str(REPO_ROOT),
+        )
+        deadline = time.monotonic() + 30.0
+        while not first.wait(0.05) and proc.poll() is None:
+            if time.monotonic() > deadline:
+                _end_process(proc)
+                if ended is not None:
+                    ended.append(proc.pid)
+                raise TimeoutError("no state from the zenoh publisher within 30 s")
+        if first.is_set():
+            return proc
+        _end_process(proc)  # it exited (e.g. its port was taken): try another port
+        if ended is not None:
+            ended.append(proc.pid)
+        if attempt == 2:
+            err.seek(0)
+            raise RuntimeError(f"zenoh publisher exited: {err.read()[-2000:]}")
+    raise AssertionError("unreachable")
+
+
 def zenoh_latency_rows(cfg: BenchConfig, ended: list[int] | None = None) -> list[Row]:
     """Zenoh state latency between two processes: a subprocess publishes ``VehicleState`` at
     ``latency_rate_hz``; this process (a peer listening on a free loopback port, which the child
     connects to; the child listens on another) records ``time.time() - send_time_s`` at reception
     for ``latency_s`` after 0.5 s of warm-up: p50 and p99. The child is killed by its pid and
     reaped in every case (its pid is appended to ``ended`` once it is)."""
-    import zenoh
-
-    from companion.bus import BusConfig, SwarmBus
+    from companion.bus import SwarmBus
 
     swarm = "bench"
     lat: list[float] = []
@@ -740,48 +808,11 @@ def zenoh_latency_rows(cfg: BenchConfig, ended: list[int] | None = None) -> list
 
     bus: SwarmBus | None = None
     proc: subprocess.Popen | None = None
-    env = dict(os.environ)
-    env["PYTHONPATH"] = os.pathsep.join(filter(None, [str(REPO_ROOT), env.get("PYTHONPATH")]))
     with tempfile.TemporaryFile(mode="w+") as err:
         try:
-            for attempt in range(3):  # a port taken between probing and binding: another one
-                endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
-                try:
-                    bus = SwarmBus(
-                        BusConfig(swarm=swarm, listen=(endpoint,), multicast_scouting=False), 0
-                    )
-                    break
-                except zenoh.ZError:
-                    if attempt == 2:
-                        raise
-            assert bus is not None
+            bus, endpoint = _listening_bus(swarm)
             bus.subscribe_states(on_state)
-            for attempt in range(3):
-                child = f"tcp/127.0.0.1:{free_tcp_port()}"
-                args = ["--swarm", swarm, "--id", "1", "--listen", child, "--connect", endpoint]
-                args += ["--rate-hz", str(cfg.latency_rate_hz)]
-                args += ["--duration-s", str(cfg.latency_s + 60.0)]
-                err.seek(0)
-                err.truncate()
-                proc = subprocess.Popen(
-                    [sys.executable, "-c", _PUBLISHER_CODE, *args],
-                    stdout=subprocess.DEVNULL,
-                    stderr=err,
-                    env=env,
-                    cwd=str(REPO_ROOT),
-                )
-                deadline = time.monotonic() + 30.0
-                while not first.wait(0.05) and proc.poll() is None:
-                    if time.monotonic() > deadline:
-                        raise TimeoutError("no state from the zenoh publisher within 30 s")
-                if first.is_set():
-                    break
-                _end_process(proc)  # it exited (e.g. its port was taken): try another port
-                if ended is not None:
-                    ended.append(proc.pid)
-                if attempt == 2:
-                    err.seek(0)
-                    raise RuntimeError(f"zenoh publisher exited: {err.read()[-2000:]}")
+            proc = _start_publisher(cfg, swarm, endpoint, first, err, ended)
             time.sleep(0.5)
             recording.set()
             time.sleep(cfg.latency_s)
