@@ -240,6 +240,122 @@ def _example_index(cfg: CampaignConfig, encounters: list[Encounter]) -> int:
     return rnd[0].index
 
 
+def _campaign_config(
+    config: dict[str, Any] | Path | str, n_encounters: int | None, seed: int | None
+) -> CampaignConfig:
+    """The campaign file, with the encounter count and master seed given in its place."""
+    cfg = load_campaign(config)
+    if n_encounters is not None:
+        cfg = dataclasses.replace(cfg, encounters=int(n_encounters))
+    if seed is not None:
+        cfg = dataclasses.replace(cfg, seed=int(seed))
+    return cfg
+
+
+def _known_laws(laws: Sequence[str] | None) -> tuple[str, ...]:
+    """The laws to fly (default: every law of :data:`AVOIDANCE_LAWS` now); an unknown one fails."""
+    laws = tuple(avoidance.AVOIDANCE_LAWS if laws is None else laws)
+    for law in laws:
+        if law not in avoidance.AVOIDANCE_LAWS:
+            raise ValueError(f"unknown law {law!r} (known: {', '.join(avoidance.AVOIDANCE_LAWS)})")
+    return laws
+
+
+def _batch_tasks(
+    cfg: CampaignConfig,
+    setup: Setup,
+    encounters: list[Encounter],
+    laws: Sequence[str],
+    keep: set[int],
+) -> tuple[list[list[Encounter]], list[tuple]]:
+    """The batches of ``chunk_encounters`` encounters, and one task per (law, batch): the
+    encounters whose trajectories it keeps are those of ``keep`` in the batch."""
+    ce = max(1, cfg.chunk_encounters)
+    chunks = [encounters[i : i + ce] for i in range(0, len(encounters), ce)]
+    tasks = [
+        (law, c, chunk, cfg, setup, sorted(keep & {e.index for e in chunk}))
+        for c, chunk in enumerate(chunks)
+        for law in laws
+    ]
+    return chunks, tasks
+
+
+def _fly_tasks(tasks: list[tuple], workers: int, progress: bool) -> list[dict[str, Any]]:
+    """Every task's output, in this process (``workers`` 1) or in a pool of ``workers``
+    processes (in the order they finish)."""
+    outs: list[dict[str, Any]] = []
+    t0 = time.perf_counter()
+    if workers <= 1:
+        for k, task in enumerate(tasks):
+            outs.append(_worker_task(task))
+            if progress:
+                _progress(k + 1, len(tasks), t0, task[0])
+    else:
+        outs = _fly_in_pool(tasks, workers, progress, t0)
+    if progress:
+        sys.stderr.write("\n")
+    return outs
+
+
+def _fly_in_pool(
+    tasks: list[tuple], workers: int, progress: bool, t0: float
+) -> list[dict[str, Any]]:
+    """The tasks' outputs from ``workers`` spawned processes (one BLAS thread each), in the
+    order they finish."""
+    import multiprocessing as mp
+
+    outs: list[dict[str, Any]] = []
+
+    saved = {
+        v: os.environ.get(v) for v in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
+    }
+    for v in saved:
+        os.environ[v] = "1"  # one BLAS thread per worker (spawned children read it)
+    try:
+        with mp.get_context("spawn").Pool(workers) as pool:
+            for k, out in enumerate(pool.imap_unordered(_worker_task, tasks)):
+                outs.append(out)
+                if progress:
+                    _progress(k + 1, len(tasks), t0, out["law"])
+    finally:
+        for v, val in saved.items():
+            if val is None:
+                os.environ.pop(v, None)
+            else:
+                os.environ[v] = val
+    return outs
+
+
+def _compute_times(mine: list[dict[str, Any]], law: str, setup: Setup) -> dict[str, float]:
+    """A law's compute time: in ``formation_command`` over its batches, and one unbatched tick."""
+    fc = sum(o["fc_time_s"] for o in mine)
+    return {
+        "fc_time_s": fc,
+        "wall_s": sum(o["wall_s"] for o in mine),
+        "us_per_vehicle_tick": 1e6 * fc / sum(o["vehicle_ticks"] for o in mine),
+        "us_per_encounter_tick": 1e6 * fc / sum(o["encounter_ticks"] for o in mine),
+        "latency_single_us": 1e6 * tick_latency(setup.gains, law, setup, 1),
+        "latency_formation8_us": 1e6 * tick_latency(setup.gains, law, setup, 8),
+    }
+
+
+def _collect(
+    outs: list[dict[str, Any]], laws: Sequence[str], setup: Setup
+) -> tuple[dict[str, list[dict[str, Any]]], dict[str, dict[int, Any]], dict[str, dict[str, float]]]:
+    """The batches' outputs put back together per law, in encounter order: (results,
+    trajectories, compute times)."""
+    results: dict[str, list[dict[str, Any]]] = {}
+    trajectories: dict[str, dict[int, Any]] = {law: {} for law in laws}
+    compute: dict[str, dict[str, float]] = {}
+    for law in laws:
+        mine = sorted((o for o in outs if o["law"] == law), key=lambda o: o["chunk"])
+        results[law] = [r for o in mine for r in o["results"]]
+        for o in mine:
+            trajectories[law].update(o["trajectories"])
+        compute[law] = _compute_times(mine, law, setup)
+    return results, trajectories, compute
+
+
 def run_campaign(
     config: dict[str, Any] | Path | str,
     n_encounters: int | None = None,
@@ -254,76 +370,18 @@ def run_campaign(
     ``compute``). ``n_encounters``/``seed`` override the file's; ``laws`` defaults to every law
     of :data:`AVOIDANCE_LAWS` at call time."""
     t_start = time.perf_counter()
-    cfg = load_campaign(config)
-    if n_encounters is not None:
-        cfg = dataclasses.replace(cfg, encounters=int(n_encounters))
-    if seed is not None:
-        cfg = dataclasses.replace(cfg, seed=int(seed))
-    laws = tuple(avoidance.AVOIDANCE_LAWS if laws is None else laws)
-    for law in laws:
-        if law not in avoidance.AVOIDANCE_LAWS:
-            raise ValueError(f"unknown law {law!r} (known: {', '.join(avoidance.AVOIDANCE_LAWS)})")
+    cfg = _campaign_config(config, n_encounters, seed)
+    laws = _known_laws(laws)
     setup = Setup.from_config(cfg)
     encounters = campaign_encounters(cfg, setup, cfg.encounters, cfg.seed)
     t_gen = time.perf_counter() - t_start
     example = _example_index(cfg, encounters)
     keep = {example} | {e.index for e in encounters if e.name != "random"}
-    ce = max(1, cfg.chunk_encounters)
-    chunks = [encounters[i : i + ce] for i in range(0, len(encounters), ce)]
-    tasks = [
-        (law, c, chunk, cfg, setup, sorted(keep & {e.index for e in chunk}))
-        for c, chunk in enumerate(chunks)
-        for law in laws
-    ]
-    outs: list[dict[str, Any]] = []
+    chunks, tasks = _batch_tasks(cfg, setup, encounters, laws, keep)
     t0 = time.perf_counter()
-    if workers <= 1:
-        for k, task in enumerate(tasks):
-            outs.append(_worker_task(task))
-            if progress:
-                _progress(k + 1, len(tasks), t0, task[0])
-    else:
-        import multiprocessing as mp
-
-        saved = {
-            v: os.environ.get(v)
-            for v in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
-        }
-        for v in saved:
-            os.environ[v] = "1"  # one BLAS thread per worker (spawned children read it)
-        try:
-            with mp.get_context("spawn").Pool(workers) as pool:
-                for k, out in enumerate(pool.imap_unordered(_worker_task, tasks)):
-                    outs.append(out)
-                    if progress:
-                        _progress(k + 1, len(tasks), t0, out["law"])
-        finally:
-            for v, val in saved.items():
-                if val is None:
-                    os.environ.pop(v, None)
-                else:
-                    os.environ[v] = val
-    if progress:
-        sys.stderr.write("\n")
+    outs = _fly_tasks(tasks, workers, progress)
     t_fly = time.perf_counter() - t0
-
-    results: dict[str, list[dict[str, Any]]] = {}
-    trajectories: dict[str, dict[int, Any]] = {law: {} for law in laws}
-    compute: dict[str, dict[str, float]] = {}
-    for law in laws:
-        mine = sorted((o for o in outs if o["law"] == law), key=lambda o: o["chunk"])
-        results[law] = [r for o in mine for r in o["results"]]
-        for o in mine:
-            trajectories[law].update(o["trajectories"])
-        fc = sum(o["fc_time_s"] for o in mine)
-        compute[law] = {
-            "fc_time_s": fc,
-            "wall_s": sum(o["wall_s"] for o in mine),
-            "us_per_vehicle_tick": 1e6 * fc / sum(o["vehicle_ticks"] for o in mine),
-            "us_per_encounter_tick": 1e6 * fc / sum(o["encounter_ticks"] for o in mine),
-            "latency_single_us": 1e6 * tick_latency(setup.gains, law, setup, 1),
-            "latency_formation8_us": 1e6 * tick_latency(setup.gains, law, setup, 8),
-        }
+    results, trajectories, compute = _collect(outs, laws, setup)
     summary = _summary(encounters, results, compute, laws)
     return {
         "config": {**cfg.raw, "seed": cfg.seed, "encounters": cfg.encounters},
@@ -457,11 +515,12 @@ def summary_table(summary: dict[str, Any], subset: str = "all") -> str:
     return "\n".join(lines)
 
 
-def markdown_report(res: dict[str, Any]) -> str:
+def _report_header(res: dict[str, Any]) -> list[str]:
+    """The title and the bullets on what was flown, how, and what the columns mean."""
     s = res["summary"]
     cfg = res["config"]
     tm = res["timing"]
-    out = [
+    return [
         f"# Avoidance campaign: {cfg.get('name', 'campaign')}",
         "",
         f"* {s['n_random']} random encounters per law ({s['n_formation']} with the 8-vehicle "
@@ -490,13 +549,15 @@ def markdown_report(res: dict[str, Any]) -> str:
         "formation_command per encounter and tick, batched.",
         "",
     ]
-    for subset in ("all", "single", "formation"):
-        out += [f"## {subset} encounters", "", summary_table(s, subset), ""]
-    out += ["## Named adversarial cases (single vehicle)", ""]
+
+
+def _named_section(res: dict[str, Any]) -> list[str]:
+    """The named adversarial cases: one row a case, one cell a law."""
     laws = res["laws"]
+    out = ["## Named adversarial cases (single vehicle)", ""]
     out.append("| case | " + " | ".join(laws) + " |")
     out.append("|" + "---|" * (len(laws) + 1))
-    for case, per in s["named"].items():
+    for case, per in res["summary"]["named"].items():
         cells = []
         for law in laws:
             r = per.get(law)
@@ -508,7 +569,12 @@ def markdown_report(res: dict[str, Any]) -> str:
                 f"{tag}, clear {_f(r['min_clearance_m'])} m, lag {_f(r['final_slot_error_m'], 1)} m"
             )
         out.append(f"| {case} | " + " | ".join(cells) + " |")
-    out += [
+    return out
+
+
+def _collision_section(res: dict[str, Any]) -> list[str]:
+    """The random encounters in which each law collided, and how to fly one again."""
+    out = [
         "",
         "## Encounters with a collision",
         "",
@@ -518,7 +584,7 @@ def markdown_report(res: dict[str, Any]) -> str:
         "",
     ]
     enc = {e["index"]: e for e in res["encounters"]}
-    for law in laws:
+    for law in res["laws"]:
         rnd = [
             r["index"]
             for r in res["results"][law]
@@ -531,7 +597,12 @@ def markdown_report(res: dict[str, Any]) -> str:
             f"{i} ({enc[i]['kind']}, {len(enc[i]['obstacles'])} obstacles)" for i in rnd
         )
         out.append(f"* {law}: {desc or 'none'}")
-    out += [
+    return out
+
+
+def _compute_section(summary: dict[str, Any]) -> list[str]:
+    """Each law's time in ``formation_command``: batched, and one unbatched tick."""
+    out = [
         "",
         "## Compute time of formation_command",
         "",
@@ -539,11 +610,21 @@ def markdown_report(res: dict[str, Any]) -> str:
         "one tick, 1 vehicle (us) | one tick, delta of 8 (us) |",
         "|---|---|---|---|---|",
     ]
-    for law, c in s["compute"].items():
+    for law, c in summary["compute"].items():
         out.append(
             f"| {law} | {c['us_per_vehicle_tick']:.1f} | {c['us_per_encounter_tick']:.1f}"
             f" | {c['latency_single_us']:.0f} | {c['latency_formation8_us']:.0f} |"
         )
+    return out
+
+
+def markdown_report(res: dict[str, Any]) -> str:
+    out = _report_header(res)
+    for subset in ("all", "single", "formation"):
+        out += [f"## {subset} encounters", "", summary_table(res["summary"], subset), ""]
+    out += _named_section(res)
+    out += _collision_section(res)
+    out += _compute_section(res["summary"])
     out.append("")
     return "\n".join(out)
 
@@ -557,8 +638,32 @@ def make_figures(res: dict[str, Any], out_dir: Path) -> list[Path]:
     laws = res["laws"]
     enc = {e["index"]: e for e in res["encounters"]}
     colours = dict(zip(laws, plt.cm.tab10(np.arange(len(laws)) % 10), strict=True))
-    paths = []
-    # 1. clearance distribution per law
+    paths = [
+        _clearance_figure(res, enc, colours, out_dir / "clearance.png"),
+        _example_figure(res, enc, out_dir / "example_encounter.png"),
+    ]
+    named = [x for x in res["encounters"] if x["name"] != "random"]
+    if named:
+        paths.append(_named_figure(res, named, colours, out_dir / "named_cases.png"))
+    return paths
+
+
+def _save(fig, path: Path) -> Path:
+    import matplotlib.pyplot as plt
+
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def _clearance_figure(
+    res: dict[str, Any], enc: dict[int, Any], colours: dict[str, Any], path: Path
+) -> Path:
+    """The minimum clearance of the random encounters per law: box plots and the CDF."""
+    import matplotlib.pyplot as plt
+
+    laws = res["laws"]
     fig, (ax1, ax2) = plt.subplots(1, 2, figsize=(13, 5))
     data = [
         [r["min_clearance_m"] for r in res["results"][law] if enc[r["index"]]["name"] == "random"]
@@ -587,13 +692,14 @@ def make_figures(res: dict[str, Any], out_dir: Path) -> list[Path]:
     ax2.set_title("CDF of the minimum clearance")
     ax2.legend(fontsize=8)
     ax2.grid(alpha=0.3)
-    fig.tight_layout()
-    p = out_dir / "clearance.png"
-    fig.savefig(p, dpi=110)
-    plt.close(fig)
-    paths.append(p)
+    return _save(fig, path)
 
-    # 2. example encounter per law (top view)
+
+def _example_figure(res: dict[str, Any], enc: dict[int, Any], path: Path) -> Path:
+    """The example encounter flown by each law, top view, one panel a law."""
+    import matplotlib.pyplot as plt
+
+    laws = res["laws"]
     ex = res["example_index"]
     e = enc[ex]
     cols = min(3, len(laws))
@@ -609,46 +715,47 @@ def make_figures(res: dict[str, Any], out_dir: Path) -> list[Path]:
         f"example encounter {ex} ({e['kind']}, {len(e['obstacles'])} obstacles, "
         f"noise {e['noise_std_m']:.3f} m): top view"
     )
-    fig.tight_layout()
-    p = out_dir / "example_encounter.png"
-    fig.savefig(p, dpi=110)
-    plt.close(fig)
-    paths.append(p)
+    return _save(fig, path)
 
-    # 3. named cases, laws overlaid
-    named = [x for x in res["encounters"] if x["name"] != "random"]
-    if named:
-        fig, axes = plt.subplots(len(named), 1, figsize=(12, 3.6 * len(named)), squeeze=False)
-        for a, e in zip(axes[:, 0], named, strict=True):
-            box = []
-            for law in laws:
-                tr = res["trajectories"][law].get(e["index"])
-                if tr is None:
-                    continue
-                p_ = np.asarray(tr["position_m"])
-                box.append(p_[:, 0, :2])
-                r = next(x for x in res["results"][law] if x["index"] == e["index"])
-                tag = "COLLIDED" if r["collided"] else f"{r['min_clearance_m']:.2f} m"
-                a.plot(p_[:, 0, 0], p_[:, 0, 1], color=colours[law], lw=1.3, label=f"{law} ({tag})")
-            _plot_obstacles(a, e, res["trajectories"][laws[0]].get(e["index"]))
-            a.set_title(f"{e['name']} (dashed: obstacle path; circle: at the encounter time)")
-            if box:
-                xy = np.concatenate(box)
-                lo, hi = xy.min(axis=0) - 4.0, xy.max(axis=0) + 4.0
-                mid, half = 0.5 * (lo + hi), 0.5 * (hi - lo)
-                half[1] = max(half[1], 5.0)
-                a.set_xlim(mid[0] - half[0], mid[0] + half[0])
-                a.set_ylim(mid[1] - half[1], mid[1] + half[1])
-            a.grid(alpha=0.3)
-            a.legend(fontsize=7, loc="upper left", ncol=3)
-            a.set_xlabel("x (m)")
-            a.set_ylabel("y (m)")
-        fig.tight_layout()
-        p = out_dir / "named_cases.png"
-        fig.savefig(p, dpi=110)
-        plt.close(fig)
-        paths.append(p)
-    return paths
+
+def _named_figure(
+    res: dict[str, Any], named: list[dict[str, Any]], colours: dict[str, Any], path: Path
+) -> Path:
+    """The named cases, one panel a case, the laws overlaid."""
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(len(named), 1, figsize=(12, 3.6 * len(named)), squeeze=False)
+    for a, e in zip(axes[:, 0], named, strict=True):
+        _plot_named_case(a, e, res, colours)
+    return _save(fig, path)
+
+
+def _plot_named_case(ax, e: dict[str, Any], res: dict[str, Any], colours: dict[str, Any]) -> None:
+    """One named case: the vehicle's path under each law and the obstacles, framed on the paths."""
+    laws = res["laws"]
+    box = []
+    for law in laws:
+        tr = res["trajectories"][law].get(e["index"])
+        if tr is None:
+            continue
+        p_ = np.asarray(tr["position_m"])
+        box.append(p_[:, 0, :2])
+        r = next(x for x in res["results"][law] if x["index"] == e["index"])
+        tag = "COLLIDED" if r["collided"] else f"{r['min_clearance_m']:.2f} m"
+        ax.plot(p_[:, 0, 0], p_[:, 0, 1], color=colours[law], lw=1.3, label=f"{law} ({tag})")
+    _plot_obstacles(ax, e, res["trajectories"][laws[0]].get(e["index"]))
+    ax.set_title(f"{e['name']} (dashed: obstacle path; circle: at the encounter time)")
+    if box:
+        xy = np.concatenate(box)
+        lo, hi = xy.min(axis=0) - 4.0, xy.max(axis=0) + 4.0
+        mid, half = 0.5 * (lo + hi), 0.5 * (hi - lo)
+        half[1] = max(half[1], 5.0)
+        ax.set_xlim(mid[0] - half[0], mid[0] + half[0])
+        ax.set_ylim(mid[1] - half[1], mid[1] + half[1])
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=7, loc="upper left", ncol=3)
+    ax.set_xlabel("x (m)")
+    ax.set_ylabel("y (m)")
 
 
 def _plot_obstacles(ax, e: dict[str, Any], tr: dict[str, Any] | None) -> None:

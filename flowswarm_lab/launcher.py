@@ -241,19 +241,55 @@ class Launch:
 
         ``sim_params``: autopilot parameters set on every simulated vehicle (``--param``)."""
         self.gcs_port = int(gcs_port)
+        self._take_pace(speed, startup_margin_s)
+        self._take_companion_args(companion_args, vehicle_args)
+        self._take_links(signing_key_file, zenoh)
+        self._take_scenario(scenario, obstacle_sources, out_dir)
+        self.autopilot = autopilot
+        self._take_network(base_port, secure)
+        self.sim_params = dict(sim_params or {})
+        self._take_setpoint_modes(setpoint_modes)
+        self.procs = Procs(companions={})
+        self.epoch: float | None = None
+        self._t_launch: float | None = None
+        self._clock_start_wall: float | None = None
+        self._logs: list = []
+
+    # --- settings ------------------------------------------------------------------------------
+    def _take_pace(self, speed: float, startup_margin_s: float | None) -> None:
+        """The speed factor and the startup margin."""
         if not (math.isfinite(speed) and 0.0 < speed <= 10.0):
             raise ValueError(f"speed must be in (0, 10], got {speed}")
         #: simulated seconds per wall second (the simulator's --speed; the companions follow
         #: it through the autopilots' clock)
         self.speed = float(speed)
+        # The simulator holds its clock until every companion has said hello (a companion
+        # spends about 2 CPU-s starting: imports, kernels, Zenoh; N of them take N s or more
+        # on 2 busy cores), so however long that takes, mission time 0 is this many seconds of
+        # swarm time after the clock starts: enough to hear the autopilot, set the streams and
+        # fit the clock (SYSTEM_TIME comes at 1 Hz).
+        self.startup_margin_s = CLOCK_MARGIN_S if startup_margin_s is None else startup_margin_s
+
+    def _take_companion_args(
+        self, companion_args: tuple[str, ...], vehicle_args: dict[int, tuple[str, ...]] | None
+    ) -> None:
+        """More arguments for every companion, and for one companion (vehicle id -> arguments)."""
         self.extra_companion_args = tuple(companion_args)  # appended to every companion's
         self.vehicle_args = {int(k): tuple(v) for k, v in (vehicle_args or {}).items()}
+
+    def _take_links(self, signing_key_file: str | Path | None, zenoh: str) -> None:
+        """MAVLink signing and the Zenoh mode, checked here."""
         self.signing_key_file = None if signing_key_file is None else str(signing_key_file)
         if self.signing_key_file is not None:
             read_key(self.signing_key_file)  # a bad file fails here, not in nine logs
         if zenoh not in ("peer", "router"):
             raise ValueError(f"zenoh must be 'peer' or 'router', got {zenoh!r}")
         self.zenoh = zenoh
+
+    def _take_scenario(
+        self, scenario: str | Path, obstacle_sources: str | None, out_dir: str | Path
+    ) -> None:
+        """The scenario (with the obstacle sources given), its mission and the output folder."""
         self.scenario_path = str(scenario)
         self.sc: Scenario = load_scenario(scenario)
         self.obstacle_sources = obstacle_sources
@@ -261,29 +297,22 @@ class Launch:
             self.sc = with_sources(self.sc, obstacle_sources)  # checked here, not in 9 logs
         self.out = Path(out_dir)
         self.out.mkdir(parents=True, exist_ok=True)
-        self.autopilot = autopilot
         self.n = self.sc.n_vehicles
+        self.timeline = MissionTimeline.from_dict(self.sc.raw.get("mission"), self.sc.duration_s)
+
+    def _take_network(self, base_port: int | None, secure: bool) -> None:
+        """The MAVLink ports, the simulator's Zenoh endpoint and whether the swarm runs TLS."""
         self.base_port = base_port or free_udp_block(self.n)
         self.secure = bool(secure)
-        self.sim_params = dict(sim_params or {})
         self._proto = "tls" if self.secure else "tcp"
         self.sim_zenoh = f"{self._proto}/127.0.0.1:{free_tcp_port()}"
         self.credentials: dict[str, dict[str, str]] = {}
-        self.timeline = MissionTimeline.from_dict(self.sc.raw.get("mission"), self.sc.duration_s)
-        # The simulator holds its clock until every companion has said hello (a companion
-        # spends about 2 CPU-s starting: imports, kernels, Zenoh; N of them take N s or more
-        # on 2 busy cores), so however long that takes, mission time 0 is this many seconds of
-        # swarm time after the clock starts: enough to hear the autopilot, set the streams and
-        # fit the clock (SYSTEM_TIME comes at 1 Hz).
-        self.startup_margin_s = CLOCK_MARGIN_S if startup_margin_s is None else startup_margin_s
+
+    def _take_setpoint_modes(self, setpoint_modes: str | dict[int, str] | None) -> None:
+        """One mode for every vehicle, or a mode per vehicle id."""
         if isinstance(setpoint_modes, str):
             setpoint_modes = dict.fromkeys(range(self.n), setpoint_modes)
         self.setpoint_modes: dict[int, str] = dict(setpoint_modes or {})
-        self.procs = Procs(companions={})
-        self.epoch: float | None = None
-        self._t_launch: float | None = None
-        self._clock_start_wall: float | None = None
-        self._logs: list = []
 
     # --- processes -----------------------------------------------------------------------------
     def _spawn(self, args: list[str], log_name: str) -> subprocess.Popen:
@@ -478,16 +507,54 @@ class Launch:
 
 def evaluate_run(sc: Scenario, out: Path, epoch: float, timeline: MissionTimeline) -> dict:
     """Read the simulator's ground truth and the companions' records; compute the results."""
+    run = np.load(out / "sim_run.npz")
+    tau = _mission_time(run, epoch)
+    pos = run["position_enu_m"]
+    clearance = _clearances(sc, run, tau, pos, timeline)
+    m = clearance.shape[2]
+    n = pos.shape[1]
+    in_flight = (tau >= timeline.offboard_at_s) & (tau <= timeline.land_at_s)
+    separation = _separation(pos)
+    edges, lengths, dist, rms = _formation_errors(sc, pos)
+    traj = (tau >= timeline.trajectory_at_s) & (tau <= timeline.land_at_s)
+    reach = encounter_reach_m(sc.guidance.buffer_m)
+    enc0, enc1 = encounter_window(tau[traj], clearance[traj], reach)
+    windows = formation_windows(tau[traj], rms[traj] if len(edges) else rms[:0], (enc0, enc1),
+                                timeline.land_at_s)  # fmt: skip
+    results = {
+        "scenario": sc.name,
+        "vehicles": n,
+        "autopilot": str(run["autopilot"]),
+        "collisions": int(run["collision_t_s"].size),
+        "collision_events": _collision_events(run),
+        "min_clearance_m": [round(float(clearance[in_flight, :, j].min()), 3) for j in range(m)],
+        "min_separation_m": round(float(separation[in_flight].min()), 3) if n > 1 else None,
+        "formation_rms_before_max_m": windows["rms_before_max_m"],
+        "formation_rms_during_max_m": windows["rms_during_max_m"],
+        "formation_rms_after_max_m": windows["rms_after_max_m"],
+        "reform_time_s": windows["reform_time_s"],
+        **_companion_timing(out, n),
+        "encounter_s": [enc0, enc1],
+    }
+    _figures(sc, out, tau, pos, run, clearance, separation, edges, lengths, dist, rms)
+    return results
+
+
+def _mission_time(run, epoch: float) -> np.ndarray:
+    """Mission time of each recorded sample, s: on the swarm clock (the simulator's
+    SYSTEM_TIME, which the companions fly on); older run files without it: the wall clock."""
+    if "clock_unix0_s" in run:
+        return run["t_s"] + float(run["clock_unix0_s"]) - epoch
+    return run["wall_time_s"] - epoch
+
+
+def _clearances(
+    sc: Scenario, run, tau: np.ndarray, pos: np.ndarray, timeline: MissionTimeline
+) -> np.ndarray:
+    """Signed surface distance of each vehicle to each obstacle at each recorded sample, m
+    (samples x vehicles x obstacles)."""
     from sim_bridge.world import ObstacleWorld
 
-    run = np.load(out / "sim_run.npz")
-    # mission time on the swarm clock (the simulator's SYSTEM_TIME, which the companions fly
-    # on); older run files without it: the wall clock
-    if "clock_unix0_s" in run:
-        tau = run["t_s"] + float(run["clock_unix0_s"]) - epoch
-    else:
-        tau = run["wall_time_s"] - epoch
-    pos = run["position_enu_m"]
     world = ObstacleWorld(sc.obstacles)
     # The obstacles' own clock, as the simulator ran them: on sim time, which pauses when the
     # simulator's loop stalls (it re-anchors instead of racing), so after a stall it is behind
@@ -501,25 +568,55 @@ def evaluate_run(sc: Scenario, out: Path, epoch: float, timeline: MissionTimelin
     if m:
         for k in range(tau.size):  # evaluation, not a tick: per recorded sample
             clearance[k] = world.surface_distance(pos[k], max(float(t_obs[k]), 0.0))
+    return clearance
+
+
+def _separation(pos: np.ndarray) -> np.ndarray:
+    """Smallest vehicle-to-vehicle distance at each recorded sample, m (inf for one vehicle)."""
     n = pos.shape[1]
     d = np.linalg.norm(pos[:, :, None, :] - pos[:, None, :, :], axis=-1)
     iu = np.triu_indices(n, 1)
-    in_flight = (tau >= timeline.offboard_at_s) & (tau <= timeline.land_at_s)
-    separation = d[:, iu[0], iu[1]].min(axis=1) if n > 1 else np.full(tau.size, np.inf)
-    formation = Formation.from_slots(sc.slots_local_m)  # vehicle k in slot k, as flown
+    return d[:, iu[0], iu[1]].min(axis=1) if n > 1 else np.full(pos.shape[0], np.inf)
+
+
+def _formation_errors(sc: Scenario, pos: np.ndarray) -> tuple:
+    """The rigid graph's edges and lengths, the edge distances at each sample and their RMS
+    error, m (vehicle k in slot k, as flown)."""
+    formation = Formation.from_slots(sc.slots_local_m)
     edges, lengths = formation.edges, formation.lengths
     if len(edges):
         dist = np.linalg.norm(pos[:, edges[:, 0]] - pos[:, edges[:, 1]], axis=-1)
         rms = np.sqrt(np.mean((dist - lengths) ** 2, axis=1))
     else:
-        dist = np.zeros((tau.size, 0))
-        rms = np.zeros(tau.size)
-    traj = (tau >= timeline.trajectory_at_s) & (tau <= timeline.land_at_s)
-    reach = encounter_reach_m(sc.guidance.buffer_m)
-    enc0, enc1 = encounter_window(tau[traj], clearance[traj], reach)
-    windows = formation_windows(tau[traj], rms[traj] if len(edges) else rms[:0], (enc0, enc1),
-                                timeline.land_at_s)  # fmt: skip
-    collisions = int(run["collision_t_s"].size)
+        dist = np.zeros((pos.shape[0], 0))
+        rms = np.zeros(pos.shape[0])
+    return edges, lengths, dist, rms
+
+
+def _collision_events(run) -> list[dict]:
+    """Each collision the simulator recorded."""
+    return [
+        {
+            "sim_t_s": round(float(t), 3),
+            "kind": str(kind),
+            "a": int(a),
+            "b": int(b),
+            "distance_m": round(float(dd), 3),
+        }
+        for t, kind, a, b, dd in zip(
+            run["collision_t_s"],
+            run["collision_kind"],
+            run["collision_a"],
+            run["collision_b"],
+            run["collision_distance_m"],
+            strict=True,
+        )
+    ]
+
+
+def _tick_records(out: Path, n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, list[float]]:
+    """The companions' tick records, all vehicles together: guidance compute time, whole loop
+    tick and lateness (ms), and each vehicle's setpoint rate (Hz of mission time)."""
     ticks = []
     loops = []
     lates = []
@@ -537,6 +634,13 @@ def evaluate_run(sc: Scenario, out: Path, epoch: float, timeline: MissionTimelin
         if "tau" in rec and rec["tau"].size > 10:
             span = rec["tau"][-1] - rec["tau"][0]
             rates.append(rec["tau"].size / span if span > 0 else 0.0)
+    joined = [np.concatenate(x) if x else np.zeros(0) for x in (ticks, loops, lates)]
+    return joined[0], joined[1], joined[2], rates
+
+
+def _companion_cpu(out: Path, n: int) -> tuple[float, float, float]:
+    """The companions' CPU time, s, the longest run time, s, and the CPU time of the shared
+    sensing, s, from their stop events."""
     cpu = wall = sensing = 0.0
     for k in range(n):
         ev = out / f"vehicle_{k}.events.jsonl"
@@ -547,56 +651,28 @@ def evaluate_run(sc: Scenario, out: Path, epoch: float, timeline: MissionTimelin
                     cpu += e["cpu_s"]
                     sensing += e.get("sensing_cpu_s", 0.0)
                     wall = max(wall, e["run_s"])  # the process's run time
-    all_ticks = np.concatenate(ticks) if ticks else np.zeros(0)
-    all_loops = np.concatenate(loops) if loops else np.zeros(0)
-    all_lates = np.concatenate(lates) if lates else np.zeros(0)
-    results = {
-        "scenario": sc.name,
-        "vehicles": n,
-        "autopilot": str(run["autopilot"]),
-        "collisions": collisions,
-        "collision_events": [
-            {
-                "sim_t_s": round(float(t), 3),
-                "kind": str(kind),
-                "a": int(a),
-                "b": int(b),
-                "distance_m": round(float(dd), 3),
-            }
-            for t, kind, a, b, dd in zip(
-                run["collision_t_s"],
-                run["collision_kind"],
-                run["collision_a"],
-                run["collision_b"],
-                run["collision_distance_m"],
-                strict=True,
-            )
-        ],
-        "min_clearance_m": [round(float(clearance[in_flight, :, j].min()), 3) for j in range(m)],
-        "min_separation_m": round(float(separation[in_flight].min()), 3) if n > 1 else None,
-        "formation_rms_before_max_m": windows["rms_before_max_m"],
-        "formation_rms_during_max_m": windows["rms_during_max_m"],
-        "formation_rms_after_max_m": windows["rms_after_max_m"],
-        "reform_time_s": windows["reform_time_s"],
-        "tick_p50_ms": round(float(np.percentile(all_ticks, 50)), 3) if all_ticks.size else None,
-        "tick_p99_ms": round(float(np.percentile(all_ticks, 99)), 3) if all_ticks.size else None,
-        "loop_tick_p99_ms": round(float(np.percentile(all_loops, 99)), 3)
-        if all_loops.size
-        else None,
-        "tick_late_p50_ms": round(float(np.percentile(all_lates, 50)), 3)
-        if all_lates.size
-        else None,
-        "tick_late_p99_ms": round(float(np.percentile(all_lates, 99)), 3)
-        if all_lates.size
-        else None,
+    return cpu, wall, sensing
+
+
+def _pct_ms(x: np.ndarray, q: float) -> float | None:
+    return round(float(np.percentile(x, q)), 3) if x.size else None
+
+
+def _companion_timing(out: Path, n: int) -> dict:
+    """The companions' tick times, CPU load and setpoint rate."""
+    all_ticks, all_loops, all_lates, rates = _tick_records(out, n)
+    cpu, wall, sensing = _companion_cpu(out, n)
+    return {
+        "tick_p50_ms": _pct_ms(all_ticks, 50),
+        "tick_p99_ms": _pct_ms(all_ticks, 99),
+        "loop_tick_p99_ms": _pct_ms(all_loops, 99),
+        "tick_late_p50_ms": _pct_ms(all_lates, 50),
+        "tick_late_p99_ms": _pct_ms(all_lates, 99),
         "companions_cpu_pct_of_one_core": round(100.0 * cpu / wall, 1) if wall else None,
         # shared sensing: decoding the swarm's detection batches and fusing them, per companion
         "sensing_cpu_pct_of_one_core_each": round(100.0 * sensing / wall / n, 2) if wall else None,
         "setpoint_rate_hz": round(float(np.mean(rates)), 1) if rates else None,
-        "encounter_s": [enc0, enc1],
     }
-    _figures(sc, out, tau, pos, run, clearance, separation, edges, lengths, dist, rms)
-    return results
 
 
 def _figures(sc, out, tau, pos, run, clearance, separation, edges, lengths, dist, rms) -> None:
