@@ -265,6 +265,68 @@ def batch_clearance(
     return enc_min, enc_tmin, enc_hit
 
 
+class _BatchSensing:
+    """What the law sees of a batch's obstacles: the tracker's live tracks, fed at each sensing
+    tick with the noisy detections of the vehicles of each obstacle's own encounter (the noise
+    drawn up front by :meth:`Batch.noise`)."""
+
+    def __init__(self, batch: Batch, cfg: CampaignConfig, setup: Setup):
+        self.batch, self.setup = batch, setup
+        sense_k = _sense_ticks(cfg)
+        self.is_sense = np.full(cfg.steps + 1, -1, dtype=np.intp)
+        self.is_sense[sense_k] = np.arange(sense_k.size)
+        self.noise = batch.noise(sense_k.size)
+        if cfg.tracker == "vectorised":
+            self.tracker: VectorTracker | CompanionTrackers = VectorTracker(
+                np.maximum(batch.obs_sigma, 1e-3)
+            )
+        else:
+            self.tracker = CompanionTrackers(
+                np.maximum(batch.obs_sigma, 1e-3), batch.obs_enc, batch.obs_axes, batch.obs_rot
+            )
+        self.m_all = batch.obs_p0.shape[0]
+        self.empty = ObstacleSet.empty()
+
+    def obstacles(self, k: int, t: float, pos: np.ndarray) -> ObstacleSet:
+        """The obstacles the law sees at tick ``k`` (time ``t``), the vehicles at ``pos``."""
+        batch = self.batch
+        s = self.is_sense[k]
+        if s >= 0 and self.m_all:
+            self._detect(s, t, pos)
+        if self.m_all:
+            ids, op, ov = self.tracker.estimates(t)
+        else:
+            ids, op, ov = np.zeros(0, np.intp), None, None
+        if not ids.size:
+            return self.empty
+        return ObstacleSet(
+            position=op,
+            velocity=ov,
+            semi_axes=batch.obs_axes[ids],
+            rotation=batch.obs_rot[ids],
+            is_sphere=batch.obs_sphere[ids],
+            ids=ids,
+        )
+
+    def _detect(self, s: int, t: float, pos: np.ndarray) -> None:
+        """Sensing instant ``s``: the detections of every same-encounter pair in the sensing
+        region, fused into the tracker."""
+        batch, setup = self.batch, self.setup
+        truth = batch.obs_p0 + batch.obs_v * t
+        seen = batch.same & in_sensing_region(
+            pos, truth, batch.obs_bound, setup.sensing_radius_m, setup.sensing_half_height_m
+        )
+        sv, so = np.nonzero(seen)
+        if sv.size:
+            # The companion's fusion: one update per tick, the detections of one id averaged.
+            m_all = self.m_all
+            z = truth[so] + self.noise[s, batch.pair_id[sv, so]]
+            cnt = np.bincount(so, minlength=m_all)
+            zs = np.stack([np.bincount(so, z[:, c], minlength=m_all) for c in range(3)], 1)
+            ids = np.flatnonzero(cnt)
+            self.tracker.update(t, ids, zs[ids] / cnt[ids, None])
+
+
 def fly_batch(
     batch: Batch,
     law: str,
@@ -283,20 +345,7 @@ def fly_batch(
     g = setup.gravity_mps2
     r_d0 = refs[0].position + form.slots_local_m
     swarm = PointMassSwarm(r_d0.copy(), np.tile(refs[0].velocity, (n, 1)), masses, g)
-    sense_k = _sense_ticks(cfg)
-    is_sense = np.full(steps + 1, -1, dtype=np.intp)
-    is_sense[sense_k] = np.arange(sense_k.size)
-    noise = batch.noise(sense_k.size)
-    if cfg.tracker == "vectorised":
-        tracker: VectorTracker | CompanionTrackers = VectorTracker(
-            np.maximum(batch.obs_sigma, 1e-3)
-        )
-    else:
-        tracker = CompanionTrackers(
-            np.maximum(batch.obs_sigma, 1e-3), batch.obs_enc, batch.obs_axes, batch.obs_rot
-        )
-    m_all = batch.obs_p0.shape[0]
-    empty = ObstacleSet.empty()
+    sensing = _BatchSensing(batch, cfg, setup)
     pos_hist = np.zeros((steps + 1, n, 3))
     rd_hist = np.zeros((steps + 1, n, 3))
     acc_hist = np.zeros((steps, n, 3))
@@ -306,32 +355,7 @@ def fly_batch(
     for k in range(steps + 1):
         t = k * dt
         pos, vel = swarm.position_m, swarm.velocity_mps
-        truth = batch.obs_p0 + batch.obs_v * t
-        s = is_sense[k]
-        if s >= 0 and m_all:
-            seen = batch.same & in_sensing_region(
-                pos, truth, batch.obs_bound, setup.sensing_radius_m, setup.sensing_half_height_m
-            )
-            sv, so = np.nonzero(seen)
-            if sv.size:
-                # The companion's fusion: one update per tick, the detections of one id averaged.
-                z = truth[so] + noise[s, batch.pair_id[sv, so]]
-                cnt = np.bincount(so, minlength=m_all)
-                zs = np.stack([np.bincount(so, z[:, c], minlength=m_all) for c in range(3)], 1)
-                ids = np.flatnonzero(cnt)
-                tracker.update(t, ids, zs[ids] / cnt[ids, None])
-        ids, op, ov = tracker.estimates(t) if m_all else (np.zeros(0, np.intp), None, None)
-        if ids.size:
-            obstacles = ObstacleSet(
-                position=op,
-                velocity=ov,
-                semi_axes=batch.obs_axes[ids],
-                rotation=batch.obs_rot[ids],
-                is_sphere=batch.obs_sphere[ids],
-                ids=ids,
-            )
-        else:
-            obstacles = empty
+        obstacles = sensing.obstacles(k, t, pos)
         t0 = time.perf_counter()
         out = formation_command(refs[k], pos, vel, masses, form, obstacles, gains, g, state, dt)
         fc_time += time.perf_counter() - t0
@@ -346,11 +370,36 @@ def fly_batch(
         swarm.step(out.f_cmd, dt)
     wall = time.perf_counter() - t_wall
     t_s = np.arange(steps + 1) * dt
+    results, traj_out = _batch_results(batch, cfg, setup, t_s, pos_hist, rd_hist, acc_hist, keep)
+    return {
+        "law": law,
+        "results": results,
+        "fc_time_s": fc_time,
+        "vehicle_ticks": n * (steps + 1),
+        "encounter_ticks": len(batch.encounters) * (steps + 1),
+        "wall_s": wall,
+        "trajectories": traj_out,
+    }
+
+
+def _batch_results(
+    batch: Batch,
+    cfg: CampaignConfig,
+    setup: Setup,
+    t_s: np.ndarray,
+    pos_hist: np.ndarray,
+    rd_hist: np.ndarray,
+    acc_hist: np.ndarray,
+    keep: Iterable[int],
+) -> tuple[list[dict[str, Any]], dict[int, dict[str, Any]]]:
+    """Per-encounter results of a flown batch (time histories at ``t_s``), and the trajectories
+    of the encounters in ``keep`` (indices), decimated to 0.1 s and in each encounter's own
+    frame."""
     enc_min, enc_tmin, enc_hit = batch_clearance(batch, pos_hist, t_s)
     results = []
     keep = set(keep)
     traj_out: dict[int, dict[str, Any]] = {}
-    dec = max(1, int(round(0.1 / dt)))
+    dec = max(1, int(round(0.1 / cfg.dt_s)))
     for k, enc in enumerate(batch.encounters):
         sl = batch.veh_slices[k]
         results.append(
@@ -373,15 +422,7 @@ def fly_batch(
                 "position_m": pos_hist[::dec, sl] - batch.offsets[k],
                 "reference_m": rd_hist[::dec, sl] - batch.offsets[k],
             }
-    return {
-        "law": law,
-        "results": results,
-        "fc_time_s": fc_time,
-        "vehicle_ticks": n * (steps + 1),
-        "encounter_ticks": len(batch.encounters) * (steps + 1),
-        "wall_s": wall,
-        "trajectories": traj_out,
-    }
+    return results, traj_out
 
 
 def _encounter_metrics(

@@ -313,6 +313,65 @@ def _orca_solve(
     return np.array([sim.getAgentVelocity(i) for i in range(n)], dtype=float).reshape(n, 3)
 
 
+def _orca_obstacles(
+    p: np.ndarray, obstacles: ObstacleSet, g: FlowGains, prm: RivalParams
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """``(relevant, inside, r_obs, r2)``: per pair (N, M) whether the obstacle is gated in (sensed
+    or containing the vehicle) and whether it contains the vehicle, each obstacle agent's radius
+    (M,) and the squared vehicle-obstacle centre distances (N, M)."""
+    n_veh = p.shape[0]
+    if not len(obstacles):
+        relevant = inside = np.zeros((n_veh, 0), dtype=bool)
+        return relevant, inside, np.zeros(0), np.zeros((n_veh, 0))
+    geo = _geometry(p, obstacles, g)
+    # The same keep-out as the other laws (b + eps from the vehicle's centre): ORCA adds the
+    # vehicle's own radius to the obstacle agent's, so the agent gets b + eps - r_v.
+    r_obs = np.maximum(obstacles.bounding_radius + g.buffer_m - prm.vehicle_radius_m, 1e-3)
+    r2 = np.einsum("nmk,nmk->nm", geo.d, geo.d)
+    return geo.sensed | geo.inside, geo.inside, r_obs, r2
+
+
+def _orca_velocities(
+    p: np.ndarray,
+    vi: np.ndarray,
+    vinf: np.ndarray,
+    vmax: np.ndarray,
+    obstacles: ObstacleSet,
+    relevant: np.ndarray,
+    r_obs: np.ndarray,
+    r2: np.ndarray,
+    g: FlowGains,
+    prm: RivalParams,
+) -> tuple[np.ndarray, np.ndarray]:
+    """``(v, active)``: the vehicles' new velocities (N, 3), from one shared simulator holding
+    every relevant obstacle (``orca_vehicles_as_agents``) or from one simulator per vehicle holding
+    its own, and which obstacles acted on which vehicle (N, M)."""
+    active = np.zeros(relevant.shape, dtype=bool)
+
+    def solve(rows: slice, cols: np.ndarray) -> np.ndarray:
+        nd = g.sensing_radius_m + (float(r_obs[cols].max()) if cols.size else 0.0)
+        v = _orca_solve(
+            p[rows],
+            vi[rows],
+            vinf[rows],
+            vmax[rows],
+            obstacles.position[cols],
+            obstacles.velocity[cols],
+            r_obs[cols],
+            nd,
+            prm,
+        )
+        active[rows, cols] = r2[rows, cols] < nd**2
+        return v
+
+    if prm.orca_vehicles_as_agents:
+        return solve(slice(None), np.flatnonzero(relevant.any(axis=0))), active
+    v = np.empty_like(vinf)
+    for i in range(p.shape[0]):
+        v[i] = solve(slice(i, i + 1), np.flatnonzero(relevant[i]))[0]
+    return v, active
+
+
 def orca_field(
     p: np.ndarray,
     vi: np.ndarray,
@@ -370,51 +429,8 @@ def orca_field(
     if n_veh == 0:
         return no_avoidance(p, vi, vinf, m_obs, g.k_h)
     vmax = _speed_bounds(vinf, prm) + 1e-3  # float32 in RVO2: keep |v_inf| strictly inside
-    if m_obs:
-        geo = _geometry(p, obstacles, g)
-        relevant = geo.sensed | geo.inside
-        inside = geo.inside
-        # The same keep-out as the other laws (b + eps from the vehicle's centre): ORCA adds the
-        # vehicle's own radius to the obstacle agent's, so the agent gets b + eps - r_v.
-        r_obs = np.maximum(obstacles.bounding_radius + g.buffer_m - prm.vehicle_radius_m, 1e-3)
-        r2 = np.einsum("nmk,nmk->nm", geo.d, geo.d)
-    else:
-        relevant = inside = np.zeros((n_veh, 0), dtype=bool)
-        r_obs = np.zeros(0)
-        r2 = np.zeros((n_veh, 0))
-    active = np.zeros((n_veh, m_obs), dtype=bool)
-    if prm.orca_vehicles_as_agents:
-        cols = np.flatnonzero(relevant.any(axis=0))
-        nd = g.sensing_radius_m + (float(r_obs[cols].max()) if cols.size else 0.0)
-        v = _orca_solve(
-            p,
-            vi,
-            vinf,
-            vmax,
-            obstacles.position[cols],
-            obstacles.velocity[cols],
-            r_obs[cols],
-            nd,
-            prm,
-        )
-        active[:, cols] = r2[:, cols] < nd**2
-    else:
-        v = np.empty_like(vinf)
-        for i in range(n_veh):
-            cols = np.flatnonzero(relevant[i])
-            nd = g.sensing_radius_m + (float(r_obs[cols].max()) if cols.size else 0.0)
-            v[i] = _orca_solve(
-                p[i : i + 1],
-                vi[i : i + 1],
-                vinf[i : i + 1],
-                vmax[i : i + 1],
-                obstacles.position[cols],
-                obstacles.velocity[cols],
-                r_obs[cols],
-                nd,
-                prm,
-            )[0]
-            active[i, cols] = r2[i, cols] < nd**2
+    relevant, inside, r_obs, r2 = _orca_obstacles(p, obstacles, g, prm)
+    v, active = _orca_velocities(p, vi, vinf, vmax, obstacles, relevant, r_obs, r2, g, prm)
     bad = ~np.isfinite(v).all(axis=1)
     if bad.any():  # never observed; documented fallback: the preferred velocity
         v[bad] = vinf[bad]
@@ -468,6 +484,156 @@ def _osqp(
     return x, y
 
 
+@dataclass(frozen=True, eq=False)
+class _Barriers:
+    """The CBF rows of the vehicles whose ``v_inf`` violates one of them (V vehicles, K rows).
+
+    ``veh`` (V,): those vehicles; ``box`` (V,): their speed bounds. Per row ``k``: vehicle
+    ``ii[k]``, obstacle ``jj[k]``, ``loc[k]`` the index of its vehicle in ``veh``, unit normal
+    ``normal[k]`` (K, 3), ``gn[k] = |grad h|``, barrier ``h[k]`` and bound ``b[k]``, the row being
+    ``normal[k] . v >= b[k]``.
+    """
+
+    veh: np.ndarray
+    box: np.ndarray
+    ii: np.ndarray
+    jj: np.ndarray
+    loc: np.ndarray
+    normal: np.ndarray
+    gn: np.ndarray
+    h: np.ndarray
+    b: np.ndarray
+
+
+def _cbf_barriers(
+    vinf: np.ndarray, obstacles: ObstacleSet, geo: _Geometry, prm: RivalParams
+) -> _Barriers | None:
+    """Barrier rows of every gated pair, kept for the vehicles whose ``v_inf`` violates one of
+    them (None: no such vehicle). For the others ``v_inf`` is the QP's solution (it is inside the
+    box by construction), so they are left out (exact, and it keeps OSQP's polish from an empty
+    active set)."""
+    ii, jj = np.nonzero(geo.sensed | geo.inside)
+    normal, gn = _unit_normal(geo.grad[ii, jj])
+    h = geo.q[ii, jj] - 1.0
+    box_all = _speed_bounds(vinf, prm)
+    b = np.einsum("kc,kc->k", normal, obstacles.velocity[jj])
+    b -= prm.cbf_alpha * h / np.maximum(gn, _TINY)
+    b = np.minimum(b, np.sqrt(3.0) * box_all[ii] + 1.0)
+    viol = b - np.einsum("kc,kc->k", normal, vinf[ii])
+    unsafe = np.zeros(vinf.shape[0], dtype=bool)
+    unsafe[ii[viol > _SAFE_SLACK]] = True
+    veh = np.flatnonzero(unsafe)
+    if veh.size == 0:
+        return None
+    keep = unsafe[ii]
+    return _Barriers(
+        veh=veh,
+        box=box_all[veh],
+        ii=ii[keep],
+        jj=jj[keep],
+        loc=np.cumsum(unsafe)[ii[keep]] - 1,  # local index of each row's vehicle in veh
+        normal=normal[keep],
+        gn=gn[keep],
+        h=h[keep],
+        b=b[keep],
+    )
+
+
+def _cbf_layout(bar: _Barriers) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Sparse layout shared by both QPs: the velocity variables' indices (3 V; also the box
+    rows'), the row and column of each barrier coefficient (rows after the box), and the box's
+    per-component bound (3 V)."""
+    n3 = 3 * bar.veh.size
+    eye3 = np.arange(n3)
+    bar_rows = n3 + np.repeat(np.arange(bar.ii.size), 3)
+    bar_cols = ((3 * bar.loc)[:, None] + np.arange(3)).ravel()
+    return eye3, bar_rows, bar_cols, np.repeat(bar.box, 3)
+
+
+def _cbf_hard_qp(
+    bar: _Barriers, vinf: np.ndarray, prm: RivalParams
+) -> tuple[np.ndarray, np.ndarray] | None:
+    """The hard QP, variables v (3 V): rows = box (identity), then one barrier row per pair.
+    ``(v (V, 3), barrier multipliers (K,))``, or None if OSQP fails (e.g. infeasible)."""
+    eye3, bar_rows, bar_cols, box3 = _cbf_layout(bar)
+    n3, nk = eye3.size, bar.ii.size
+    x, y = _osqp(
+        _csc(eye3, eye3, np.ones(n3), (n3, n3)),
+        -vinf[bar.veh].ravel(),
+        _csc(
+            np.concatenate([eye3, bar_rows]),
+            np.concatenate([eye3, bar_cols]),
+            np.concatenate([np.ones(n3), bar.normal.ravel()]),
+            (n3 + nk, n3),
+        ),
+        np.concatenate([-box3, bar.b]),
+        np.concatenate([box3, np.full(nk, np.inf)]),
+        prm,
+    )
+    if x is None:
+        return None
+    return x.reshape(bar.veh.size, 3), y[n3:]
+
+
+def _cbf_relaxed_qp(
+    bar: _Barriers, vinf: np.ndarray, prm: RivalParams
+) -> tuple[np.ndarray, np.ndarray] | None:
+    """The relaxed QP, variables (v, sigma): rows = box, barrier + sigma, sigma >= 0 (L1 weight
+    ``cbf_slack_weight``). ``(v (V, 3), barrier multipliers (K,))``, or None if OSQP fails."""
+    eye3, bar_rows, bar_cols, box3 = _cbf_layout(bar)
+    n3, nk = eye3.size, bar.ii.size
+    slack = np.arange(nk)
+    diag = np.arange(n3 + nk)
+    x, y = _osqp(
+        _csc(diag, diag, np.concatenate([np.ones(n3), np.full(nk, 1e-6)]), (n3 + nk,) * 2),
+        np.concatenate([-vinf[bar.veh].ravel(), np.full(nk, prm.cbf_slack_weight)]),
+        _csc(
+            np.concatenate([eye3, bar_rows, n3 + slack, n3 + nk + slack]),
+            np.concatenate([eye3, bar_cols, n3 + slack, n3 + slack]),
+            np.concatenate([np.ones(n3), bar.normal.ravel(), np.ones(2 * nk)]),
+            (n3 + 2 * nk, n3 + nk),
+        ),
+        np.concatenate([-box3, bar.b, np.zeros(nk)]),
+        np.concatenate([box3, np.full(2 * nk, np.inf)]),
+        prm,
+    )
+    if x is None:
+        return None
+    return x[:n3].reshape(bar.veh.size, 3), y[n3 : n3 + nk]
+
+
+def _cbf_escape(
+    bar: _Barriers, obs_velocity: np.ndarray, m_obs: int
+) -> tuple[np.ndarray, np.ndarray]:
+    """Escape from each vehicle's most critical barrier (smallest ``h / |grad h|``): ``v =
+    clip(v_o + s_i n)``; ``(v (V, 3), multipliers (K,))``, -1 on the escaped rows, 0 elsewhere."""
+    nv, nk = bar.veh.size, bar.ii.size
+    key = np.full((nv, m_obs), np.inf)
+    key[bar.loc, bar.jj] = bar.h / np.maximum(bar.gn, _TINY)
+    crit = key.argmin(axis=1)
+    k_of = np.full((nv, m_obs), -1)
+    k_of[bar.loc, bar.jj] = np.arange(nk)
+    kc = k_of[np.arange(nv), crit]
+    vs = obs_velocity[crit] + bar.box[:, None] * bar.normal[kc]
+    vs = np.clip(vs, -bar.box[:, None], bar.box[:, None])
+    mult = np.zeros(nk)
+    mult[kc] = -1.0
+    return vs, mult
+
+
+def _cbf_solve(
+    bar: _Barriers, vinf: np.ndarray, obs_velocity: np.ndarray, m_obs: int, prm: RivalParams
+) -> tuple[np.ndarray, np.ndarray]:
+    """``(v (V, 3), barrier multipliers (K,))``: the hard QP's solution, else the relaxed QP's,
+    else the escapes."""
+    solved = _cbf_hard_qp(bar, vinf, prm)
+    if solved is None:
+        solved = _cbf_relaxed_qp(bar, vinf, prm)
+    if solved is None:
+        solved = _cbf_escape(bar, obs_velocity, m_obs)
+    return solved
+
+
 def cbf_field(
     p: np.ndarray,
     vi: np.ndarray,
@@ -518,85 +684,14 @@ def cbf_field(
     if m_obs == 0 or n_veh == 0:
         return no_avoidance(p, vi, vinf, m_obs, g.k_h)
     geo = _geometry(p, obstacles, g)
-    incl = geo.sensed | geo.inside
     v = vinf.copy()
     active = np.zeros((n_veh, m_obs), dtype=bool)
-    # Barrier rows of every gated pair, then keep the vehicles whose v_inf violates one of them:
-    # for the others v_inf is the QP's solution (it is inside the box by construction), so they
-    # are left out (exact, and it keeps OSQP's polish from an empty active set).
-    ii, jj = np.nonzero(incl)
-    normal, gn = _unit_normal(geo.grad[ii, jj])
-    h = geo.q[ii, jj] - 1.0
-    box_all = _speed_bounds(vinf, prm)
-    b = np.einsum("kc,kc->k", normal, obstacles.velocity[jj])
-    b -= prm.cbf_alpha * h / np.maximum(gn, _TINY)
-    b = np.minimum(b, np.sqrt(3.0) * box_all[ii] + 1.0)
-    viol = b - np.einsum("kc,kc->k", normal, vinf[ii])
-    unsafe = np.zeros(n_veh, dtype=bool)
-    unsafe[ii[viol > _SAFE_SLACK]] = True
-    veh = np.flatnonzero(unsafe)
-    if veh.size == 0:
+    bar = _cbf_barriers(vinf, obstacles, geo, prm)
+    if bar is None:
         return avoidance_result(v, vi, vinf, active, geo.inside, g.k_h)
-    keep = unsafe[ii]
-    ii, jj, normal, gn, h, b = ii[keep], jj[keep], normal[keep], gn[keep], h[keep], b[keep]
-    loc = np.cumsum(unsafe)[ii] - 1  # local index of each row's vehicle in veh
-    box = box_all[veh]
-    nv, nk = veh.size, ii.size
-    n3 = 3 * nv
-    # Hard QP, variables v (3 nv): rows = box (identity), then one barrier row per pair.
-    eye3 = np.arange(n3)
-    bar_rows = n3 + np.repeat(np.arange(nk), 3)
-    bar_cols = ((3 * loc)[:, None] + np.arange(3)).ravel()
-    q = -vinf[veh].ravel()
-    box3 = np.repeat(box, 3)
-    x, y = _osqp(
-        _csc(eye3, eye3, np.ones(n3), (n3, n3)),
-        q,
-        _csc(
-            np.concatenate([eye3, bar_rows]),
-            np.concatenate([eye3, bar_cols]),
-            np.concatenate([np.ones(n3), normal.ravel()]),
-            (n3 + nk, n3),
-        ),
-        np.concatenate([-box3, b]),
-        np.concatenate([box3, np.full(nk, np.inf)]),
-        prm,
-    )
-    if x is not None:
-        vs, mult = x.reshape(nv, 3), y[n3:]
-    else:
-        # Relaxed QP, variables (v, sigma): rows = box, barrier + sigma, sigma >= 0.
-        slack = np.arange(nk)
-        diag = np.arange(n3 + nk)
-        x, y = _osqp(
-            _csc(diag, diag, np.concatenate([np.ones(n3), np.full(nk, 1e-6)]), (n3 + nk,) * 2),
-            np.concatenate([q, np.full(nk, prm.cbf_slack_weight)]),
-            _csc(
-                np.concatenate([eye3, bar_rows, n3 + slack, n3 + nk + slack]),
-                np.concatenate([eye3, bar_cols, n3 + slack, n3 + slack]),
-                np.concatenate([np.ones(n3), normal.ravel(), np.ones(2 * nk)]),
-                (n3 + 2 * nk, n3 + nk),
-            ),
-            np.concatenate([-box3, b, np.zeros(nk)]),
-            np.concatenate([box3, np.full(2 * nk, np.inf)]),
-            prm,
-        )
-        if x is not None:
-            vs, mult = x[:n3].reshape(nv, 3), y[n3 : n3 + nk]
-        else:
-            # Escape from each vehicle's most critical barrier (smallest h / |grad h|).
-            key = np.full((nv, m_obs), np.inf)
-            key[loc, jj] = h / np.maximum(gn, _TINY)
-            crit = key.argmin(axis=1)
-            k_of = np.full((nv, m_obs), -1)
-            k_of[loc, jj] = np.arange(nk)
-            kc = k_of[np.arange(nv), crit]
-            vs = obstacles.velocity[crit] + box[:, None] * normal[kc]
-            vs = np.clip(vs, -box[:, None], box[:, None])
-            mult = np.zeros(nk)
-            mult[kc] = -1.0
-    v[veh] = vs
-    active[ii, jj] = np.abs(mult) > 1e-8
+    vs, mult = _cbf_solve(bar, vinf, obstacles.velocity, m_obs, prm)
+    v[bar.veh] = vs
+    active[bar.ii, bar.jj] = np.abs(mult) > 1e-8
     return avoidance_result(v, vi, vinf, active, geo.inside, g.k_h)
 
 

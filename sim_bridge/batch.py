@@ -264,6 +264,218 @@ class _PeerShare:
         assert out is not None
         return f_cmd, out.r_d, f_h
 
+    def edge_distances(self, pos: np.ndarray, formation: Formation) -> np.ndarray:
+        """The true distances along the graph's edges (each vehicle's law saw its own)."""
+        e = formation.edges
+        return np.linalg.norm(pos[e[:, 0]] - pos[e[:, 1]], axis=1)
+
+
+class _WholeSwarmLaw:
+    """The law evaluated once per tick over every vehicle's true state (``run_batch``'s
+    default), with the same interface as :class:`_PeerShare`."""
+
+    def __init__(self) -> None:
+        self.state: LawState | None = None
+        self.c: np.ndarray | None = None  # the last tick's distance errors along the edges
+
+    def command(self, t, ref, pos, vel, masses, formation, obstacles, gains, g, dt):
+        """``(f_cmd, r_d, f_h)`` (N, 3) of this tick."""
+        out = formation_command(
+            ref, pos, vel, masses, formation, obstacles, gains, g, self.state, dt
+        )
+        self.state, self.c = out.state, out.c
+        return out.f_cmd, out.r_d, out.f_h
+
+    def edge_distances(self, pos: np.ndarray, formation: Formation) -> np.ndarray:
+        """The distances along the graph's edges the law saw at the last tick."""
+        return self.c + formation.lengths
+
+
+def _peer_share(
+    n: int, period_s: float | None, acceleration: str | None, horizon_s: float
+) -> _PeerShare | None:
+    """The peer sharing ``run_batch``'s arguments ask for (None: none), arguments checked."""
+    if period_s is None:
+        return None
+    if not (np.isfinite(period_s) and period_s > 0.0):
+        raise ValueError(f"peer_period_s must be finite and > 0, got {period_s}")
+    if acceleration is not None and acceleration not in PEER_ACCELERATIONS:
+        raise ValueError(
+            f"peer_acceleration must be None or one of {PEER_ACCELERATIONS}, got {acceleration!r}"
+        )
+    if not (np.isfinite(horizon_s) and horizon_s >= 0.0):
+        raise ValueError(f"peer_horizon_s must be finite and >= 0, got {horizon_s}")
+    return _PeerShare(n, float(period_s), acceleration, horizon_s)
+
+
+def _vehicle_model(sc: Scenario, model: str, yaw0: float) -> _PointMasses | _Quadcopters:
+    """The simulated vehicles of ``model`` ("point_mass" | "quadcopter"), initial yaw ``yaw0``."""
+    if model == "point_mass":
+        return _PointMasses(sc)
+    if model == "quadcopter":
+        return _Quadcopters(sc, yaw0)
+    raise ValueError(f"unknown vehicle model {model!r} (point_mass | quadcopter)")
+
+
+class _Sensing:
+    """What the law sees of the obstacles: their true states (ideal sensing), or the tracks of
+    one obstacle tracker fed, at each sensing instant, the noisy detections of every vehicle."""
+
+    def __init__(self, sc: Scenario, world: ObstacleWorld, rng: np.random.Generator) -> None:
+        self.sc, self.world, self.rng = sc, world, rng
+        self.tracker = None
+        if sc.sensing.kalman_filter:
+            from companion.guidance.tracking import ObstacleTracker, TrackerConfig
+
+            self.tracker = ObstacleTracker(
+                TrackerConfig(measurement_std_m=max(sc.sensing.noise_std_m, 1e-3))
+            )
+        self.period_s = 1.0 / sc.sensing.rate_hz
+        self.next_s = 0.0
+
+    def obstacles(self, t: float, pos: np.ndarray, truth: ObstacleStates) -> ObstacleSet:
+        """The obstacles at ``t`` with the vehicles at ``pos`` (N, 3); ``truth``: their states."""
+        if self.tracker is None:
+            return _obstacle_set(truth)
+        if t + 1e-9 >= self.next_s:
+            self.next_s += self.period_s
+            vs = self.sc.vehicle.sensing
+            dets = sense(
+                self.world,
+                pos,
+                t,
+                self.rng,
+                vs.radius_m,
+                vs.half_height_m,
+                self.sc.sensing.noise_std_m,
+            )
+            for det in dets:
+                if det.ids.size:
+                    self.tracker.update(
+                        t,
+                        det.position_m,
+                        ids=det.ids,
+                        semi_axes=det.semi_axes_m,
+                        rotations=det.rotation,
+                    )
+        return _tracks_to_obstacles(self.tracker.tracks_at(t))
+
+
+def _history(n_rec: int, n: int, m: int, ne: int) -> dict[str, np.ndarray]:
+    """Zeroed time histories of ``n_rec`` samples (N vehicles, M obstacles, ``ne`` edges)."""
+    return {
+        "t": np.zeros(n_rec),
+        "p": np.zeros((n_rec, n, 3)),
+        "v": np.zeros((n_rec, n, 3)),
+        "q": np.zeros((n_rec, n, 4)),
+        "rd": np.zeros((n_rec, n, 3)),
+        "op": np.zeros((n_rec, m, 3)),
+        "cl": np.zeros((n_rec, n, m)),
+        "sep": np.zeros(n_rec),
+        "ed": np.zeros((n_rec, ne)),
+        "rms": np.zeros(n_rec),
+        "fh": np.zeros((n_rec, n)),
+    }
+
+
+class _BatchRun:
+    """One run of :func:`run_batch`: the world, the vehicles, the law and what it sees, and the
+    time histories, advanced one guidance tick at a time by :meth:`step`."""
+
+    def __init__(
+        self,
+        sc: Scenario,
+        model: str,
+        seed: int,
+        record_period_s: float,
+        share: _PeerShare | None,
+    ) -> None:
+        self.sc, self.model = sc, model
+        rng = np.random.default_rng(seed)
+        self.world = ObstacleWorld(sc.obstacles)
+        self.traj = trajectory_from_dict(sc.trajectory)
+        vp = sc.vehicle
+        ref0 = self.traj(0.0)
+        self.vehicles = _vehicle_model(sc, model, float(ref0.yaw))
+        self.contacts = ContactMonitor(self.world, vp.radius_m, 2.0 * vp.arm_length_m)
+        self.contacts.check(0.0, self.vehicles.positions)
+        self.formation = Formation.allocate(sc.slots_local_m, self.vehicles.positions, ref0)
+        self.law: _WholeSwarmLaw | _PeerShare = _WholeSwarmLaw() if share is None else share
+        self.sensing = _Sensing(sc, self.world, rng)
+        self.tick_s = self.vehicles.tick_s
+        self.steps = int(round(sc.duration_s / self.tick_s))
+        self.record_every = max(1, int(round(record_period_s / self.tick_s)))
+        n_rec = self.steps // self.record_every + 1
+        ne = self.formation.edges.shape[0]
+        self.rec = _history(n_rec, sc.n_vehicles, len(self.world), ne)
+        self.k_rec = 0
+
+    def step(self, k: int) -> None:
+        """Tick ``k``: the law's command from the present state (recorded at a record instant),
+        then flown for one tick, except at the last tick."""
+        t = k * self.tick_s
+        ref = self.traj(t)
+        truth = self.world.states(t)
+        pos, vel = self.vehicles.positions, self.vehicles.velocities
+        obstacles = self.sensing.obstacles(t, pos, truth)
+        masses, gains, g = self.vehicles.masses, self.sc.guidance, self.sc.vehicle.gravity_mps2
+        f_cmd, r_d, f_h = self.law.command(
+            t, ref, pos, vel, masses, self.formation, obstacles, gains, g, self.tick_s
+        )
+        if k % self.record_every == 0:
+            self._sample(t, pos, vel, r_d, truth, f_h)
+        if k < self.steps:
+            self.vehicles.apply(f_cmd, float(ref.yaw), self.contacts, t)
+
+    def _sample(
+        self,
+        t: float,
+        pos: np.ndarray,
+        vel: np.ndarray,
+        r_d: np.ndarray,
+        truth: ObstacleStates,
+        f_h: np.ndarray,
+    ) -> None:
+        """One record instant."""
+        rec, k, formation = self.rec, self.k_rec, self.formation
+        rec["t"][k] = t
+        rec["p"][k] = pos
+        rec["v"][k] = vel
+        rec["q"][k] = self.vehicles.attitudes
+        rec["rd"][k] = r_d
+        rec["op"][k] = truth.position_m
+        rec["cl"][k] = self.world.surface_distance(pos, t)
+        rec["sep"][k] = _pairwise_min_distance(pos)
+        rec["ed"][k] = self.law.edge_distances(pos, formation)
+        rec["rms"][k] = formation_rms_error(pos, formation.edges, formation.lengths)
+        rec["fh"][k] = np.linalg.norm(f_h, axis=1)
+        self.k_rec += 1
+
+    def record(self, wall_time_s: float) -> RunRecord:
+        """The run's :class:`RunRecord` (the samples recorded so far)."""
+        rec, k, sc = self.rec, self.k_rec, self.sc
+        return RunRecord(
+            scenario=sc.name,
+            t_s=rec["t"][:k],
+            position_m=rec["p"][:k],
+            velocity_mps=rec["v"][:k],
+            attitude_wxyz=rec["q"][:k],
+            reference_m=rec["rd"][:k],
+            obstacle_position_m=rec["op"][:k],
+            clearance_m=rec["cl"][:k],
+            separation_m=rec["sep"][:k],
+            edge_distance_m=rec["ed"][:k],
+            formation_rms_m=rec["rms"][:k],
+            edges=self.formation.edges,
+            lengths_m=self.formation.lengths,
+            f_h_n=rec["fh"][:k],
+            obstacle_names=[o.name for o in sc.obstacles],
+            vehicle_radius_m=sc.vehicle.radius_m,
+            wall_time_s=wall_time_s,
+            model=self.model,
+            collision_events=self.contacts.collisions,
+        )
+
 
 def run_batch(
     sc: Scenario,
@@ -284,156 +496,23 @@ def run_batch(
     snapshots, extrapolated with ``peer_acceleration`` (None: constant velocity; one of
     :data:`PEER_ACCELERATIONS`) for at most ``peer_horizon_s`` (0: held); see :class:`_PeerShare`.
     """
-    share = None
-    if peer_period_s is not None:
-        if not (np.isfinite(peer_period_s) and peer_period_s > 0.0):
-            raise ValueError(f"peer_period_s must be finite and > 0, got {peer_period_s}")
-        if peer_acceleration is not None and peer_acceleration not in PEER_ACCELERATIONS:
-            raise ValueError(
-                f"peer_acceleration must be None or one of {PEER_ACCELERATIONS}, "
-                f"got {peer_acceleration!r}"
-            )
-        if not (np.isfinite(peer_horizon_s) and peer_horizon_s >= 0.0):
-            raise ValueError(f"peer_horizon_s must be finite and >= 0, got {peer_horizon_s}")
-        share = _PeerShare(sc.n_vehicles, float(peer_period_s), peer_acceleration, peer_horizon_s)
+    share = _peer_share(sc.n_vehicles, peer_period_s, peer_acceleration, peer_horizon_s)
     model = sc.model if model is None else model
-    rng = np.random.default_rng(seed)
-    world = ObstacleWorld(sc.obstacles)
-    traj = trajectory_from_dict(sc.trajectory)
-    gains = sc.guidance
-    vp = sc.vehicle
-    ref0 = traj(0.0)
-    if model == "point_mass":
-        vehicles: _PointMasses | _Quadcopters = _PointMasses(sc)
-    elif model == "quadcopter":
-        vehicles = _Quadcopters(sc, float(ref0.yaw))
-    else:
-        raise ValueError(f"unknown vehicle model {model!r} (point_mass | quadcopter)")
-    masses = vehicles.masses
-    contacts = ContactMonitor(world, vp.radius_m, 2.0 * vp.arm_length_m)
-    contacts.check(0.0, vehicles.positions)
-    formation = Formation.allocate(sc.slots_local_m, vehicles.positions, ref0)
-    law_state = None
-
-    tracker = None
-    if sc.sensing.kalman_filter:
-        from companion.guidance.tracking import ObstacleTracker, TrackerConfig
-
-        tracker = ObstacleTracker(
-            TrackerConfig(measurement_std_m=max(sc.sensing.noise_std_m, 1e-3))
-        )
-    sense_period = 1.0 / sc.sensing.rate_hz
-    next_sense = 0.0
-
-    tick = vehicles.tick_s
-    steps = int(round(sc.duration_s / tick))
-    record_every = max(1, int(round(record_period_s / tick)))
-    n_rec = steps // record_every + 1
-    n, m, ne = sc.n_vehicles, len(world), formation.edges.shape[0]
-    rec = {
-        "t": np.zeros(n_rec),
-        "p": np.zeros((n_rec, n, 3)),
-        "v": np.zeros((n_rec, n, 3)),
-        "q": np.zeros((n_rec, n, 4)),
-        "rd": np.zeros((n_rec, n, 3)),
-        "op": np.zeros((n_rec, m, 3)),
-        "cl": np.zeros((n_rec, n, m)),
-        "sep": np.zeros(n_rec),
-        "ed": np.zeros((n_rec, ne)),
-        "rms": np.zeros(n_rec),
-        "fh": np.zeros((n_rec, n)),
-    }
+    run = _BatchRun(sc, model, seed, record_period_s, share)
     t0 = time.perf_counter()
     last_print = t0
-    k_rec = 0
-    for k in range(steps + 1):
-        t = k * tick
-        ref = traj(t)
-        truth = world.states(t)
-        pos, vel = vehicles.positions, vehicles.velocities
-        if tracker is not None:
-            if t + 1e-9 >= next_sense:
-                next_sense += sense_period
-                dets = sense(
-                    world,
-                    pos,
-                    t,
-                    rng,
-                    vp.sensing.radius_m,
-                    vp.sensing.half_height_m,
-                    sc.sensing.noise_std_m,
-                )
-                for det in dets:
-                    if det.ids.size:
-                        tracker.update(
-                            t,
-                            det.position_m,
-                            ids=det.ids,
-                            semi_axes=det.semi_axes_m,
-                            rotations=det.rotation,
-                        )
-            obstacles = _tracks_to_obstacles(tracker.tracks_at(t))
-        else:
-            obstacles = _obstacle_set(truth)
-        if share is None:
-            out = formation_command(
-                ref, pos, vel, masses, formation, obstacles, gains, vp.gravity_mps2, law_state, tick
-            )
-            law_state = out.state
-            f_cmd, r_d, f_h = out.f_cmd, out.r_d, out.f_h
-        else:
-            f_cmd, r_d, f_h = share.command(
-                t, ref, pos, vel, masses, formation, obstacles, gains, vp.gravity_mps2, tick
-            )
-        if k % record_every == 0:
-            rec["t"][k_rec] = t
-            rec["p"][k_rec] = pos
-            rec["v"][k_rec] = vel
-            rec["q"][k_rec] = vehicles.attitudes
-            rec["rd"][k_rec] = r_d
-            rec["op"][k_rec] = truth.position_m
-            rec["cl"][k_rec] = world.surface_distance(pos, t)
-            rec["sep"][k_rec] = _pairwise_min_distance(pos)
-            if share is None:
-                rec["ed"][k_rec] = out.c + formation.lengths
-            else:  # the true distances (each vehicle's law saw its own)
-                e = formation.edges
-                rec["ed"][k_rec] = np.linalg.norm(pos[e[:, 0]] - pos[e[:, 1]], axis=1)
-            rec["rms"][k_rec] = formation_rms_error(pos, formation.edges, formation.lengths)
-            rec["fh"][k_rec] = np.linalg.norm(f_h, axis=1)
-            k_rec += 1
-        if k == steps:
-            break
-        vehicles.apply(f_cmd, float(ref.yaw), contacts, t)
-        if progress and time.perf_counter() - last_print > 0.5:
+    for k in range(run.steps + 1):
+        run.step(k)
+        if k < run.steps and progress and time.perf_counter() - last_print > 0.5:
             last_print = time.perf_counter()
+            t = k * run.tick_s
             sys.stderr.write(f"\r  {sc.name} ({model}): t = {t:6.1f} / {sc.duration_s:.0f} s")
             sys.stderr.flush()
     if progress:
         sys.stderr.write(
             f"\r  {sc.name} ({model}): t = {sc.duration_s:6.1f} / {sc.duration_s:.0f} s done\n"
         )
-    return RunRecord(
-        scenario=sc.name,
-        t_s=rec["t"][:k_rec],
-        position_m=rec["p"][:k_rec],
-        velocity_mps=rec["v"][:k_rec],
-        attitude_wxyz=rec["q"][:k_rec],
-        reference_m=rec["rd"][:k_rec],
-        obstacle_position_m=rec["op"][:k_rec],
-        clearance_m=rec["cl"][:k_rec],
-        separation_m=rec["sep"][:k_rec],
-        edge_distance_m=rec["ed"][:k_rec],
-        formation_rms_m=rec["rms"][:k_rec],
-        edges=formation.edges,
-        lengths_m=formation.lengths,
-        f_h_n=rec["fh"][:k_rec],
-        obstacle_names=[o.name for o in sc.obstacles],
-        vehicle_radius_m=vp.radius_m,
-        wall_time_s=time.perf_counter() - t0,
-        model=model,
-        collision_events=contacts.collisions,
-    )
+    return run.record(time.perf_counter() - t0)
 
 
 def run_point_mass(sc: Scenario, seed: int = 0, progress: bool = False) -> RunRecord:

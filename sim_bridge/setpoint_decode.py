@@ -79,6 +79,131 @@ def _yaw_of(q: np.ndarray) -> float:
     return math.atan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
 
 
+def _frame_supported(frame: int, px4: bool) -> bool:
+    """PX4 reads LOCAL_NED and BODY_NED; ArduPilot also the two offset frames."""
+    if px4:
+        return frame in (FRAME_LOCAL_NED, FRAME_BODY_NED)
+    return frame in (
+        FRAME_LOCAL_NED,
+        FRAME_LOCAL_OFFSET_NED,
+        FRAME_BODY_NED,
+        FRAME_BODY_OFFSET_NED,
+    )
+
+
+def _axes_used(m: int, px4: bool, body: bool) -> tuple[list[bool], list[bool], list[bool]]:
+    """Per axis (x, y, z): whether the type mask ``m`` uses position, velocity and acceleration,
+    as the flavour reads it (PX4 body frame: no position, velocity and acceleration whole or not at
+    all; ArduPilot: each of the three whole or not at all)."""
+    use_p = [not m & TM_X, not m & TM_Y, not m & TM_Z]
+    use_v = [not m & TM_VX, not m & TM_VY, not m & TM_VZ]
+    use_a = [not m & TM_AX, not m & TM_AY, not m & TM_AZ]
+    if px4:
+        if body:
+            return [False] * 3, [all(use_v)] * 3, [all(use_a)] * 3
+        return use_p, use_v, use_a
+    return [all(use_p)] * 3, [all(use_v)] * 3, [all(use_a)] * 3
+
+
+def _px4_body_to_ned(
+    quat_enu_flu: np.ndarray,
+    use_v: list[bool],
+    use_a: list[bool],
+    v_ned: np.ndarray,
+    a_ned: np.ndarray,
+) -> tuple[np.ndarray, np.ndarray]:
+    """PX4's BODY_NED: velocity and acceleration (FRD) rotated to NED by the full attitude."""
+    r_ned_frd = frames.M_ENU_NED @ _rot(quat_enu_flu) @ frames.F_FRD_FLU
+    return r_ned_frd @ np.where(use_v, v_ned, 0.0), r_ned_frd @ np.where(use_a, a_ned, 0.0)
+
+
+def _ardupilot_to_local_ned(
+    frame: int,
+    body: bool,
+    yaw_enu_now: float,
+    p_ned: np.ndarray,
+    v_ned: np.ndarray,
+    a_ned: np.ndarray,
+    position_enu: np.ndarray,
+    origin_enu: np.ndarray,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """ArduPilot's frames to LOCAL_NED: body frames rotated by the current yaw only, offset frames
+    shifted by the current position."""
+    if body:  # rotate by yaw only (ArduPilot rotate_body_frame_to_NE)
+        psi = float(frames.yaw_enu_to_ned(yaw_enu_now))
+        c, s = math.cos(psi), math.sin(psi)
+        rz = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+        p_ned, v_ned, a_ned = rz @ p_ned, rz @ v_ned, rz @ a_ned
+    if frame != FRAME_LOCAL_NED:  # offsets from the current position
+        p_ned = p_ned + frames.enu_to_ned(position_enu - origin_enu)
+    return p_ned, v_ned, a_ned
+
+
+def _mask_problem(m: int, use_p: list[bool], use_v: list[bool], use_a: list[bool]) -> str:
+    """Why the used fields make no setpoint the simulator can fly ("" when they do)."""
+    if not (any(use_p) or any(use_v) or any(use_a)):
+        return "no_setpoint"
+    if any(use_a) and m & TM_FORCE:
+        return "force_not_supported"
+    if use_p[0] != use_p[1] or use_v[0] != use_v[1] or use_a[0] != use_a[1]:
+        return "unsupported_type_mask"
+    return ""
+
+
+def _trajectory_values(
+    use_p: list[bool],
+    use_v: list[bool],
+    use_a: list[bool],
+    p_ned: np.ndarray,
+    v_ned: np.ndarray,
+    a_ned: np.ndarray,
+    origin_enu: np.ndarray,
+) -> tuple[int, np.ndarray]:
+    """``(mask, values)`` of the used position, velocity and acceleration, in ENU (position from
+    the vehicle's local origin ``origin_enu``); the other values NaN."""
+    mask = 0
+    v = np.full(SP_DIM, np.nan)
+    # NED (x north, y east, z down) -> ENU (east, north, up), component-wise
+    if use_p[0]:
+        mask |= M_POS_XY
+        v[SV_POS] = origin_enu[0] + p_ned[1]
+        v[SV_POS + 1] = origin_enu[1] + p_ned[0]
+    if use_p[2]:
+        mask |= M_POS_Z
+        v[SV_POS + 2] = origin_enu[2] - p_ned[2]
+    if use_v[0]:
+        mask |= M_VEL_XY
+        v[SV_VEL], v[SV_VEL + 1] = v_ned[1], v_ned[0]
+    if use_v[2]:
+        mask |= M_VEL_Z
+        v[SV_VEL + 2] = -v_ned[2]
+    if use_a[0]:
+        mask |= M_ACC_XY
+        v[SV_ACC], v[SV_ACC + 1] = a_ned[1], a_ned[0]
+    if use_a[2]:
+        mask |= M_ACC_Z
+        v[SV_ACC + 2] = -a_ned[2]
+    return mask, v
+
+
+def _yaw_values(
+    m: int, yaw: float, yaw_rate: float, relative_to_enu: float | None, v: np.ndarray
+) -> int:
+    """Write the used yaw (NED, rad) and yaw rate (rad/s) into ``v`` as ENU; their mask bits.
+    ``relative_to_enu``: the current ENU yaw that a relative yaw is from (None: yaw absolute)."""
+    mask = 0
+    if not m & TM_YAW:
+        mask |= M_YAW
+        y = float(yaw)
+        if relative_to_enu is not None:  # ArduPilot: relative in body frames
+            y += float(frames.yaw_enu_to_ned(relative_to_enu))
+        v[SV_YAW] = float(frames.yaw_ned_to_enu(y)) if math.isfinite(y) else y
+    if not m & TM_YAW_RATE:
+        mask |= M_YAW_RATE
+        v[SV_YAW_RATE] = -float(yaw_rate)
+    return mask
+
+
 def position_target_to_setpoint(
     frame: int,
     type_mask: int,
@@ -114,86 +239,25 @@ def position_target_to_setpoint(
     """
     m = int(type_mask)
     px4 = flavour == "px4"
-    if px4:
-        if frame not in (FRAME_LOCAL_NED, FRAME_BODY_NED):
-            return None, "unsupported_frame"
-    elif frame not in (
-        FRAME_LOCAL_NED,
-        FRAME_LOCAL_OFFSET_NED,
-        FRAME_BODY_NED,
-        FRAME_BODY_OFFSET_NED,
-    ):
+    if not _frame_supported(frame, px4):
         return None, "unsupported_frame"
-
-    use_p = [not m & TM_X, not m & TM_Y, not m & TM_Z]
-    use_v = [not m & TM_VX, not m & TM_VY, not m & TM_VZ]
-    use_a = [not m & TM_AX, not m & TM_AY, not m & TM_AZ]
     body = frame in (FRAME_BODY_NED, FRAME_BODY_OFFSET_NED)
-    p_ned = np.array(pos, dtype=float)
-    v_ned = np.array(vel, dtype=float)
-    a_ned = np.array(acc, dtype=float)
+    use_p, use_v, use_a = _axes_used(m, px4, body)
+    p_ned, v_ned, a_ned = (np.array(x, dtype=float) for x in (pos, vel, acc))
     yaw_enu_now = _yaw_of(quat_enu_flu)
-
-    if px4:
-        if body:
-            use_p = [False] * 3
-            use_v = [all(use_v)] * 3
-            use_a = [all(use_a)] * 3
-            r_ned_frd = frames.M_ENU_NED @ _rot(quat_enu_flu) @ frames.F_FRD_FLU
-            v_ned = r_ned_frd @ np.where(use_v, v_ned, 0.0)
-            a_ned = r_ned_frd @ np.where(use_a, a_ned, 0.0)
-    else:
-        use_p = [all(use_p)] * 3
-        use_v = [all(use_v)] * 3
-        use_a = [all(use_a)] * 3
+    if px4 and body:
+        v_ned, a_ned = _px4_body_to_ned(quat_enu_flu, use_v, use_a, v_ned, a_ned)
+    elif not px4:
         if use_p[0] and use_a[0] and not use_v[0]:
             return None, "unsupported_type_mask"
-        if body:  # rotate by yaw only (ArduPilot rotate_body_frame_to_NE)
-            psi = float(frames.yaw_enu_to_ned(yaw_enu_now))
-            c, s = math.cos(psi), math.sin(psi)
-            rz = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
-            p_ned, v_ned, a_ned = rz @ p_ned, rz @ v_ned, rz @ a_ned
-        if frame != FRAME_LOCAL_NED:  # offsets from the current position
-            p_ned = p_ned + frames.enu_to_ned(position_enu - origin_enu)
-
-    if not (any(use_p) or any(use_v) or any(use_a)):
-        return None, "no_setpoint"
-    if any(use_a) and m & TM_FORCE:
-        return None, "force_not_supported"
-    if use_p[0] != use_p[1] or use_v[0] != use_v[1] or use_a[0] != use_a[1]:
-        return None, "unsupported_type_mask"
-
-    mask = 0
-    v = np.full(SP_DIM, np.nan)
-    # NED (x north, y east, z down) -> ENU (east, north, up), component-wise
-    if use_p[0]:
-        mask |= M_POS_XY
-        v[SV_POS] = origin_enu[0] + p_ned[1]
-        v[SV_POS + 1] = origin_enu[1] + p_ned[0]
-    if use_p[2]:
-        mask |= M_POS_Z
-        v[SV_POS + 2] = origin_enu[2] - p_ned[2]
-    if use_v[0]:
-        mask |= M_VEL_XY
-        v[SV_VEL], v[SV_VEL + 1] = v_ned[1], v_ned[0]
-    if use_v[2]:
-        mask |= M_VEL_Z
-        v[SV_VEL + 2] = -v_ned[2]
-    if use_a[0]:
-        mask |= M_ACC_XY
-        v[SV_ACC], v[SV_ACC + 1] = a_ned[1], a_ned[0]
-    if use_a[2]:
-        mask |= M_ACC_Z
-        v[SV_ACC + 2] = -a_ned[2]
-    if not m & TM_YAW:
-        mask |= M_YAW
-        y = float(yaw)
-        if not px4 and body:
-            y += float(frames.yaw_enu_to_ned(yaw_enu_now))  # ArduPilot: relative in body frames
-        v[SV_YAW] = float(frames.yaw_ned_to_enu(y)) if math.isfinite(y) else y
-    if not m & TM_YAW_RATE:
-        mask |= M_YAW_RATE
-        v[SV_YAW_RATE] = -float(yaw_rate)
+        p_ned, v_ned, a_ned = _ardupilot_to_local_ned(
+            frame, body, yaw_enu_now, p_ned, v_ned, a_ned, position_enu, origin_enu
+        )
+    problem = _mask_problem(m, use_p, use_v, use_a)
+    if problem:
+        return None, problem
+    mask, v = _trajectory_values(use_p, use_v, use_a, p_ned, v_ned, a_ned, origin_enu)
+    mask |= _yaw_values(m, yaw, yaw_rate, None if px4 or not body else yaw_enu_now, v)
     return ControllerSetpoint(KIND_TRAJECTORY, mask, v), ""
 
 
