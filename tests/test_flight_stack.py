@@ -11,6 +11,7 @@ import pytest
 
 from companion.config import load_vehicle
 from sim_bridge.dynamics import IX_MOTOR, quat_from_euler
+from sim_bridge.flight_reference import step_many_reference
 from sim_bridge.flight_stack import (
     C_SAT,
     M_ACC_XY,
@@ -22,7 +23,6 @@ from sim_bridge.flight_stack import (
     Gains,
     Swarm,
     gains_from_params,
-    step_many_reference,
 )
 from sim_bridge.params import SimParams
 
