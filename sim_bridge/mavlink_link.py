@@ -1,9 +1,14 @@
 """MAVLink 2 endpoints of the simulated vehicles, as PX4 SITL (or ArduCopter SITL) presents them.
 
-Here: the endpoints (commands, parameters, dispatch) and their links (UDP, TCP). Beside it:
-:mod:`sim_bridge.mavlink_framing` (robust framing and bad-input accounting),
-:mod:`sim_bridge.telemetry` (the telemetry snapshot and the per-message encoders) and
-:mod:`sim_bridge.setpoint_decode` (setpoint messages to the flight stack's setpoints).
+Here: the endpoints (links, dispatch, signing, the simple messages). Beside it, mixed into
+:class:`VehicleEndpoint`: :mod:`sim_bridge.mavlink_commands` (COMMAND_LONG / COMMAND_INT, SET_MODE
+and their acks), :mod:`sim_bridge.mavlink_params` (the PARAM_* protocol),
+:mod:`sim_bridge.mavlink_setpoints` (setpoint messages to the commander); and
+:mod:`sim_bridge.mavlink_transport` (the links: UDP, TCP), :mod:`sim_bridge.mavlink_streams`
+(stream rates and each link's stream schedule), :mod:`sim_bridge.mavlink_framing` (robust
+framing and bad-input accounting), :mod:`sim_bridge.telemetry` (the telemetry snapshot and the
+per-message encoders) and :mod:`sim_bridge.setpoint_decode` (setpoint messages to the flight
+stack's setpoints). The names of these modules that other code uses import from here as well.
 
 One :class:`VehicleEndpoint` per vehicle (system id ``index + 1``, component 1) is the handler
 shared by all of that vehicle's links; each link is its own MAVLink channel (own sequence
@@ -52,16 +57,12 @@ STATUSTEXT and the log). Setpoints that fail are dropped; the vehicle keeps its 
 
 from __future__ import annotations
 
-import errno
 import logging
-import math
 import os
 import socket
-import struct
 import time
 from collections import Counter
 from collections.abc import Callable
-from dataclasses import dataclass
 from typing import Any, Protocol
 
 import numpy as np
@@ -70,170 +71,136 @@ os.environ.setdefault("MAVLINK20", "1")  # for any mavutil import after us: MAVL
 
 from pymavlink.dialects.v20 import common as mavlink2  # noqa: E402  (after MAVLINK20)
 
-from companion.mavconst import (  # noqa: E402
-    px4_main_sub,
+from companion.mavsign import UNSIGNED_OK, Verifier  # noqa: E402
+from sim_bridge.commander import Commander  # noqa: E402
+from sim_bridge.mavlink_commands import (  # noqa: E402
+    ARM_FORCE_MAGIC,
+    CAP_COMMAND_INT,
+    CAP_MAVLINK2,
+    CAP_MISSION_INT,
+    CAP_PARAM_ENCODE_BYTEWISE,
+    CAP_PARAM_ENCODE_C_CAST,
+    CAP_PARAM_FLOAT,
+    CAP_SET_ATTITUDE_TARGET,
+    CAP_SET_POSITION_TARGET_LOCAL_NED,
+    CAPABILITIES_COMMON,
+    CMD_COMPONENT_ARM_DISARM,
+    CMD_DO_SET_MODE,
+    CMD_GET_HOME_POSITION,
+    CMD_GET_MESSAGE_INTERVAL,
+    CMD_INJECT_FAILURE,
+    CMD_NAV_LAND,
+    CMD_NAV_RETURN_TO_LAUNCH,
+    CMD_NAV_TAKEOFF,
+    CMD_REQUEST_AUTOPILOT_CAPABILITIES,
+    CMD_REQUEST_MESSAGE,
+    CMD_REQUEST_PROTOCOL_VERSION,
+    CMD_SET_MESSAGE_INTERVAL,
+    FLIGHT_SW_VERSION,
+    CommandHandlers,
+    _Cmd,
 )
-from companion.mavparam import decode_param_value, encode_param_value  # noqa: E402
-from companion.mavsign import (  # noqa: E402
-    UNSIGNED_OK,
-    Verifier,
-    configure_sender,
-    keep_timestamp,
+from sim_bridge.mavlink_framing import FrameScanner  # noqa: E402
+from sim_bridge.mavlink_params import ParamProtocol  # noqa: E402
+from sim_bridge.mavlink_setpoints import (  # noqa: E402
+    GUID_OPTIONS_THRUST_AS_THRUST,
+    SetpointHandlers,
 )
-from sim_bridge.commander import AckResult, Commander, FailureType, FailureUnit  # noqa: E402
-from sim_bridge.flight_stack import (  # noqa: E402
-    ControllerSetpoint,
+from sim_bridge.mavlink_streams import PARAM_LIST_BURST, STREAM_IDS, STREAM_RATES_HZ  # noqa: E402
+from sim_bridge.mavlink_transport import (  # noqa: E402
+    SEVERITY_CRITICAL,
+    SEVERITY_INFO,
+    SEVERITY_WARNING,
+    STATUSTEXT_PERIOD_S,
+    TCP_BACKLOG_MAX,
+    UDP_PAYLOAD_MAX,
+    Link,
+    TcpLink,
+    TcpListener,
+    UdpLink,
 )
-from sim_bridge.mavlink_framing import (  # noqa: E402
-    FrameScanner,
-)
-from sim_bridge.params import ParamError, ParamType, SimParams  # noqa: E402
+from sim_bridge.params import SimParams  # noqa: E402
 from sim_bridge.setpoint_decode import (  # noqa: E402
     attitude_target_to_setpoint,
     position_target_to_setpoint,
-    setpoint_reject_reason,
 )
 from sim_bridge.telemetry import (  # noqa: E402
-    ENCODERS,
-    I_HOME_ALT_MM,
-    ID_ALTITUDE,
     ID_ATTITUDE,
-    ID_ATTITUDE_QUATERNION,
     ID_AUTOPILOT_VERSION,
     ID_BATTERY_STATUS,
     ID_EXTENDED_SYS_STATE,
-    ID_GLOBAL_POSITION_INT,
-    ID_GPS_GLOBAL_ORIGIN,
-    ID_GPS_RAW_INT,
     ID_HEARTBEAT,
     ID_HOME_POSITION,
     ID_LOCAL_POSITION_NED,
     ID_PROTOCOL_VERSION,
     ID_SYS_STATUS,
-    ID_SYSTEM_TIME,
-    ID_VFR_HUD,
     TelemetrySnapshot,
-    _raw_frame,
 )
+
+# With the names of the modules beside it that other code imports from here.
+__all__ = [
+    "ARM_FORCE_MAGIC",
+    "CAPABILITIES_COMMON",
+    "CAP_COMMAND_INT",
+    "CAP_MAVLINK2",
+    "CAP_MISSION_INT",
+    "CAP_PARAM_ENCODE_BYTEWISE",
+    "CAP_PARAM_ENCODE_C_CAST",
+    "CAP_PARAM_FLOAT",
+    "CAP_SET_ATTITUDE_TARGET",
+    "CAP_SET_POSITION_TARGET_LOCAL_NED",
+    "CMD_COMPONENT_ARM_DISARM",
+    "CMD_DO_SET_MODE",
+    "CMD_GET_HOME_POSITION",
+    "CMD_GET_MESSAGE_INTERVAL",
+    "CMD_INJECT_FAILURE",
+    "CMD_NAV_LAND",
+    "CMD_NAV_RETURN_TO_LAUNCH",
+    "CMD_NAV_TAKEOFF",
+    "CMD_REQUEST_AUTOPILOT_CAPABILITIES",
+    "CMD_REQUEST_MESSAGE",
+    "CMD_REQUEST_PROTOCOL_VERSION",
+    "CMD_SET_MESSAGE_INTERVAL",
+    "COMPONENT_ID",
+    "FLIGHT_SW_VERSION",
+    "FrameScanner",
+    "GCS_BROADCAST",
+    "GUID_OPTIONS_THRUST_AS_THRUST",
+    "ID_ATTITUDE",
+    "ID_AUTOPILOT_VERSION",
+    "ID_BATTERY_STATUS",
+    "ID_EXTENDED_SYS_STATE",
+    "ID_HEARTBEAT",
+    "ID_HOME_POSITION",
+    "ID_LOCAL_POSITION_NED",
+    "ID_PROTOCOL_VERSION",
+    "ID_SYS_STATUS",
+    "Link",
+    "MAV",
+    "PARAM_LIST_BURST",
+    "SEVERITY_CRITICAL",
+    "SEVERITY_INFO",
+    "SEVERITY_WARNING",
+    "STATUSTEXT_PERIOD_S",
+    "STREAM_IDS",
+    "STREAM_RATES_HZ",
+    "TCP_BACKLOG_MAX",
+    "TcpLink",
+    "TcpListener",
+    "TelemetrySnapshot",
+    "UDP_PAYLOAD_MAX",
+    "UdpLink",
+    "VehicleEndpoint",
+    "VehicleSim",
+    "attitude_target_to_setpoint",
+    "position_target_to_setpoint",
+]
 
 log = logging.getLogger(__name__)
 
 MAV = mavlink2
 COMPONENT_ID = 1  # MAV_COMP_ID_AUTOPILOT1
 GCS_BROADCAST = 0
-
-# --- commands ----------------------------------------------------------------------------
-CMD_NAV_RETURN_TO_LAUNCH = 20
-CMD_NAV_LAND = 21
-CMD_NAV_TAKEOFF = 22
-CMD_DO_SET_MODE = 176
-CMD_COMPONENT_ARM_DISARM = 400
-CMD_GET_HOME_POSITION = 410
-CMD_GET_MESSAGE_INTERVAL = 510
-CMD_SET_MESSAGE_INTERVAL = 511
-CMD_REQUEST_MESSAGE = 512
-CMD_REQUEST_PROTOCOL_VERSION = 519
-CMD_REQUEST_AUTOPILOT_CAPABILITIES = 520
-CMD_INJECT_FAILURE = 420
-ARM_FORCE_MAGIC = 21196
-
-# --- AUTOPILOT_VERSION capabilities (MAV_PROTOCOL_CAPABILITY) ------------------------------
-CAP_PARAM_FLOAT = 2
-CAP_MISSION_INT = 4
-CAP_COMMAND_INT = 8
-CAP_PARAM_ENCODE_BYTEWISE = 16
-CAP_SET_ATTITUDE_TARGET = 64
-CAP_SET_POSITION_TARGET_LOCAL_NED = 128
-CAP_MAVLINK2 = 8192
-CAP_PARAM_ENCODE_C_CAST = 131072
-CAPABILITIES_COMMON = (
-    CAP_PARAM_FLOAT
-    | CAP_MISSION_INT
-    | CAP_COMMAND_INT
-    | CAP_SET_ATTITUDE_TARGET
-    | CAP_SET_POSITION_TARGET_LOCAL_NED
-    | CAP_MAVLINK2
-)
-#: PX4 v1.14.0 release as PX4 encodes it (major << 24 | minor << 16 | patch << 8 | 255);
-#: ArduCopter 4.5.0 official.
-FLIGHT_SW_VERSION = {
-    "px4": (1 << 24) | (14 << 16) | (0 << 8) | 255,
-    "ardupilot": (4 << 24) | (5 << 16) | (0 << 8) | 255,
-}
-
-
-SEVERITY_CRITICAL = 2
-#: ArduPilot GUID_OPTIONS bit 3: SET_ATTITUDE_TARGET thrust is thrust, not a climb rate.
-GUID_OPTIONS_THRUST_AS_THRUST = 8
-SEVERITY_WARNING = 4
-SEVERITY_INFO = 6
-
-#: Default stream rates (Hz) per link mode: PX4 ``configure_streams_to_default`` for
-#: ``MAVLINK_MODE_ONBOARD`` (API link) and ``MAVLINK_MODE_NORMAL`` (GCS link), restricted to the
-#: messages the simulator produces. GPS_RAW_INT: PX4 onboard sends every GPS update (5 Hz
-#: here). ATTITUDE at PX4's 100 Hz (the simulator's loop keeps the average rate; lower it with
-#: the server's ``--stream ATTITUDE=50`` to save CPU). At most one message per stream per chunk.
-STREAM_RATES_HZ: dict[str, dict[int, float]] = {
-    "onboard": {
-        ID_HEARTBEAT: 1.0,
-        ID_SYS_STATUS: 5.0,
-        ID_SYSTEM_TIME: 1.0,
-        ID_ATTITUDE: 100.0,
-        ID_ATTITUDE_QUATERNION: 50.0,
-        ID_LOCAL_POSITION_NED: 30.0,
-        ID_GLOBAL_POSITION_INT: 50.0,
-        ID_EXTENDED_SYS_STATE: 5.0,
-        ID_HOME_POSITION: 0.5,
-        ID_BATTERY_STATUS: 0.5,
-        ID_GPS_RAW_INT: 5.0,
-        ID_VFR_HUD: 10.0,
-        ID_ALTITUDE: 10.0,
-        ID_GPS_GLOBAL_ORIGIN: 1.0,
-    },
-    "normal": {
-        ID_HEARTBEAT: 1.0,
-        ID_SYS_STATUS: 1.0,
-        ID_SYSTEM_TIME: 1.0,
-        ID_ATTITUDE: 15.0,
-        ID_ATTITUDE_QUATERNION: 10.0,
-        ID_LOCAL_POSITION_NED: 1.0,
-        ID_GLOBAL_POSITION_INT: 5.0,
-        ID_EXTENDED_SYS_STATE: 1.0,
-        ID_HOME_POSITION: 0.5,
-        ID_BATTERY_STATUS: 0.5,
-        ID_GPS_RAW_INT: 1.0,
-        ID_VFR_HUD: 4.0,
-        ID_ALTITUDE: 1.0,
-        ID_GPS_GLOBAL_ORIGIN: 1.0,
-    },
-}
-
-#: Streamable messages by name (for stream-rate options).
-STREAM_IDS: dict[str, int] = {
-    "HEARTBEAT": ID_HEARTBEAT,
-    "SYS_STATUS": ID_SYS_STATUS,
-    "SYSTEM_TIME": ID_SYSTEM_TIME,
-    "ATTITUDE": ID_ATTITUDE,
-    "ATTITUDE_QUATERNION": ID_ATTITUDE_QUATERNION,
-    "LOCAL_POSITION_NED": ID_LOCAL_POSITION_NED,
-    "GLOBAL_POSITION_INT": ID_GLOBAL_POSITION_INT,
-    "EXTENDED_SYS_STATE": ID_EXTENDED_SYS_STATE,
-    "HOME_POSITION": ID_HOME_POSITION,
-    "BATTERY_STATUS": ID_BATTERY_STATUS,
-    "GPS_RAW_INT": ID_GPS_RAW_INT,
-    "VFR_HUD": ID_VFR_HUD,
-    "ALTITUDE": ID_ALTITUDE,
-    "GPS_GLOBAL_ORIGIN": ID_GPS_GLOBAL_ORIGIN,
-}
-
-#: Largest UDP payload the links send (several MAVLink frames per datagram up to this).
-UDP_PAYLOAD_MAX = 1400
-#: PARAM_VALUE messages sent per chunk while answering PARAM_REQUEST_LIST.
-PARAM_LIST_BURST = 8
-#: Unsent TCP bytes kept per client before dropping (a client that stopped reading).
-TCP_BACKLOG_MAX = 512 * 1024
-#: A STATUSTEXT about the same rejection reason at most this often per link, s (sim time).
-STATUSTEXT_PERIOD_S = 1.0
 
 
 # ==========================================================================================
@@ -259,15 +226,7 @@ class VehicleSim(Protocol):
         ...
 
 
-@dataclass
-class _Stream:
-    msg_id: int
-    default_interval_s: float  # 0: not streamed by default
-    interval_s: float  # 0: disabled
-    next_due: float = 0.0
-
-
-class VehicleEndpoint:
+class VehicleEndpoint(CommandHandlers, ParamProtocol, SetpointHandlers):
     """All of one vehicle's MAVLink: the handler its links share (see the module docstring).
 
     ``commander`` and ``params`` belong to the vehicle; ``sim`` gives the time, the telemetry
@@ -457,17 +416,6 @@ class VehicleEndpoint:
         link.stats["rx_heartbeats"] += 1
         self.commander.on_heartbeat(self.sim.now_s(), msg.get_srcSystem(), msg.type)
 
-    @staticmethod
-    def _is_inject_failure(msg: Any) -> bool:
-        return (
-            msg.get_msgId()
-            in (
-                MAV.MAVLINK_MSG_ID_COMMAND_LONG,
-                MAV.MAVLINK_MSG_ID_COMMAND_INT,
-            )
-            and getattr(msg, "command", None) == CMD_INJECT_FAILURE
-        )
-
     def _on_timesync(self, link: Link, msg: Any) -> None:
         if msg.tc1 == 0:  # a request: answer with our time, echo theirs
             link.send(link.mav.timesync_encode(int(self.sim.now_s() * 1e9), msg.ts1))
@@ -527,659 +475,3 @@ class VehicleEndpoint:
                 msg.mission_type,
             )
         )
-
-    # --- commands ------------------------------------------------------------------------
-    def _on_command_long(self, link: Link, msg: Any) -> None:
-        cmd = _Cmd(
-            msg.command,
-            msg.param1,
-            msg.param2,
-            msg.param3,
-            msg.param4,
-            msg.param5,
-            msg.param6,
-            msg.param7,
-            None,
-        )
-        self._command(link, msg, cmd)
-
-    def _on_command_int(self, link: Link, msg: Any) -> None:
-        cmd = _Cmd(
-            msg.command,
-            msg.param1,
-            msg.param2,
-            msg.param3,
-            msg.param4,
-            msg.x * 1e-7,
-            msg.y * 1e-7,
-            float(msg.z),
-            msg.frame,
-        )
-        self._command(link, msg, cmd)
-
-    def _command(self, link: Link, msg: Any, cmd: _Cmd) -> None:
-        if msg.target_system not in (0, self.sysid):
-            link.reject("wrong_target")  # another vehicle's command: no effect, no ack
-            return
-        if msg.target_component not in (0, self.compid):
-            self._ack(link, msg, cmd.command, MAV.MAV_RESULT_FAILED)  # PX4: target not ok
-            link.reject("wrong_component")
-            return
-        link.stats["rx_commands"] += 1
-        handler = self._commands.get(cmd.command)
-        if handler is None:
-            link.reject("unsupported_command")
-            self._ack(link, msg, cmd.command, MAV.MAV_RESULT_UNSUPPORTED)
-            return
-        before = self.commander.rejected_commands
-        result = int(handler(link, msg, cmd))
-        if result != MAV.MAV_RESULT_ACCEPTED and self.commander.rejected_commands > before:
-            link.statustext(
-                f"cmd {cmd.command}: {self.commander.last_reject_reason}",
-                SEVERITY_WARNING,
-                key=f"cmd{cmd.command}",
-            )
-        self._ack(link, msg, cmd.command, result)
-
-    def _ack(self, link: Link, msg: Any, command: int, result: int) -> None:
-        link.send(
-            link.mav.command_ack_encode(
-                command, result, 0, 0, msg.get_srcSystem(), msg.get_srcComponent()
-            )
-        )
-
-    def _cmd_arm_disarm(self, link: Link, msg: Any, c: _Cmd) -> int:
-        t = self.sim.now_s()
-        force = _finite(c.p2) and int(round(c.p2)) == ARM_FORCE_MAGIC
-        if c.p1 == 1.0:
-            return self.commander.arm(t, force=force)
-        if c.p1 == 0.0:
-            return self.commander.disarm(t, force=force)
-        return MAV.MAV_RESULT_DENIED if self._px4 else MAV.MAV_RESULT_FAILED
-
-    def _cmd_takeoff(self, link: Link, msg: Any, c: _Cmd) -> int:
-        t = self.sim.now_s()
-        if not self._px4:  # ArduCopter: param7 = altitude above home, m (0 = unset)
-            return self.commander.takeoff(t, c.p7 if _finite(c.p7) else None)
-        # PX4: param7 is AMSL; unset (NaN) or below home + MIS_TAKEOFF_ALT: MIS_TAKEOFF_ALT
-        alt = None
-        if _finite(c.p7):
-            home_amsl = self.sim.snapshot(self.index).i[I_HOME_ALT_MM] * 1e-3
-            rel = c.p7 - home_amsl
-            if rel >= float(self.params["MIS_TAKEOFF_ALT"]):
-                alt = rel
-            else:
-                link.statustext("Using minimum takeoff altitude", SEVERITY_INFO, key="tkoalt")
-        return self.commander.takeoff(t, alt)
-
-    def _cmd_land(self, link: Link, msg: Any, c: _Cmd) -> int:
-        return self.commander.land(self.sim.now_s())
-
-    def _cmd_rtl(self, link: Link, msg: Any, c: _Cmd) -> int:
-        return self.commander.return_to_launch(self.sim.now_s())
-
-    def _cmd_set_mode(self, link: Link, msg: Any, c: _Cmd) -> int:
-        base = int(c.p1) if _finite(c.p1) else 0
-        t = self.sim.now_s()
-        if not base & MAV.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
-            # PX4 maps bare base-mode flags onto RC or mission modes the simulator cannot run
-            return AckResult.TEMPORARILY_REJECTED if self._px4 else AckResult.FAILED
-        if self._px4:
-            main = int(c.p2) if _finite(c.p2) else 0
-            sub = int(c.p3) if _finite(c.p3) else 0
-            return self.commander.set_mode_px4(t, main, sub)
-        return self.commander.set_mode_ardupilot(t, int(c.p2) if _finite(c.p2) else -1)
-
-    def _on_set_mode(self, link: Link, msg: Any) -> None:
-        """SET_MODE (11): PX4 turns it into DO_SET_MODE (acked as command 176); ArduPilot acks
-        it as command 11."""
-        if msg.target_system not in (0, self.sysid):
-            link.reject("wrong_target")
-            return
-        t = self.sim.now_s()
-        if not msg.base_mode & MAV.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
-            result = int(AckResult.TEMPORARILY_REJECTED if self._px4 else AckResult.FAILED)
-        elif self._px4:
-            main, sub = px4_main_sub(msg.custom_mode)
-            result = int(self.commander.set_mode_px4(t, main, sub))
-        else:
-            result = int(self.commander.set_mode_ardupilot(t, msg.custom_mode))
-        command = CMD_DO_SET_MODE if self._px4 else MAV.MAVLINK_MSG_ID_SET_MODE
-        self._ack(link, msg, command, result)
-
-    def _cmd_set_message_interval(self, link: Link, msg: Any, c: _Cmd) -> int:
-        msg_id = int(round(c.p1)) if _finite(c.p1) else -1
-        interval_us = c.p2 if _finite(c.p2) else 0.0
-        if msg_id == ID_HEARTBEAT or msg_id not in ENCODERS:
-            link.reject("unsupported_stream")
-            return MAV.MAV_RESULT_FAILED
-        link.set_interval(msg_id, interval_us, self.sim.now_s())
-        return MAV.MAV_RESULT_ACCEPTED
-
-    def _cmd_get_message_interval(self, link: Link, msg: Any, c: _Cmd) -> int:
-        msg_id = int(round(c.p1)) if _finite(c.p1) else -1
-        link.send(link.mav.message_interval_encode(msg_id & 0xFFFF, link.interval_us(msg_id)))
-        return MAV.MAV_RESULT_ACCEPTED
-
-    def _cmd_request_message(self, link: Link, msg: Any, c: _Cmd) -> int:
-        msg_id = int(round(c.p1)) if _finite(c.p1) else -1
-        return MAV.MAV_RESULT_ACCEPTED if self.send_message(link, msg_id) else MAV.MAV_RESULT_DENIED
-
-    def _cmd_autopilot_capabilities(self, link: Link, msg: Any, c: _Cmd) -> int:
-        self.send_message(link, ID_AUTOPILOT_VERSION)
-        return MAV.MAV_RESULT_ACCEPTED
-
-    def _cmd_protocol_version(self, link: Link, msg: Any, c: _Cmd) -> int:
-        self.send_message(link, ID_PROTOCOL_VERSION)
-        return MAV.MAV_RESULT_ACCEPTED
-
-    def _cmd_inject_failure(self, link: Link, msg: Any, c: _Cmd) -> int:
-        """MAV_CMD_INJECT_FAILURE (param1 FAILURE_UNIT, param2 FAILURE_TYPE, param3 instance),
-        rounded as PX4 does (``param + 0.5``); see the module docstring."""
-        if not self._px4:
-            link.reject("unsupported_command")
-            return MAV.MAV_RESULT_UNSUPPORTED
-        if int(self.params["SYS_FAILURE_EN"]) != 1:
-            link.reject("failure_injection_disabled")
-            return MAV.MAV_RESULT_DENIED
-        unit, ftype, instance = (int(v + 0.5) if _finite(v) else -1 for v in (c.p1, c.p2, c.p3))
-        if unit == FailureUnit.SYSTEM_MAVLINK_SIGNAL and ftype in (FailureType.OK, FailureType.OFF):
-            off = ftype == FailureType.OFF
-            if instance == 0:
-                self.mavlink_blocked = off
-            elif 1 <= instance <= len(self.links):
-                self.links[instance - 1].cut = off
-            else:
-                link.reject("unknown_link_instance", str(instance))
-                return MAV.MAV_RESULT_DENIED
-            return MAV.MAV_RESULT_ACCEPTED
-        return int(self.commander.inject_failure(self.sim.now_s(), unit, ftype, instance))
-
-    def _cmd_get_home_position(self, link: Link, msg: Any, c: _Cmd) -> int:
-        self.send_message(link, ID_HOME_POSITION)
-        return MAV.MAV_RESULT_ACCEPTED
-
-    def send_message(self, link: Link, msg_id: int) -> bool:
-        """Send message ``msg_id`` once on ``link`` (REQUEST_MESSAGE); False if unknown."""
-        if msg_id in ENCODERS:
-            msg = ENCODERS[msg_id](link.mav, self.sim.snapshot(self.index))
-            if msg is None:  # e.g. LOCAL_POSITION_NED without a position estimate
-                return False
-            link.send(msg)
-            return True
-        if msg_id == ID_AUTOPILOT_VERSION:
-            link.send(self._autopilot_version(link.mav))
-            return True
-        if msg_id == ID_PROTOCOL_VERSION:
-            payload = struct.pack("<HHH8s8s", 200, 100, 200, bytes(8), bytes(8))
-            link.send_raw(_raw_frame(link.mav, ID_PROTOCOL_VERSION, 217, payload))
-            return True
-        return False
-
-    def _autopilot_version(self, mav: MAV.MAVLink) -> Any:
-        caps = CAPABILITIES_COMMON | (
-            CAP_PARAM_ENCODE_BYTEWISE if self._px4 else CAP_PARAM_ENCODE_C_CAST
-        )
-        uid = 0x464C4F5753574D00 | self.sysid  # "FLOWSWM" + sysid
-        return mav.autopilot_version_encode(
-            caps,
-            FLIGHT_SW_VERSION[self.flavour],
-            0,
-            0,
-            0,
-            bytes(8),
-            bytes(8),
-            bytes(8),
-            0,
-            0,
-            uid,
-            bytes(18),
-        )
-
-    # --- parameters ----------------------------------------------------------------------
-    def param_value(self, mav: MAV.MAVLink, name: str) -> Any:
-        spec = self.params.spec(name)
-        value = self.params[name]
-        return mav.param_value_encode(
-            name.encode("ascii"),
-            encode_param_value(value, spec.type, bytewise=self._px4),
-            int(spec.type),
-            len(self.params),
-            self.params.index(name),
-        )
-
-    def _on_param_request_list(self, link: Link, msg: Any) -> None:
-        if not self._for_me(msg.target_system, msg.target_component):
-            link.reject("wrong_target")
-            return
-        link.param_queue = list(range(len(self.params)))
-
-    def _on_param_request_read(self, link: Link, msg: Any) -> None:
-        if not self._for_me(msg.target_system, msg.target_component):
-            link.reject("wrong_target")
-            return
-        try:
-            if msg.param_index >= 0:
-                name = self.params.name_at(msg.param_index)
-            else:
-                name = msg.param_id
-                self.params.spec(name)
-        except ParamError:
-            link.reject("unknown_param")  # PX4 does not answer
-            return
-        link.send(self.param_value(link.mav, name))
-
-    def _on_param_set(self, link: Link, msg: Any) -> None:
-        if not self._for_me(msg.target_system, msg.target_component):
-            link.reject("wrong_target")
-            return
-        name = msg.param_id
-        if name not in self.params:
-            link.reject("unknown_param")
-            link.statustext(f"[pm] unknown param: {name}", SEVERITY_INFO, key="pmunknown")
-            return
-        spec = self.params.spec(name)
-        if self._px4:
-            if msg.param_type != int(spec.type):  # PX4: no echo on a type mismatch
-                link.reject("param_type_mismatch")
-                link.statustext(
-                    f"[pm] param types mismatch param: {name}", SEVERITY_CRITICAL, key="pmtype"
-                )
-                return
-            value = decode_param_value(msg.param_value, spec.type, bytewise=True)
-        else:  # ArduPilot casts whatever arrives to its own type
-            value = msg.param_value
-            if spec.type != ParamType.REAL32 and math.isfinite(value):
-                value = int(round(value))
-        try:
-            self.params.set(name, value)
-        except ParamError as exc:
-            link.reject("param_rejected", str(exc))
-        link.send(self.param_value(link.mav, name))  # the stored value (unchanged if refused)
-
-    # --- setpoints -----------------------------------------------------------------------
-    def _on_position_target(self, link: Link, msg: Any) -> None:
-        if not self._for_me(msg.target_system, msg.target_component):
-            link.reject("wrong_target")
-            return
-        pos, quat = self.sim.pose_enu(self.index)
-        sp, reason = position_target_to_setpoint(
-            msg.coordinate_frame,
-            msg.type_mask,
-            (msg.x, msg.y, msg.z),
-            (msg.vx, msg.vy, msg.vz),
-            (msg.afx, msg.afy, msg.afz),
-            msg.yaw,
-            msg.yaw_rate,
-            flavour=self.flavour,
-            origin_enu=self.sim.origin_enu(self.index),
-            position_enu=pos,
-            quat_enu_flu=quat,
-        )
-        self._apply_setpoint(link, sp, reason, "SET_POSITION_TARGET_LOCAL_NED")
-
-    def _on_attitude_target(self, link: Link, msg: Any) -> None:
-        if not self._for_me(msg.target_system, msg.target_component):
-            link.reject("wrong_target")
-            return
-        sp, reason = attitude_target_to_setpoint(
-            msg.type_mask,
-            msg.q,
-            (msg.body_roll_rate, msg.body_pitch_rate, msg.body_yaw_rate),
-            msg.thrust,
-            flavour=self.flavour,
-            thrust_is_thrust=not self._px4
-            and bool(int(self.params["GUID_OPTIONS"]) & GUID_OPTIONS_THRUST_AS_THRUST),
-        )
-        self._apply_setpoint(link, sp, reason, "SET_ATTITUDE_TARGET")
-
-    def _apply_setpoint(
-        self, link: Link, sp: ControllerSetpoint | None, reason: str, what: str
-    ) -> None:
-        if sp is None:
-            link.reject(reason, what)
-            link.statustext(f"{what} {reason}", SEVERITY_CRITICAL, key=reason)
-            return
-        res = self.commander.on_setpoint(self.sim.now_s(), sp)
-        if res.accepted:
-            link.stats["setpoints"] += 1
-            return
-        key = setpoint_reject_reason(res.reason)
-        link.reject(key, res.reason)
-        if key != "setpoint_ignored_mode":
-            link.statustext(f"{what} {res.reason}", SEVERITY_CRITICAL, key=key)
-
-
-@dataclass(frozen=True)
-class _Cmd:
-    command: int
-    p1: float
-    p2: float
-    p3: float
-    p4: float
-    p5: float
-    p6: float
-    p7: float
-    frame: int | None  # COMMAND_INT only
-
-
-def _finite(v: float) -> bool:
-    return v is not None and math.isfinite(v)
-
-
-# ==========================================================================================
-# Links
-# ==========================================================================================
-class Link:
-    """One MAVLink channel of a vehicle: encoder (own sequence), stream schedule, parser,
-    counters. Subclasses provide the transport (:meth:`poll`, :meth:`_transmit`).
-
-    ``stats``: traffic counters (``rx_messages``, ``tx_messages``, ``setpoints``, ...);
-    ``rejected``: every rejection by reason (framing and message level).
-    """
-
-    datagram = True
-
-    def __init__(self, endpoint: VehicleEndpoint, name: str, mode: str) -> None:
-        if mode not in STREAM_RATES_HZ:
-            raise ValueError(f"unknown link mode {mode!r}")
-        self.endpoint = endpoint
-        self.name = name
-        self.mode = mode
-        self.mav = MAV.MAVLink(self, srcSystem=endpoint.sysid, srcComponent=endpoint.compid)
-        self.stats: Counter = Counter()
-        self.rejected: Counter = Counter()
-        self.scanner = FrameScanner(self.rejected, MAV.MAVLink(None, 0, 0))
-        self.streams: dict[int, _Stream] = {}
-        for msg_id, hz in endpoint.stream_rates[mode].items():
-            self.streams[msg_id] = _Stream(msg_id, 1.0 / hz, 1.0 / hz, 0.0)
-        self._next_any = 0.0  # earliest next_due of all streams
-        self.param_queue: list[int] = []
-        self._pending: list[bytes] = []
-        self._last_text: dict[str, float] = {}
-        #: MAVLink signal loss of this link injected (MAV_CMD_INJECT_FAILURE, instance >= 1):
-        #: nothing is received or sent (counted in ``stats["rx_blocked"]`` / ``["tx_blocked"]``)
-        self.cut = False
-        self.link_id = endpoint.next_link_id()
-        self.sign_with(endpoint.verifier.key)
-        self.sock: socket.socket
-
-    def sign_with(self, key: bytes | None, initial_timestamp: int = 0) -> None:
-        """Sign what this link sends with ``key`` (None: unsigned)."""
-        configure_sender(self.mav, key, self.link_id, time.time)
-        if key is not None:
-            self.mav.signing.timestamp = max(self.mav.signing.timestamp, int(initial_timestamp))
-
-    # --- output --------------------------------------------------------------------------
-    def write(self, buf: bytes) -> None:
-        """pymavlink's ``MAVLink.send`` writes here: queue for the next :meth:`flush`."""
-        self._pending.append(bytes(buf))
-
-    def send(self, msg: Any) -> None:
-        try:
-            self.mav.send(msg)
-        except Exception as exc:  # noqa: BLE001 - a value that does not pack: count, go on
-            self.stats["encode_errors"] += 1
-            log.debug("%s: cannot encode %s: %s", self.name, msg.get_type(), exc)
-            return
-        self.stats["tx_messages"] += 1
-
-    def send_raw(self, frame: bytes) -> None:
-        self._pending.append(frame)
-        self.mav.seq = (self.mav.seq + 1) % 256
-        self.stats["tx_messages"] += 1
-
-    def statustext(self, text: str, severity: int = SEVERITY_WARNING, key: str = "") -> None:
-        """A STATUSTEXT (at most one per ``key`` per :data:`STATUSTEXT_PERIOD_S`)."""
-        now = self.endpoint.sim.now_s()
-        k = key or text
-        last = self._last_text.get(k)
-        if last is not None and now - last < STATUSTEXT_PERIOD_S:
-            return
-        self._last_text[k] = now
-        self.send(self.mav.statustext_encode(severity, text.encode("ascii", "replace")[:50]))
-
-    def reject(self, reason: str, detail: str = "") -> None:
-        """Count a rejection (and log the first of each reason)."""
-        if self.rejected[reason] == 0:
-            log.warning(
-                "vehicle %d %s: rejected (%s) %s", self.endpoint.sysid, self.name, reason, detail
-            )
-        self.rejected[reason] += 1
-
-    def flush(self) -> None:
-        """Send what is queued, several frames per datagram."""
-        if not self._pending:
-            return
-        pending, self._pending = self._pending, []
-        if self.cut:
-            self.stats["tx_blocked"] += len(pending)
-            return
-        if not self.datagram:
-            self._transmit(b"".join(pending))
-            return
-        chunk: list[bytes] = []
-        size = 0
-        for frame in pending:
-            if size + len(frame) > UDP_PAYLOAD_MAX and chunk:
-                self._transmit(b"".join(chunk))
-                chunk, size = [], 0
-            chunk.append(frame)
-            size += len(frame)
-        if chunk:
-            self._transmit(b"".join(chunk))
-
-    def _transmit(self, data: bytes) -> None:
-        raise NotImplementedError
-
-    # --- streams -------------------------------------------------------------------------
-    def service(self, t_s: float) -> None:
-        """Queue every stream due at ``t_s`` and a burst of a pending parameter list."""
-        keep_timestamp(self.mav, time.time)
-        if t_s >= self._next_any - 1e-9:
-            snap = None
-            nxt = math.inf
-            for s in self.streams.values():
-                if s.interval_s <= 0.0:
-                    continue
-                if t_s >= s.next_due - 1e-9:
-                    if snap is None:
-                        snap = self.endpoint.sim.snapshot(self.endpoint.index)
-                    msg = ENCODERS[s.msg_id](self.mav, snap)
-                    if msg is not None:
-                        self.send(msg)
-                    s.next_due += s.interval_s
-                    if s.next_due <= t_s:  # fell behind (or just enabled): restart the grid
-                        s.next_due = t_s + s.interval_s
-                nxt = min(nxt, s.next_due)
-            self._next_any = nxt
-        if self.param_queue:
-            burst, self.param_queue = (
-                self.param_queue[:PARAM_LIST_BURST],
-                self.param_queue[PARAM_LIST_BURST:],
-            )
-            for idx in burst:
-                self.send(self.endpoint.param_value(self.mav, self.endpoint.params.name_at(idx)))
-
-    def set_interval(self, msg_id: int, interval_us: float, t_s: float) -> None:
-        """SET_MESSAGE_INTERVAL: > 0 interval (us), < 0 disable, 0 default."""
-        hz = self.endpoint.stream_rates[self.mode].get(msg_id)
-        default = 1.0 / hz if hz else 0.0
-        s = self.streams.get(msg_id)
-        if s is None:
-            s = self.streams[msg_id] = _Stream(msg_id, default, 0.0, t_s)
-        if interval_us > 0:
-            s.interval_s = interval_us * 1e-6
-        elif interval_us < 0:
-            s.interval_s = 0.0
-        else:
-            s.interval_s = s.default_interval_s
-        s.next_due = t_s
-        self._next_any = t_s
-
-    def interval_us(self, msg_id: int) -> int:
-        """Current interval of ``msg_id`` for MESSAGE_INTERVAL: -1 disabled, 0 unknown."""
-        s = self.streams.get(msg_id)
-        if s is None:
-            return 0 if msg_id not in ENCODERS else -1
-        return int(round(s.interval_s * 1e6)) if s.interval_s > 0 else -1
-
-    # --- input ---------------------------------------------------------------------------
-    def _handle_bytes(self, data: bytes) -> None:
-        self.stats["rx_bytes"] += len(data)
-        for msg in self.scanner.feed(data, datagram=self.datagram):
-            self.endpoint.handle(self, msg)
-
-    def poll(self) -> None:
-        raise NotImplementedError
-
-    def close(self) -> None:
-        try:
-            self.sock.close()
-        except OSError:
-            pass
-
-
-class UdpLink(Link):
-    """A UDP link bound to ``bind``, sending to ``remote`` until someone sends to it; then it
-    replies to whichever address last sent to it."""
-
-    datagram = True
-
-    def __init__(
-        self,
-        endpoint: VehicleEndpoint,
-        name: str,
-        mode: str,
-        bind: tuple[str, int],
-        remote: tuple[str, int],
-    ) -> None:
-        super().__init__(endpoint, name, mode)
-        sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-        try:
-            sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 20)
-            sock.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, 1 << 20)
-        except OSError:
-            pass
-        sock.bind(bind)
-        sock.setblocking(False)
-        self.sock = sock
-        self.default_remote = remote
-        self.remote = remote
-
-    @property
-    def local_address(self) -> tuple[str, int]:
-        return self.sock.getsockname()
-
-    def poll(self) -> None:
-        for _ in range(256):  # bounded: never starve the physics
-            try:
-                data, addr = self.sock.recvfrom(65535)
-            except (BlockingIOError, InterruptedError):
-                return
-            except OSError as exc:  # e.g. ECONNREFUSED from an earlier send: ignore
-                if exc.errno not in (errno.ECONNREFUSED, errno.ECONNRESET):
-                    self.stats["rx_errors"] += 1
-                continue
-            self.remote = addr
-            self._handle_bytes(data)
-
-    def _transmit(self, data: bytes) -> None:
-        try:
-            self.sock.sendto(data, self.remote)
-            self.stats["tx_bytes"] += len(data)
-        except (BlockingIOError, InterruptedError):
-            self.stats["tx_dropped"] += 1
-        except OSError:
-            self.stats["tx_errors"] += 1
-
-
-class TcpLink(Link):
-    """One accepted TCP client (``tcpin``): a byte stream, onboard stream rates."""
-
-    datagram = False
-
-    def __init__(
-        self, endpoint: VehicleEndpoint, sock: socket.socket, peer: tuple[str, int]
-    ) -> None:
-        super().__init__(endpoint, f"tcp {peer[0]}:{peer[1]}", "onboard")
-        sock.setblocking(False)
-        sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
-        self.sock = sock
-        self.peer = peer
-        self._backlog = bytearray()
-        self.closed = False
-
-    def poll(self) -> None:
-        for _ in range(64):
-            try:
-                data = self.sock.recv(65536)
-            except (BlockingIOError, InterruptedError):
-                return
-            except OSError:
-                self._drop()
-                return
-            if not data:
-                self._drop()
-                return
-            self._handle_bytes(data)
-
-    def _transmit(self, data: bytes) -> None:
-        if self.closed:
-            return
-        self._backlog += data
-        try:
-            n = self.sock.send(self._backlog)
-        except (BlockingIOError, InterruptedError):
-            n = 0
-        except OSError:
-            self._drop()
-            return
-        self.stats["tx_bytes"] += n
-        del self._backlog[:n]
-        if len(self._backlog) > TCP_BACKLOG_MAX:
-            self.stats["tx_dropped"] += len(self._backlog)
-            self._backlog.clear()
-
-    def _drop(self) -> None:
-        if not self.closed:
-            self.closed = True
-            log.info("vehicle %d: TCP client %s gone", self.endpoint.sysid, self.peer)
-            self.endpoint.closed_rejected.update(self.rejected)
-            self.endpoint.remove_link(self)
-
-
-class TcpListener:
-    """A listening TCP socket (``tcpin``-style): every client becomes a :class:`TcpLink`."""
-
-    def __init__(self, endpoint: VehicleEndpoint, bind: tuple[str, int]) -> None:
-        self.endpoint = endpoint
-        sock = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
-        sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
-        sock.bind(bind)
-        sock.listen(8)
-        sock.setblocking(False)
-        self.sock = sock
-
-    @property
-    def local_address(self) -> tuple[str, int]:
-        return self.sock.getsockname()
-
-    def poll(self) -> None:
-        for _ in range(8):
-            try:
-                conn, peer = self.sock.accept()
-            except (BlockingIOError, InterruptedError):
-                return
-            except OSError:
-                return
-            link = TcpLink(self.endpoint, conn, peer)
-            self.endpoint.links.append(link)
-            self.endpoint.version += 1
-            log.info("vehicle %d: TCP client %s connected", self.endpoint.sysid, peer)
-
-    def close(self) -> None:
-        try:
-            self.sock.close()
-        except OSError:
-            pass
