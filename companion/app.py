@@ -30,7 +30,6 @@ restarted process, never truncated.
 from __future__ import annotations
 
 import collections
-import dataclasses
 import gc
 import json
 import logging
@@ -50,11 +49,9 @@ from companion.bus import BusConfig, SwarmBus
 from companion.frames import MapProjection
 from companion.guidance import law as guidance_law
 from companion.guidance.command import force_to_acceleration_setpoint
-from companion.guidance.flow import ObstacleSet
 from companion.guidance.law import formation_command
 from companion.guidance.peers import extrapolate_peers
 from companion.guidance.reference import trajectory_from_dict
-from companion.guidance.rotations import quat_to_dcm, yaw_from_quat
 from companion.guidance.setpoints import SetpointShaper
 from companion.guidance.tracking import ObstacleTracker, TrackerConfig
 from companion.local_sources import LocalSources
@@ -68,6 +65,7 @@ from companion.mavconst import (
 from companion.mission import Membership, MissionTimeline, Phase, formation_reference
 from companion.records import TickRecorder
 from companion.scenario import Scenario
+from companion.shared_sensing import DETECTION_QUEUE, SharedSensing
 
 log = logging.getLogger("flowswarm.companion")
 
@@ -105,18 +103,8 @@ _WIRE_MODE = {
     ModeKind.LAND: int(wire.Mode.LAND),
     ModeKind.OTHER: int(wire.Mode.HOLD),
 }
-#: Detection batches kept between two ticks (the oldest are dropped beyond it).
-DETECTION_QUEUE = 64
-#: The deceleration of a sensor-loss hold (m/s^2, PX4's MPC_ACC_HOR default): the setpoint
-#: brakes along the vehicle's path and holds where it stops, as PX4's Hold does, not where the
-#: vehicle was when the sensor went quiet (a position step there, flying at 1.7 m/s, overshot
-#: by 0.7 m and flew back in the live test).
-HOLD_BRAKE_MPS2 = 3.0
 #: MAV_STATE (HEARTBEAT system_status) values with which PX4 reports an active failsafe.
 MAV_STATE_CRITICAL, MAV_STATE_EMERGENCY = 5, 6
-#: A departed peer is assumed to hold its last position (PX4's offboard-loss failsafe) and is
-#: kept as a stationary sphere obstacle of this many vehicle radii for ``ghost_timeout_s``.
-GHOST_RADIUS_FACTOR = 2.0
 #: How often a companion publishes its state to its peers (Hz of swarm time) unless the scenario
 #: (``swarm: {state_rate_hz: X}``) or ``--state-rate`` says otherwise; between messages each peer
 #: is flown forward from its published velocity and commanded acceleration
@@ -131,44 +119,6 @@ EXTRAPOLATION_PERIODS = 3.0
 #: A peer is flown forward with at most this acceleration (m/s^2; PX4's tilt limit of 35 deg at
 #: 1 g is 6.9): no peer's claim is believed beyond what a quadcopter can do.
 MAX_PEER_ACCEL_MPS2 = 7.0
-
-
-def braking(
-    p0: np.ndarray, v0: np.ndarray, t_s: float, decel_mps2: float
-) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Position, velocity and acceleration ``t_s`` after braking began at ``p0``, ``v0`` with a
-    constant deceleration along ``v0``: at the stopping point ``p0 + v0 |v0| / (2 a)``, still,
-    from ``|v0| / a`` on."""
-    speed = float(np.linalg.norm(v0))
-    t_stop = speed / decel_mps2
-    if t_s >= t_stop:
-        return p0 + v0 * (0.5 * t_stop), np.zeros(3), np.zeros(3)
-    t = max(t_s, 0.0)
-    a = v0 * (-decel_mps2 / speed)
-    return p0 + v0 * t + 0.5 * a * t * t, v0 + a * t, a
-
-
-def merge_by_id(
-    pos: np.ndarray, ids: np.ndarray, axes: np.ndarray, quat: np.ndarray
-) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """One tracker update per tick: the swarm's sensors see the same obstacle several times per
-    tick. The measurements of one id (>= 0) are averaged (k of them: noise / sqrt(k), so the
-    filter's sigma stays conservative), with the first one's shape; unknown ids (-1) pass one by
-    one. Returns ``(positions, ids, semi_axes, quaternions)``: the ids ascending, then the
-    unknown ones in their order."""
-    known = ids >= 0
-    uniq, first, inv = np.unique(ids[known], return_index=True, return_inverse=True)
-    mean = np.zeros((uniq.size, 3))
-    np.add.at(mean, inv, pos[known])
-    mean /= np.bincount(inv, minlength=uniq.size)[:, None]
-    if known.all():  # (the usual case: no concatenation)
-        return mean, uniq, axes[first], quat[first]
-    return (
-        np.concatenate([mean, pos[~known]]),
-        np.concatenate([uniq, ids[~known]]),
-        np.concatenate([axes[known][first], axes[~known]]),
-        np.concatenate([quat[known][first], quat[~known]]),
-    )
 
 
 def state_rate_hz(sc: Scenario, override: float | None = None) -> float:
@@ -226,7 +176,7 @@ class _Counters:
         self.rejected[reason] = self.rejected.get(reason, 0) + 1
 
 
-class Companion:
+class Companion(SharedSensing):
     """The per-vehicle guidance process (everything but argument parsing)."""
 
     def __init__(self, cfg: CompanionConfig):
@@ -405,62 +355,6 @@ class Companion:
             with self._lock:
                 self._ghosts[vid] = (last.position, self.tau())
         self.event("peer_leave", peer=vid)
-
-    def _on_detections(self, batch: wire.DetectionBatch) -> None:
-        with self._lock:
-            if len(self._detections) == DETECTION_QUEUE:
-                self.counters.reject("detections_queue_full")
-            self._detections.append(batch)
-            if batch.vehicle_id == self.vid:  # the own sensor's heartbeat (empty batches too)
-                self._own_batch_s = max(self._own_batch_s, batch.t_s)
-
-    def _on_perception(self, batch: wire.DetectionBatch) -> None:
-        """A batch of a source that is not a vehicle: its obstacles count where this vehicle's
-        own sensing region reaches (they are checked against it, as the own sensor's are), and
-        it is no heartbeat of the own sensor."""
-        own = dataclasses.replace(batch, vehicle_id=self.vid)
-        with self._lock:
-            if len(self._detections) == DETECTION_QUEUE:
-                self.counters.reject("detections_queue_full")
-            self._detections.append(own)
-        self._perception_batches += 1
-
-    def _on_local_report(self, batch: wire.DetectionBatch, heartbeat: bool) -> None:
-        """A report of a source on the autopilot link (:class:`LocalSources`), as a batch of
-        this vehicle: into the tracker's queue, and a range sensor's (``heartbeat``) on to the
-        swarm bus for the peers, as the simulator's sensor batches go."""
-        with self._lock:
-            if len(self._detections) == DETECTION_QUEUE:
-                self.counters.reject("detections_queue_full")
-            self._detections.append(batch)
-            if heartbeat:
-                self._own_batch_s = max(self._own_batch_s, batch.t_s)
-        if heartbeat and self.bus is not None:
-            try:
-                self.bus.publish_detections(batch)
-            except Exception:  # noqa: BLE001 - a bus problem must not stop guidance
-                self.counters.reject("publish_detections")
-
-    def _sensor_wanted(self, vid: int) -> bool:
-        """Whether a sensor's detections are worth decoding: this vehicle's own, or a member
-        peer's that was near enough at the last tick (:meth:`_note_near_sensors`)."""
-        return vid == self.vid or vid in self._near_sensors
-
-    def _note_near_sensors(self, me: np.ndarray, peers: dict[int, np.ndarray]) -> None:
-        """The peers whose sensing cylinders come within ``detection_margin_m`` of this
-        vehicle's: an obstacle they see is in, or about to enter, this vehicle's own region.
-        The others' batches are skipped before decoding, so shared sensing costs a companion
-        its neighbours' sensors, not the whole swarm's."""
-        sens, margin = self.vp.sensing, self.cfg.detection_margin_m
-        near = set()
-        for vid, p in peers.items():
-            d = p - me
-            if (
-                math.hypot(d[0], d[1]) <= 2.0 * sens.radius_m + margin
-                and abs(d[2]) <= 2.0 * sens.half_height_m + margin
-            ):
-                near.add(vid)
-        self._near_sensors = frozenset(near)
 
     # --- time ------------------------------------------------------------------------------------
     def swarm_now(self) -> float:
@@ -723,44 +617,6 @@ class Companion:
             self.counters.reject("authority_save")
             log.warning("cannot save the authority state: %s", exc)
 
-    def _check_sensor(self) -> None:
-        """Sensor health: no batch from the own sensor (the simulator or the perception source
-        sends one every sensing period, empty or not) for ``safety.sensor_timeout_s`` of swarm
-        time raises SENSOR_LOST and applies ``safety.on_sensor_loss``."""
-        if not self._sensing_on:
-            return
-        now = self.swarm_now()
-        if not math.isfinite(self._own_batch_s):
-            self._own_batch_s = now  # the timeout runs from the first tick
-        age = now - self._own_batch_s
-        lost = age > self.sc.safety.sensor_timeout_s
-        if lost == self._sensor_lost:
-            return
-        self._sensor_lost = lost
-        action = self.sc.safety.on_sensor_loss
-        self._hold_here = None
-        if lost:
-            self.event("sensor_lost", age_s=round(age, 3), action=action)
-            self.link.send_statustext(f"flowswarm: obstacle sensor lost: {action}", 4)
-        else:
-            self.event("sensor_back")
-            self.link.send_statustext("flowswarm: obstacle sensor back", 6)
-
-    def _on_sensor_loss(self, st) -> bool:
-        """True when the sensor-loss action replaces guidance this tick."""
-        action = self.sc.safety.on_sensor_loss
-        if not self._sensor_lost or action == "continue":
-            return False
-        if action == "land":
-            self._land()
-            return True
-        now = self.swarm_now()
-        if self._hold_here is None:  # "hold": brake to a stop, then hold there
-            self._hold_here = (now, st.position_m.copy(), st.velocity_mps.copy())
-        p, v, a = braking(*self._hold_here[1:], now - self._hold_here[0], HOLD_BRAKE_MPS2)
-        self.link.send_position_hold(p, yaw_from_quat(st.quaternion_wxyz), v, a)
-        return True
-
     def _land(self) -> None:
         """The land phase: LAND until the autopilot acknowledges one; never when hands off."""
         auth = self.authority
@@ -838,107 +694,6 @@ class Companion:
             max_acceleration=MAX_PEER_ACCEL_MPS2,
         )
         return {vid: (pos[j], vel[j]) for j, vid in enumerate(peers)}
-
-    def _drain_detections(self, positions: dict[int, np.ndarray]) -> None:
-        self.local_sources.flush()  # this tick's OBSTACLE_DISTANCE_3D points, clustered
-        with self._lock:
-            batches = list(self._detections)
-            self._detections.clear()
-        sens = self.vp.sensing
-        keep = []
-        for b in batches:
-            seer = positions.get(b.vehicle_id)
-            if seer is None:
-                self.counters.reject("detections_unknown_vehicle")
-                continue
-            if len(b):
-                keep.append((b, seer))
-        if not keep:
-            return
-        pos = np.concatenate([b.position_enu_m for b, _ in keep], dtype=float)
-        seers = np.repeat(np.array([p for _, p in keep]), [len(b) for b, _ in keep], axis=0)
-        ids = np.concatenate([b.ids for b, _ in keep])
-        axes = np.concatenate([b.semi_axes_m for b, _ in keep], dtype=float)
-        quat = np.concatenate([b.quat_wxyz for b, _ in keep], dtype=float)
-        d = pos - seers
-        size = axes.max(axis=1)
-        small = size <= self.sc.sensing.max_obstacle_radius_m  # a 1 km claim is no obstacle
-        reach = np.minimum(size, self.sc.sensing.max_obstacle_radius_m)
-        reach += self.cfg.detection_margin_m
-        inside = (np.hypot(d[:, 0], d[:, 1]) <= sens.radius_m + reach) & (
-            np.abs(d[:, 2]) <= sens.half_height_m + reach
-        )
-        ok = small & inside
-        if not np.all(ok):
-            for reason, bad in (
-                ("detection_oversized", ~small),
-                ("detection_outside_sensing", small & ~inside),
-            ):
-                if n_bad := int(np.sum(bad)):
-                    self.counters.rejected[reason] = self.counters.rejected.get(reason, 0) + n_bad
-            pos, ids, axes, quat = pos[ok], ids[ok], axes[ok], quat[ok]
-        if ids.size == 0:
-            return
-        z, ids, axes, quat = merge_by_id(pos, ids, axes, quat)
-        t_det = max(b.t_s for b, _ in keep)
-        self._tracker_updates += 1
-        velocities, velocity_std = self.local_sources.velocities_for(ids, t_det)
-        # every sphere comes with the identity, which is what no rotation means to the tracker
-        identity = not quat[:, 1:].any() and bool((quat[:, 0] > 0.0).all())
-        rotations = None if identity else quat_to_dcm(quat)
-        self.tracker.update(
-            t_det - self.cfg.epoch_s,
-            z,
-            ids=ids,
-            semi_axes=axes,
-            rotations=rotations,
-            velocities=velocities,  # ADS-B traffic's own
-            velocity_std_mps=velocity_std,
-            return_tracks=False,  # _obstacles predicts them to the tick's time
-            now=self.tau(),  # nothing from the future (the bus has checked it too)
-        )
-
-    def _obstacles(self, tau: float) -> ObstacleSet:
-        tracks = self.tracker.states_at(max(tau, self.tracker.latest_time_s or tau))
-        sets = []
-        if tracks.ids.size:
-            axes = np.where(np.isfinite(tracks.semi_axes), tracks.semi_axes, 1.0)  # never reported
-            sets.append(
-                ObstacleSet(
-                    position=tracks.positions,
-                    velocity=tracks.velocities,
-                    semi_axes=axes,
-                    rotation=tracks.rotations,
-                    is_sphere=(axes.max(axis=1) == axes.min(axis=1)),
-                    ids=tracks.ids,
-                )
-            )
-        with self._lock:
-            ghosts = {
-                k: v for k, v in self._ghosts.items() if tau - v[1] < self.cfg.ghost_timeout_s
-            }
-        if self._outsiders:
-            pos = np.array([p for p, _ in self._outsiders.values()])
-            vel = np.array([v for _, v in self._outsiders.values()])
-            sets.append(
-                ObstacleSet.spheres(
-                    pos,
-                    vel,
-                    GHOST_RADIUS_FACTOR * self.vp.radius_m,
-                    ids=[20_000 + k for k in self._outsiders],
-                )
-            )
-        if ghosts:
-            pos = np.array([g[0] for g in ghosts.values()])
-            sets.append(
-                ObstacleSet.spheres(
-                    pos,
-                    np.zeros_like(pos),
-                    GHOST_RADIUS_FACTOR * self.vp.radius_m,
-                    ids=[10_000 + k for k in ghosts],
-                )
-            )
-        return ObstacleSet.concat(*sets) if sets else ObstacleSet.empty()
 
     def _state_age_s(self) -> float:
         """Age of the own telemetry (LOCAL_POSITION_NED), in the autopilot's time."""

@@ -14,9 +14,10 @@ import pytest
 from scripted_autopilot import ScriptedAutopilot
 
 from companion import frames, wire
-from companion.app import HOLD_BRAKE_MPS2, Companion, CompanionConfig, braking
+from companion.app import Companion, CompanionConfig
 from companion.authority import Authority
 from companion.scenario import load_scenario, scenario_from_dict
+from companion.shared_sensing import HOLD_BRAKE_MPS2, braking
 
 DO_SET_MODE, NAV_TAKEOFF, NAV_LAND, ARM = 176, 22, 21, 400
 #: mission time 0 comes this long after the autopilot booted (the clock syncs before)

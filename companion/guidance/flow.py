@@ -514,22 +514,8 @@ def induced_velocity(
         )
 
     if compiled and bool(obstacles.is_sphere.all()):
-        v, active, inside, deflection, order = sphere_chain(
-            np.ascontiguousarray(p),
-            np.ascontiguousarray(vi),
-            np.ascontiguousarray(vinf),
-            np.ascontiguousarray(obstacles.position, dtype=float),
-            np.ascontiguousarray(obstacles.velocity, dtype=float),
-            np.ascontiguousarray(obstacles.bounding_radius, dtype=float),
-            g.buffer_m,
-            g.sensing_radius_m,
-            g.sensing_half_height_m,
-            g.min_freestream_mps**2,
-            g.min_escape_speed_mps,
-            g.escape_ramp,
-        )
+        v, active, inside, deflection, order = _compiled_spheres(p, vi, vinf, obstacles, g)
         return FlowResult(v, g.k_h * (v - vi), active, inside, deflection, order)
-
     d, r2, sensed, F, e, inside, eff_bound = _flow_operators(p, obstacles, g)
     relevant = sensed | inside
     order = _chain_order(obstacles, r2, eff_bound, relevant)
@@ -542,6 +528,25 @@ def induced_velocity(
         inside=inside,
         deflection=np.sqrt(_dot(dv, dv)),
         order=order,
+    )
+
+
+def _compiled_spheres(p, vi, vinf, obstacles: ObstacleSet, g: FlowGains):
+    """The chain past spheres only, by :func:`kernels.sphere_chain`: ``v, active, inside,
+    deflection, order``."""
+    return sphere_chain(
+        np.ascontiguousarray(p),
+        np.ascontiguousarray(vi),
+        np.ascontiguousarray(vinf),
+        np.ascontiguousarray(obstacles.position, dtype=float),
+        np.ascontiguousarray(obstacles.velocity, dtype=float),
+        np.ascontiguousarray(obstacles.bounding_radius, dtype=float),
+        g.buffer_m,
+        g.sensing_radius_m,
+        g.sensing_half_height_m,
+        g.min_freestream_mps**2,
+        g.min_escape_speed_mps,
+        g.escape_ramp,
     )
 
 

@@ -301,7 +301,6 @@ def formation_command(
     flow = avoidance_field(
         gains.avoidance, positions, velocities, freestream, obstacles, gains.flow_gains
     )
-    f_h = flow.force
     if compiled and gains.blending == "blend":
         out = _compiled_tail(
             positions, velocities, masses, formation, gains, gravity_mps2, prev, dt_s,
@@ -309,6 +308,20 @@ def formation_command(
         )  # fmt: skip
         if out is not None:
             return out
+    return _numpy_tail(
+        positions, velocities, masses, formation, gains, gravity_mps2, prev, dt_s,
+        r_d, v_d, a_d, freestream, flow,
+    )  # fmt: skip
+
+
+def _numpy_tail(
+    positions: np.ndarray, velocities: np.ndarray, masses: np.ndarray, formation: Formation,
+    gains: LawGains, gravity_mps2: float, prev: LawState, dt_s: float, r_d: np.ndarray,
+    v_d: np.ndarray, a_d: np.ndarray, freestream: np.ndarray, flow: FlowResult,
+) -> LawOutput:  # fmt: skip
+    """formation_command after the flow field in numpy: the paper's sum, or the blended law
+    (the reference of :func:`kernels.blend_tail`)."""
+    f_h = flow.force
     if gains.blending == "paper":
         act = release = np.zeros(formation.n)
         f_s = slot_force(positions, velocities, r_d, v_d, a_d, masses, gains.kp, gains.kd)

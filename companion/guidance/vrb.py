@@ -158,6 +158,18 @@ def _attach(
     return None
 
 
+def _next_attachment(s, dist, order, placed, tets, candidates, min_tri, min_tet):
+    """The first free slot in ``order`` that attaches to the placed ones, with its attachment:
+    with a well-shaped tetrahedron if any can (``tets`` ``(True, False)``), else without one;
+    None if none attaches."""
+    for need_tet in tets:
+        for v in order:
+            got = _attach(s, dist, int(v), placed, need_tet, candidates, min_tri, min_tet)
+            if got is not None:
+                return int(v), got
+    return None
+
+
 def rigid_edges_for_slots(
     slots: ArrayLike,
     candidates: int = 8,
@@ -224,16 +236,9 @@ def rigid_edges_for_slots(
         p = np.asarray(placed)
         cand = np.flatnonzero(free)
         order = cand[np.argsort(np.min(dist[np.ix_(cand, p)], axis=1), kind="stable")]
-        chosen: tuple[int, tuple[int, ...]] | None = None
-        for need_tet in (True, False) if (not flat and len(placed) >= 3) else (False,):
-            for v in order:
-                got = _attach(s, dist, int(v), p, need_tet, candidates, min_triangle_quality,
-                              min_tetrahedron_quality)  # fmt: skip
-                if got is not None:
-                    chosen = (int(v), got)
-                    break
-            if chosen is not None:
-                break
+        tets = (True, False) if (not flat and len(placed) >= 3) else (False,)
+        chosen = _next_attachment(s, dist, order, p, tets, candidates, min_triangle_quality,
+                                  min_tetrahedron_quality)  # fmt: skip
         if chosen is None:
             raise ValueError("slots are (nearly) collinear: no rigid formation")
         v, att = chosen
