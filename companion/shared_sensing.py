@@ -4,11 +4,10 @@ autopilot link, merged into its obstacle tracker once a tick, and the obstacle s
 avoids; and the watch on its own sensor (``safety.on_sensor_loss``).
 
 :class:`SharedSensing` is a part of :class:`companion.app.Companion`: it uses the companion's
-``sc``, ``vp``, ``cfg``, ``vid``, ``tracker``, ``local_sources``, ``counters``, ``link``,
-``authority``, its detection queue and latches (``_detections``, ``_lock``, ``_ghosts``,
-``_near_sensors``, ``_own_batch_s``, ``_perception_batches``, ``_sensor_on``/``_sensing_on``,
-``_sensor_lost``, ``_hold_here``, ``_land_pending``, ``_outsiders``, ``_tracker_updates``) and
-its ``tau``, ``swarm_now``, ``event`` and ``_land``.
+``sc``, ``vp``, ``cfg``, ``vid``, ``tracker``, ``local_sources``, ``counters``, ``link``, ``bus``,
+its detection queue and latches (``_detections``, ``_lock``, ``_ghosts``, ``_near_sensors``,
+``_own_batch_s``, ``_perception_batches``, ``_sensing_on``, ``_sensor_lost``, ``_hold_here``,
+``_outsiders``, ``_tracker_updates``) and its ``tau``, ``swarm_now``, ``event`` and ``_land``.
 """
 
 from __future__ import annotations
