@@ -157,15 +157,15 @@ def _listening_bus(swarm: str):
 
     from companion.bus import BusConfig, SwarmBus
 
-    for attempt in range(3):
+    error: Exception | None = None
+    for _ in range(3):
         endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
         try:
             cfg = BusConfig(swarm=swarm, listen=(endpoint,), multicast_scouting=False)
             return SwarmBus(cfg, 0), endpoint
-        except zenoh.ZError:
-            if attempt == 2:
-                raise
-    raise AssertionError("unreachable")
+        except zenoh.ZError as exc:
+            error = exc
+    raise error
 
 
 def _start_publisher(cfg, swarm, endpoint, first, err, ended) -> subprocess.Popen:
@@ -174,7 +174,7 @@ def _start_publisher(cfg, swarm, endpoint, first, err, ended) -> subprocess.Pope
     tried, three times."""
     env = dict(os.environ)
     env["PYTHONPATH"] = os.pathsep.join(filter(None, [str(REPO_ROOT), env.get("PYTHONPATH")]))
-    for attempt in range(3):
+    for _ in range(3):
         child = f"tcp/127.0.0.1:{free_tcp_port()}"
         args = ["--swarm", swarm, "--id", "1", "--listen", child, "--connect", endpoint]
         args += ["--rate-hz", str(cfg.latency_rate_hz), "--duration-s", str(cfg.latency_s + 60.0)]
@@ -190,19 +190,20 @@ def _start_publisher(cfg, swarm, endpoint, first, err, ended) -> subprocess.Pope
         deadline = time.monotonic() + 30.0
         while not first.wait(0.05) and proc.poll() is None:
             if time.monotonic() > deadline:
-                _end_process(proc)
-                if ended is not None:
-                    ended.append(proc.pid)
+                _reap(proc, ended)
                 raise TimeoutError("no state from the zenoh publisher within 30 s")
         if first.is_set():
             return proc
-        _end_process(proc)  # it exited (e.g. its port was taken): try another port
-        if ended is not None:
-            ended.append(proc.pid)
-        if attempt == 2:
-            err.seek(0)
-            raise RuntimeError(f"zenoh publisher exited: {err.read()[-2000:]}")
-    raise AssertionError("unreachable")
+        _reap(proc, ended)  # it exited (e.g. its port was taken): try another port
+    err.seek(0)
+    raise RuntimeError(f"zenoh publisher exited: {err.read()[-2000:]}")
+
+
+def _reap(proc: subprocess.Popen, ended: list[int] | None) -> None:
+    """End ``proc`` by its pid and note it in ``ended``."""
+    _end_process(proc)
+    if ended is not None:
+        ended.append(proc.pid)
 
 
 def zenoh_latency_rows(cfg: BenchConfig, ended: list[int] | None = None) -> list[Row]:
@@ -236,9 +237,7 @@ def zenoh_latency_rows(cfg: BenchConfig, ended: list[int] | None = None) -> list
             recording.clear()
         finally:
             if proc is not None:
-                _end_process(proc)
-                if ended is not None and proc.pid not in ended:
-                    ended.append(proc.pid)
+                _reap(proc, ended)
             if bus is not None:
                 bus.close()
     samples = np.array(lat)
@@ -437,9 +436,7 @@ def mesh_floor_rows(
         span = time.monotonic() - t0
     finally:
         for p in procs:
-            _end_process(p)
-            if ended is not None:
-                ended.append(p.pid)
+            _reap(p, ended)
     share = 100.0 * (b - a) / hz / span
     if zenoh == "router":
         g, size = "whole stack, live (zenoh router)", f"{n} clients + router, 50 Hz"

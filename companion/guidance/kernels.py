@@ -17,12 +17,15 @@ scalar loops:
   and looked ahead;
 * :func:`cv_predict_steps`, :func:`cv_update_steps` - the constant-velocity Kalman filter of
   :mod:`tracking` (its only implementation: ``tracking.cv_predict`` / ``cv_update`` call them;
-  ``tests/test_tracking.py`` holds them equal to filterpy's ``KalmanFilter``).
+  ``tests/test_tracking.py`` holds them equal to filterpy's ``KalmanFilter``);
+* :func:`screen_detections` - the tracker's screening of a batch (finite, sizes, duplicate ids,
+  the per-update cap), its only implementation, counted reason by reason in
+  ``tests/test_tracking.py``.
 
 For the first four, the numpy functions remain the reference; ``tests/test_kernels.py`` and
-``tests/test_setpoints.py`` check that both give the same
-numbers (to round-off) on random problems, inside-the-body and degenerate cases included. The
-callers choose the kernel only where it applies (all spheres; dense solve with damping > 0).
+``tests/test_setpoints.py`` check that both give the same numbers (to round-off) on random
+problems, inside-the-body and degenerate cases included. The callers choose the kernel only where
+it applies (all spheres; dense solve with damping > 0; finite input).
 ``cache=True``: compiled once per machine into ``__pycache__``.
 """
 
