@@ -49,6 +49,7 @@ from companion.bus import BusConfig, SwarmBus
 from companion.frames import MapProjection
 from companion.guidance import law as guidance_law
 from companion.guidance.command import force_to_acceleration_setpoint
+from companion.guidance.kernels import extrapolate_rows
 from companion.guidance.law import formation_command
 from companion.guidance.peers import extrapolate_peers
 from companion.guidance.reference import trajectory_from_dict
@@ -166,6 +167,11 @@ class CompanionConfig:
     signing_key: bytes | None = None
 
 
+def _state_row(s: wire.VehicleState) -> tuple:
+    """A peer's state as one row: position, velocity, force, stamp (:func:`extrapolate_rows`)."""
+    return s.position_enu_m + s.velocity_enu_mps + s.force_enu_n + (s.send_time_s,)
+
+
 @dataclass
 class _Counters:
     ticks: int = 0
@@ -261,6 +267,7 @@ class Companion(SharedSensing):
         self._hold_here: tuple[float, np.ndarray, np.ndarray] | None = None
         self._land_pending = False
         self._outsiders: dict[int, tuple[np.ndarray, np.ndarray]] = {}  # non-member peers
+        self._masses: dict[int, np.ndarray] = {}  # the members' masses, by their number
 
     def _open_records(self) -> Path:
         """The authority latch, the event log and the tick records in ``out_dir``; returns the
@@ -665,35 +672,34 @@ class Companion(SharedSensing):
                 continue
             if vid not in alive:
                 continue
-            if not s.health & wire.Health.IN_AIR:
+            health = int(s.health)  # (plain int bits: an IntFlag's operators cost microseconds)
+            if not health & _IN_AIR:
                 continue
-            if s.health & _OUTSIDER:
+            if health & _OUTSIDER:
                 outsiders[vid] = s
                 continue
             peers[vid] = s
         self._last_peers.update(peers)
-        self._outsiders = self._peers_now(outsiders)
+        if outsiders:
+            now = self.swarm_now()
+            pos, vel = self._flown_forward([_state_row(s) for s in outsiders.values()], now)
+            self._outsiders = dict(zip(outsiders, zip(pos, vel, strict=True), strict=True))
+        else:
+            self._outsiders = {}
         return peers
 
-    def _peers_now(self, peers: dict[int, wire.VehicleState]) -> dict[int, tuple]:
-        """Each peer's (position, velocity) flown forward from its state to now."""
-        if not peers:
-            return {}
-        rows = np.array(  # one conversion: (N, 10) of position, velocity, force, stamp
-            [
-                s.position_enu_m + s.velocity_enu_mps + s.force_enu_n + (s.send_time_s,)
-                for s in peers.values()
-            ]
-        )
-        pos, vel = extrapolate_peers(
-            rows[:, 0:3],
-            rows[:, 3:6],
-            rows[:, 6:9] / self.vp.mass_kg,
-            self.swarm_now() - rows[:, 9],
-            EXTRAPOLATION_PERIODS * self.share_period_s,
-            max_acceleration=MAX_PEER_ACCEL_MPS2,
-        )
-        return {vid: (pos[j], vel[j]) for j, vid in enumerate(peers)}
+    def _flown_forward(self, rows: list[tuple], now: float) -> tuple[np.ndarray, np.ndarray]:
+        """Position and velocity (N, 3) now of the states ``rows`` (:func:`_state_row`), each
+        flown forward from its stamp (:func:`extrapolate_peers`, compiled)."""
+        r = np.array(rows, dtype=float)
+        horizon = EXTRAPOLATION_PERIODS * self.share_period_s
+        ok, pos, vel = extrapolate_rows(r, self.vp.mass_kg, now, horizon, MAX_PEER_ACCEL_MPS2)
+        if not ok:  # the numpy reference says what is wrong (it raises)
+            pos, vel = extrapolate_peers(
+                r[:, 0:3], r[:, 3:6], r[:, 6:9] / self.vp.mass_kg, now - r[:, 9], horizon,
+                max_acceleration=MAX_PEER_ACCEL_MPS2,
+            )  # fmt: skip
+        return pos, vel
 
     def _state_age_s(self) -> float:
         """Age of the own telemetry (LOCAL_POSITION_NED), in the autopilot's time."""
@@ -736,18 +742,20 @@ class Companion(SharedSensing):
         if members != self._members_logged:
             self._members_logged = members
             self.event("formation", members=list(members))
-        idx = {vid: k for k, vid in enumerate(members)}
-        now_peers = self._peers_now(peers)
-        now_peers[self.vid] = (st.position_m, st.velocity_mps)
-        pos = np.array([now_peers[vid][0] for vid in members])
-        vel = np.array([now_peers[vid][1] for vid in members])
-        positions = {vid: pos[k] for vid, k in idx.items()}
+        now = self.swarm_now()
+        # the own state as it is (age 0, so not flown forward), the peers' flown to now
+        own = (*st.position_m.tolist(), *st.velocity_mps.tolist(), 0.0, 0.0, 0.0, now)
+        rows = [own if vid == self.vid else _state_row(peers[vid]) for vid in members]
+        pos, vel = self._flown_forward(rows, now)
+        positions = dict(zip(members, pos, strict=True))
         self._note_near_sensors(st.position_m, positions)
         t_sense = time.thread_time()
         self._drain_detections(positions)
         self._sensing_cpu_s += time.thread_time() - t_sense
         ref = formation_reference(self.trajectory, self.timeline, tau)
-        masses = np.full(len(members), self.vp.mass_kg)
+        masses = self._masses.get(len(members))
+        if masses is None:  # (the same array every tick: nothing writes to it)
+            masses = self._masses[len(members)] = np.full(len(members), self.vp.mass_kg)
         out = formation_command(
             ref,
             pos,
@@ -761,7 +769,7 @@ class Companion(SharedSensing):
             self.tick_s,
         )
         self.membership.law_state = out.state
-        k = idx[self.vid]
+        k = members.index(self.vid)
         self._fly(out, k, pos, vel, masses, float(ref.yaw), tau, t_start)
         self._record(out, k, pos, vel, tau, len(members))
 
@@ -806,14 +814,16 @@ class Companion(SharedSensing):
         r = self._records
         r["tau"].append(tau)
         r["members"].append(members)
-        r["position"].append(pos[k].copy())
-        r["velocity"].append(vel[k].copy())
-        r["r_d"].append(out.r_d[k].copy())
-        r["f_h"].append(out.f_h[k].copy())
-        r["f_s"].append(out.f_s[k].copy())
-        r["f_c"].append(out.f_c[k].copy())
+        # (rows of arrays made anew every tick: kept as they are, stacked when saved)
+        r["position"].append(pos[k])
+        r["velocity"].append(vel[k])
+        r["r_d"].append(out.r_d[k])
+        r["f_h"].append(out.f_h[k])
+        r["f_s"].append(out.f_s[k])
+        r["f_c"].append(out.f_c[k])
         r["activity"].append(self._activity)
-        r["formation_rms"].append(float(np.sqrt(np.mean(out.c**2))) if out.c.size else 0.0)
+        c = out.c
+        r["formation_rms"].append(math.sqrt(float(c @ c) / c.size) if c.size else 0.0)
 
     def _hold(self, st) -> None:
         """Guidance off (the I/O floor): take the peers and detections as a flying companion

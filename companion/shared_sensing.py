@@ -19,6 +19,7 @@ import numpy as np
 
 from companion import wire
 from companion.guidance.flow import ObstacleSet
+from companion.guidance.kernels import screen_merge
 from companion.guidance.rotations import quat_to_dcm, yaw_from_quat
 
 #: Detection batches kept between two ticks (the oldest are dropped beyond it).
@@ -48,26 +49,56 @@ def braking(
     return p0 + v0 * t + 0.5 * a * t * t, v0 + a * t, a
 
 
-def merge_by_id(
-    pos: np.ndarray, ids: np.ndarray, axes: np.ndarray, quat: np.ndarray
-) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """One tracker update per tick: the swarm's sensors see the same obstacle several times per
-    tick. The measurements of one id (>= 0) are averaged (k of them: noise / sqrt(k), so the
-    filter's sigma stays conservative), with the first one's shape; unknown ids (-1) pass one by
-    one. Returns ``(positions, ids, semi_axes, quaternions)``: the ids ascending, then the
-    unknown ones in their order."""
+def screen_seen_reference(
+    pos: np.ndarray,
+    seers: np.ndarray,
+    ids: np.ndarray,
+    axes: np.ndarray,
+    quat: np.ndarray,
+    radius: float,
+    half_height: float,
+    max_radius: float,
+    margin: float,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, bool, int, int]:
+    """The screening and merge of a tick's detections, in numpy: the reference of
+    :func:`kernels.screen_merge`, which the companion runs (``tests/test_app_sources.py`` holds
+    them equal).
+
+    Screening: a detection larger than ``max_radius`` is no obstacle (``n_oversized``); one
+    outside the sensing cylinder (``radius``, ``half_height``) of the vehicle that saw it
+    (``seers``), by more than its size (at most ``max_radius``) plus ``margin``, was not seen by
+    that sensor (``n_outside``). Merge, one tracker update per tick: the swarm's sensors see
+    the same obstacle several times per tick. The measurements of one id (>= 0) are averaged
+    (k of them: noise / sqrt(k), so the filter's sigma stays conservative), with the first
+    one's shape; unknown ids (-1) pass one by one. Returns ``(positions, ids, semi_axes,
+    quaternions, identity, n_oversized, n_outside)``: the ids ascending, then the unknown ones
+    in their order; ``identity``: every orientation kept is the identity."""
+    d = pos - seers
+    size = axes.max(axis=1)
+    small = size <= max_radius  # a 1 km claim is no obstacle
+    reach = np.minimum(size, max_radius) + margin
+    inside = (np.hypot(d[:, 0], d[:, 1]) <= radius + reach) & (
+        np.abs(d[:, 2]) <= half_height + reach
+    )
+    n_over, n_out = int(np.sum(~small)), int(np.sum(small & ~inside))
+    ok = small & inside
+    pos, ids, axes, quat = pos[ok], ids[ok], axes[ok], quat[ok]
     known = ids >= 0
     uniq, first, inv = np.unique(ids[known], return_index=True, return_inverse=True)
     mean = np.zeros((uniq.size, 3))
     np.add.at(mean, inv, pos[known])
     mean /= np.bincount(inv, minlength=uniq.size)[:, None]
-    if known.all():  # (the usual case: no concatenation)
-        return mean, uniq, axes[first], quat[first]
+    z = np.concatenate([mean, pos[~known]])
+    quat = np.concatenate([quat[known][first], quat[~known]])
+    identity = not quat[:, 1:].any() and bool((quat[:, 0] > 0.0).all())
     return (
-        np.concatenate([mean, pos[~known]]),
+        z,
         np.concatenate([uniq, ids[~known]]),
         np.concatenate([axes[known][first], axes[~known]]),
-        np.concatenate([quat[known][first], quat[~known]]),
+        quat,
+        identity,
+        n_over,
+        n_out,
     )
 
 
@@ -185,31 +216,22 @@ class SharedSensing:
         ids = np.concatenate([b.ids for b, _ in keep])
         axes = np.concatenate([b.semi_axes_m for b, _ in keep], dtype=float)
         quat = np.concatenate([b.quat_wxyz for b, _ in keep], dtype=float)
-        d = pos - seers
-        size = axes.max(axis=1)
-        small = size <= self.sc.sensing.max_obstacle_radius_m  # a 1 km claim is no obstacle
-        reach = np.minimum(size, self.sc.sensing.max_obstacle_radius_m)
-        reach += self.cfg.detection_margin_m
-        inside = (np.hypot(d[:, 0], d[:, 1]) <= sens.radius_m + reach) & (
-            np.abs(d[:, 2]) <= sens.half_height_m + reach
-        )
-        ok = small & inside
-        if not np.all(ok):
-            for reason, bad in (
-                ("detection_oversized", ~small),
-                ("detection_outside_sensing", small & ~inside),
-            ):
-                if n_bad := int(np.sum(bad)):
-                    self.counters.rejected[reason] = self.counters.rejected.get(reason, 0) + n_bad
-            pos, ids, axes, quat = pos[ok], ids[ok], axes[ok], quat[ok]
+        z, ids, axes, quat, identity, n_over, n_out = screen_merge(
+            pos, seers, ids, axes, quat, sens.radius_m, sens.half_height_m,
+            self.sc.sensing.max_obstacle_radius_m, self.cfg.detection_margin_m,
+        )  # fmt: skip
+        for reason, n_bad in (
+            ("detection_oversized", n_over),
+            ("detection_outside_sensing", n_out),
+        ):
+            if n_bad:
+                self.counters.rejected[reason] = self.counters.rejected.get(reason, 0) + n_bad
         if ids.size == 0:
             return
-        z, ids, axes, quat = merge_by_id(pos, ids, axes, quat)
         t_det = max(b.t_s for b, _ in keep)
         self._tracker_updates += 1
         velocities, velocity_std = self.local_sources.velocities_for(ids, t_det)
         # every sphere comes with the identity, which is what no rotation means to the tracker
-        identity = not quat[:, 1:].any() and bool((quat[:, 0] > 0.0).all())
         rotations = None if identity else quat_to_dcm(quat)
         self.tracker.update(
             t_det - self.cfg.epoch_s,

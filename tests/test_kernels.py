@@ -233,3 +233,33 @@ def test_compiled_law_tail_falls_back_where_it_does_not_apply() -> None:
             )
         _close(out.f_cmd, ref_out.f_cmd)
         _close(out.state.release, ref_out.state.release)
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_screen_merge_is_its_numpy_reference(seed):
+    """kernels.screen_merge (the companion's detections each tick) against
+    shared_sensing.screen_seen_reference: several sensors seeing the same ids, unknown ids,
+    oversized and NaN shapes, detections beyond their sensor's cylinder, rotated ellipsoids."""
+    from companion.shared_sensing import screen_seen_reference
+
+    rng = np.random.default_rng(seed)
+    k = int(rng.integers(1, 30))
+    seers = rng.uniform(-10, 10, (4, 3))[rng.integers(0, 4, k)]
+    pos = seers + rng.normal(0.0, 6.0, (k, 3)) * [1, 1, 0.3]
+    ids = rng.integers(-1, 6, k).astype(np.int64)
+    axes = rng.uniform(0.2, 3.0, (k, 3))
+    spheres = rng.random(k) < 0.6
+    axes[spheres] = axes[spheres, :1]
+    axes[rng.random(k) < 0.1] = 50.0  # beyond max_radius
+    axes[rng.random(k) < 0.05, 1] = np.nan
+    quat = np.tile([1.0, 0.0, 0.0, 0.0], (k, 1))
+    if seed % 2:
+        q = rng.normal(size=(k, 4))
+        quat[~spheres] = (q / np.linalg.norm(q, axis=1)[:, None])[~spheres]
+    args = (pos, seers, ids, axes, quat, 8.0, 3.0, 20.0, 0.5)
+    got, want = kernels.screen_merge(*args), screen_seen_reference(*args)
+    for g, w in zip(got[:4], want[:4], strict=True):
+        assert g.shape == w.shape
+        _close(g, w)
+    assert got[4:] == want[4:]
+    assert want[5] == int(np.sum(~(np.nanmax(axes, axis=1) <= 20.0) | np.isnan(axes).any(axis=1)))

@@ -9,6 +9,7 @@ import math
 import numpy as np
 import pytest
 
+from companion.guidance.kernels import extrapolate_rows
 from companion.guidance.peers import extrapolate_peers
 from companion.scenario import load_scenario
 from flowswarm_lab.metrics import encounter_metrics
@@ -171,3 +172,32 @@ def test_an_acceleration_beyond_the_limit_is_shortened_along_its_direction():
     np.testing.assert_allclose(vel[1], [0.5, 1.0, 0.0])  # within the limit: as given
     with pytest.raises(ValueError):
         extrapolate_peers(p, v, a, 0.5, 1.0, max_acceleration=float("nan"))
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_the_compiled_rows_kernel_is_extrapolate_peers(seed):
+    """kernels.extrapolate_rows (the companion's tick) against its numpy reference: ages
+    negative, within and beyond the horizon, accelerations within and beyond the limit; and
+    ok False exactly where the reference raises."""
+    rng = np.random.default_rng(seed)
+    n, mass, now, horizon = 7, 1.5, 100.0, 0.6
+    rows = np.empty((n, 10))
+    rows[:, 0:6] = rng.normal(0.0, 5.0, (n, 6))
+    rows[:, 6:9] = rng.normal(0.0, 8.0, (n, 3))  # up to ~15 m/s^2 over 1.5 kg: some clipped
+    rows[:, 9] = now - rng.uniform(-0.2, 1.0, n)
+    for max_acc in (7.0, math.inf):
+        ok, pos, vel = extrapolate_rows(rows, mass, now, horizon, max_acc)
+        want_p, want_v = extrapolate_peers(
+            rows[:, 0:3], rows[:, 3:6], rows[:, 6:9] / mass, now - rows[:, 9], horizon,
+            max_acceleration=max_acc,
+        )  # fmt: skip
+        assert ok
+        np.testing.assert_allclose(pos, want_p, rtol=0, atol=1e-12)
+        np.testing.assert_allclose(vel, want_v, rtol=0, atol=1e-12)
+    bad = rows.copy()
+    bad[3, 4] = math.nan
+    assert not extrapolate_rows(bad, mass, now, horizon, 7.0)[0]
+    with pytest.raises(ValueError):
+        extrapolate_peers(bad[:, 0:3], bad[:, 3:6], bad[:, 6:9], 0.1, horizon)
+    for h, a in ((math.inf, 7.0), (-1.0, 7.0), (horizon, math.nan)):
+        assert not extrapolate_rows(rows, mass, now, h, a)[0]

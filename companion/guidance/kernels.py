@@ -20,7 +20,9 @@ scalar loops:
   ``tests/test_tracking.py`` holds them equal to filterpy's ``KalmanFilter``);
 * :func:`screen_detections` - the tracker's screening of a batch (finite, sizes, duplicate ids,
   the per-update cap), its only implementation, counted reason by reason in
-  ``tests/test_tracking.py``.
+  ``tests/test_tracking.py``;
+* :func:`extrapolate_rows` - :func:`peers.extrapolate_peers` of the peers' packed states (held
+  to it by ``tests/test_peers.py``).
 
 For the first four, the numpy functions remain the reference; ``tests/test_kernels.py`` and
 ``tests/test_setpoints.py`` check that both give the same numbers (to round-off) on random
@@ -644,3 +646,116 @@ def screen_detections(
                 keep[d] = False
                 counts[4] += 1
     return keep, shape_ok, counts
+
+
+@njit(cache=True)
+def extrapolate_rows(rows: np.ndarray, mass: float, now: float, horizon: float, max_acc: float):
+    """:func:`peers.extrapolate_peers` of states packed as rows ``(N, 10)``: position,
+    velocity, force (the acceleration is the force over ``mass``) and stamp (the age is
+    ``now - stamp``). Returns ``ok, position (N, 3), velocity (N, 3)``; ok False where the numpy
+    function would raise (a non-finite entry, a NaN age, a bad horizon or limit), which it then
+    does with its reason."""
+    n = rows.shape[0]
+    pos = np.empty((n, 3))
+    vel = np.empty((n, 3))
+    if not (math.isfinite(horizon) and horizon >= 0.0 and max_acc >= 0.0):
+        return False, pos, vel
+    for i in range(n):
+        for c in range(9):
+            if not math.isfinite(rows[i, c]):
+                return False, pos, vel
+        age = now - rows[i, 9]
+        if math.isnan(age):
+            return False, pos, vel
+        tau = min(max(age, 0.0), horizon)
+        ax, ay, az = rows[i, 6] / mass, rows[i, 7] / mass, rows[i, 8] / mass
+        if math.isfinite(max_acc):
+            s = min(1.0, max_acc / max(math.sqrt(ax * ax + ay * ay + az * az), _TINY))
+            ax, ay, az = ax * s, ay * s, az * s
+        acc = (ax, ay, az)
+        for c in range(3):
+            a, v0 = acc[c], rows[i, 3 + c]
+            pos[i, c] = rows[i, c] + tau * (v0 + 0.5 * a * tau)
+            vel[i, c] = v0 + a * tau
+    return True, pos, vel
+
+
+@njit(cache=True)
+def screen_merge(
+    pos: np.ndarray,  # (K, 3) measured centres
+    seers: np.ndarray,  # (K, 3) the position of the vehicle whose sensor saw each
+    ids: np.ndarray,  # (K,) int64, < 0: unknown
+    axes: np.ndarray,  # (K, 3) semi-axes
+    quat: np.ndarray,  # (K, 4) orientations, wxyz
+    radius: float,  # the sensing cylinder's radius
+    half_height: float,  # and half height
+    max_radius: float,  # the largest obstacle believed
+    margin: float,  # beyond the cylinder
+):
+    """:func:`companion.shared_sensing.screen_seen_reference` (the companion's screening of a
+    tick's detections against the sensors that saw them, then their merge by id) in one pass.
+    Returns ``positions, ids, semi_axes, quaternions, identity, n_oversized, n_outside`` with
+    ``identity`` True when every kept orientation is the identity (``w > 0``, no vector part)."""
+    k = pos.shape[0]
+    ok = np.zeros(k, dtype=np.bool_)
+    n_over = 0
+    n_out = 0
+    for d in range(k):
+        size = max(axes[d, 0], axes[d, 1], axes[d, 2])
+        if math.isnan(axes[d, 0]) or math.isnan(axes[d, 1]) or math.isnan(axes[d, 2]):
+            size = math.nan  # (numpy's max propagates NaN; Python's max does not)
+        if not size <= max_radius:
+            n_over += 1
+            continue
+        reach = min(size, max_radius) + margin
+        dx, dy, dz = pos[d, 0] - seers[d, 0], pos[d, 1] - seers[d, 1], pos[d, 2] - seers[d, 2]
+        if math.hypot(dx, dy) <= radius + reach and abs(dz) <= half_height + reach:
+            ok[d] = True
+        else:
+            n_out += 1
+    kept = np.flatnonzero(ok)
+    order = kept[np.argsort(ids[kept], kind="mergesort")]  # stable: an id's in batch order
+    n_unknown = 0
+    n_known = 0
+    last = 0
+    for a in range(order.size):
+        i = ids[order[a]]
+        if i < 0:
+            n_unknown += 1
+        elif n_known == 0 or i != last:
+            n_known += 1
+            last = i
+    n = n_known + n_unknown
+    z = np.zeros((n, 3))
+    out_ids = np.empty(n, dtype=np.int64)
+    out_axes = np.empty((n, 3))
+    out_quat = np.empty((n, 4))
+    count = np.zeros(n)
+    g = -1
+    for a in range(order.size):  # the known ids, ascending: sums in batch order, first shape
+        d = order[a]
+        if ids[d] < 0:
+            continue
+        if g < 0 or ids[d] != out_ids[g]:
+            g += 1
+            out_ids[g] = ids[d]
+            out_axes[g] = axes[d]
+            out_quat[g] = quat[d]
+        z[g] += pos[d]
+        count[g] += 1.0
+    for g in range(n_known):
+        z[g] /= count[g]
+    g = n_known
+    for d in kept:  # then the unknown ones, one by one, in batch order
+        if ids[d] < 0:
+            z[g] = pos[d]
+            out_ids[g] = ids[d]
+            out_axes[g] = axes[d]
+            out_quat[g] = quat[d]
+            g += 1
+    identity = True
+    for g in range(n):
+        if not (out_quat[g, 0] > 0.0) or out_quat[g, 1] != 0.0 or out_quat[g, 2] != 0.0 \
+                or out_quat[g, 3] != 0.0:  # fmt: skip
+            identity = False
+    return z, out_ids, out_axes, out_quat, identity, n_over, n_out
