@@ -21,6 +21,7 @@ from companion import wire
 from companion.guidance.flow import ObstacleSet
 from companion.guidance.kernels import screen_merge
 from companion.guidance.rotations import quat_to_dcm, yaw_from_quat
+from companion.guidance.tracking import track_obstacles
 
 #: Detection batches kept between two ticks (the oldest are dropped beyond it).
 DETECTION_QUEUE = 64
@@ -247,19 +248,7 @@ class SharedSensing:
 
     def _obstacles(self, tau: float) -> ObstacleSet:
         tracks = self.tracker.states_at(max(tau, self.tracker.latest_time_s or tau))
-        sets = []
-        if tracks.ids.size:
-            axes = np.where(np.isfinite(tracks.semi_axes), tracks.semi_axes, 1.0)  # never reported
-            sets.append(
-                ObstacleSet(
-                    position=tracks.positions,
-                    velocity=tracks.velocities,
-                    semi_axes=axes,
-                    rotation=tracks.rotations,
-                    is_sphere=(axes.max(axis=1) == axes.min(axis=1)),
-                    ids=tracks.ids,
-                )
-            )
+        sets = [track_obstacles(tracks)] if tracks.ids.size else []
         with self._lock:
             ghosts = {
                 k: v for k, v in self._ghosts.items() if tau - v[1] < self.cfg.ghost_timeout_s

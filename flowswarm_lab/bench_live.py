@@ -346,12 +346,25 @@ def stack_cpu_rows(cfg: BenchConfig, zenoh: str = "peer") -> list[Row]:
     at 50 Hz), CPU of every process over ``stack_cpu_s`` of the trajectory phase, from /proc.
     In the same run, the floor under a companion: the same flight with every companion's
     guidance off (``--no-guidance``: the same MAVLink streams in and setpoints out, the same
-    Zenoh traffic, a position hold instead of the law). Every process is stopped."""
+    Zenoh traffic, a position hold instead of the law). The two flights are flown in turn,
+    ``stack_pairs`` times: each row is the median, the ratio the median of each pair's. Every
+    process is stopped."""
     group = "whole stack, live" + ("" if zenoh == "peer" else f" (zenoh {zenoh})")
-    floor, _ = _stack_shares(cfg, zenoh, ("--no-guidance",))
-    share, lates = _stack_shares(cfg, zenoh)
-    n = 8
-    each, floor_each = share["companions"] / n, floor["companions"] / n
+    pairs, lates, n = [], [], 8
+    for _ in range(max(1, cfg.stack_pairs)):
+        floor, _ = _stack_shares(cfg, zenoh, ("--no-guidance",))
+        share, late_k = _stack_shares(cfg, zenoh)
+        pairs.append((floor, share))
+        lates += late_k
+
+    def med(key: str, which: int = 1, per: float = 1.0) -> float:
+        return float(np.median([p[which][key] / per for p in pairs]))
+
+    each, floor_each = med("companions", per=n), med("companions", 0, per=n)
+    ratio = float(np.median([s["companions"] / f["companions"] for f, s in pairs]))
+    share = {k: med(k) for k in ("sim", "rss_mb", "startup_s")}
+    share["companions"] = med("companions")
+    whole = float(np.median([s["sim"] + s["companions"] for _, s in pairs]))
     late = np.concatenate(lates) if lates else np.full(1, np.nan)
     return [
         Row(group, "simulator (8 vehicles, 1 kHz physics)", "50 Hz", share["sim"], UNIT_CORE),
@@ -360,8 +373,8 @@ def stack_cpu_rows(cfg: BenchConfig, zenoh: str = "peer") -> list[Row]:
         Row(
             group,
             "companion / its floor",
-            "ratio",
-            each / floor_each if floor_each > 0 else float("nan"),
+            f"ratio, median of {len(pairs)}",
+            ratio,
             UNIT_RATIO,
             "<= 1.5",
         ),
@@ -370,7 +383,7 @@ def stack_cpu_rows(cfg: BenchConfig, zenoh: str = "peer") -> list[Row]:
             group,
             "whole stack",
             f"sim + {n} companions",
-            share["sim"] + share["companions"],
+            whole,
             UNIT_CORE,
             "< 100 % (one core)",
         ),

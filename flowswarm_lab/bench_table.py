@@ -74,6 +74,9 @@ class BenchConfig:
     latency_s: float = 5.0  # Zenoh latency recording window (0: no row)
     latency_rate_hz: float = 50.0
     stack_cpu_s: float = 15.0  # whole-stack CPU window in a live Table 3 flight (0: no row)
+    #: floor and companion flights flown in turn, this many pairs: the rows are medians, the
+    #: ratio the median of each pair's (a shared machine's speed drifts between flights)
+    stack_pairs: int = 2
     mesh_cpu_s: float = 10.0  # CPU window of the Zenoh mesh alone (0: no row)
     mesh_n: int = 8
     cold_samples: int = 200  # companion tick samples each after a 20 ms sleep (0: no row)
@@ -90,6 +93,7 @@ class BenchConfig:
             sim_cpu_s=5.0,
             latency_s=3.0,
             stack_cpu_s=10.0,
+            stack_pairs=1,
             mesh_cpu_s=5.0,
             cold_samples=100,
         )

@@ -191,17 +191,6 @@ class _Quadcopters:
         )
 
 
-def _tracks_to_obstacles(tracks) -> ObstacleSet:
-    return ObstacleSet(
-        position=tracks.positions,
-        velocity=tracks.velocities,
-        semi_axes=tracks.semi_axes,
-        rotation=tracks.rotations,
-        is_sphere=np.ptp(tracks.semi_axes, axis=1) == 0 if len(tracks.ids) else np.zeros(0, bool),
-        ids=tracks.ids,
-    )
-
-
 #: What a peer's shared snapshot carries as its acceleration (``run_batch(peer_acceleration=)``):
 #: "commanded" ``(f_cmd - f_g) / m`` of its own row at the publication tick (f_h + f_s + f_c over
 #: m: the acceleration it asks for), "applied" ``(f_h + f_s) / m`` (the wire's force_enu_n over m),
@@ -358,7 +347,9 @@ class _Sensing:
                         semi_axes=det.semi_axes_m,
                         rotations=det.rotation,
                     )
-        return _tracks_to_obstacles(self.tracker.tracks_at(t))
+        from companion.guidance.tracking import track_obstacles
+
+        return track_obstacles(self.tracker.tracks_at(t))
 
 
 def _history(n_rec: int, n: int, m: int, ne: int) -> dict[str, np.ndarray]:

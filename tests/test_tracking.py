@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 
 from companion.guidance import tracking
+from companion.guidance.flow import ObstacleSet
 from companion.guidance.tracking import (
     Detections,
     ObstacleTracker,
@@ -18,6 +19,7 @@ from companion.guidance.tracking import (
     cv_predict,
     cv_update,
     process_noise,
+    track_obstacles,
     transition,
 )
 
@@ -228,6 +230,20 @@ def test_states_at_is_tracks_at_without_the_covariances():
         np.testing.assert_array_equal(light.semi_axes, full.semi_axes)
         np.testing.assert_array_equal(light.rotations, full.rotations)
     assert tr.states_at(1.3).ids.tolist() == [-1, 3, 7] and len(tr.states_at(2.5).ids) == 0
+    # and as the law's obstacles (ObstacleSet.owning, no copies) they are the set the checked
+    # constructor makes: the ellipsoid as one, the shapeless tracks as 1 m spheres
+    light = tr.states_at(1.3)
+    obs = track_obstacles(light)
+    want = ObstacleSet(
+        position=light.positions, velocity=light.velocities,
+        semi_axes=[[1.0] * 3, [1.0] * 3, [1.0, 2.0, 1.0]], rotation=light.rotations,
+        is_sphere=[True, True, False], ids=light.ids,
+    )  # fmt: skip
+    for name in ("position", "velocity", "semi_axes", "rotation", "is_sphere", "ids"):
+        np.testing.assert_array_equal(getattr(obs, name), getattr(want, name))
+        assert getattr(obs, name).dtype == getattr(want, name).dtype
+    np.testing.assert_array_equal(obs.bounding_radius, [1.0, 1.0, 2.0])
+    assert len(track_obstacles(tr.states_at(2.5))) == 0
 
 
 def test_deletion_after_the_coast_timeout():

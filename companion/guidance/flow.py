@@ -292,6 +292,32 @@ class ObstacleSet:
         return int(self.position.shape[0])
 
     @classmethod
+    def owning(
+        cls,
+        position: FloatArray,
+        velocity: FloatArray,
+        semi_axes: FloatArray,
+        rotation: FloatArray,
+        is_sphere: NDArray[np.bool_],
+        ids: NDArray[np.int64],
+    ) -> ObstacleSet:
+        """A set that takes arrays made for it as they are, without the copies and checks of
+        the constructor (a guidance tick's own arrays): float (M, 3), (M, 3), (M, 3),
+        (M, 3, 3), bool (M,) and int64 (M,), which nobody else writes to."""
+        obj = object.__new__(cls)
+        for name, val in (
+            ("position", position),
+            ("velocity", velocity),
+            ("semi_axes", semi_axes),
+            ("rotation", rotation),
+            ("is_sphere", is_sphere),
+            ("ids", ids),
+            ("bounding_radius", semi_axes.max(axis=1, initial=0.0)),
+        ):
+            object.__setattr__(obj, name, val)
+        return obj
+
+    @classmethod
     def spheres(
         cls,
         positions: ArrayLike,

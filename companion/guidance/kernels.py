@@ -22,7 +22,11 @@ scalar loops:
   the per-update cap), its only implementation, counted reason by reason in
   ``tests/test_tracking.py``;
 * :func:`extrapolate_rows` - :func:`peers.extrapolate_peers` of the peers' packed states (held
-  to it by ``tests/test_peers.py``).
+  to it by ``tests/test_peers.py``);
+* :func:`slot_references` - :func:`reference.vehicle_references` at one time (held to its
+  batched numpy path by ``tests/test_kernels.py``);
+* :func:`screen_merge` - the companion's screening and merge of a tick's detections (held to
+  ``shared_sensing.screen_seen_reference`` by ``tests/test_kernels.py``).
 
 For the first four, the numpy functions remain the reference; ``tests/test_kernels.py`` and
 ``tests/test_setpoints.py`` check that both give the same numbers (to round-off) on random
@@ -759,3 +763,29 @@ def screen_merge(
                 or out_quat[g, 3] != 0.0:  # fmt: skip
             identity = False
     return z, out_ids, out_axes, out_quat, identity, n_over, n_out
+
+
+@njit(cache=True)
+def slot_references(s: np.ndarray, ref: np.ndarray):
+    """:func:`reference.vehicle_references` at one time: the slots ``s`` (N, 3) attached to the
+    formation frame, ``ref`` (24,) its position, velocity, acceleration, angular rate and
+    angular acceleration (3 each) and its rotation (3 x 3, row by row). Returns ``r_d, v_d,
+    a_d`` (N, 3). (No BLAS call for 3 x 3 products: its start costs more than the arithmetic.)"""
+    n = s.shape[0]
+    r_d = np.empty((n, 3))
+    v_d = np.empty((n, 3))
+    a_d = np.empty((n, 3))
+    wx, wy, wz = ref[9], ref[10], ref[11]
+    ax, ay, az = ref[12], ref[13], ref[14]
+    for i in range(n):
+        ox = ref[15] * s[i, 0] + ref[16] * s[i, 1] + ref[17] * s[i, 2]
+        oy = ref[18] * s[i, 0] + ref[19] * s[i, 1] + ref[20] * s[i, 2]
+        oz = ref[21] * s[i, 0] + ref[22] * s[i, 1] + ref[23] * s[i, 2]
+        cx, cy, cz = wy * oz - wz * oy, wz * ox - wx * oz, wx * oy - wy * ox  # omega x p
+        r_d[i, 0], r_d[i, 1], r_d[i, 2] = ref[0] + ox, ref[1] + oy, ref[2] + oz
+        v_d[i, 0], v_d[i, 1], v_d[i, 2] = ref[3] + cx, ref[4] + cy, ref[5] + cz
+        # alpha x p + omega x (omega x p)
+        a_d[i, 0] = ref[6] + ((ay * oz - az * oy) + (wy * cz - wz * cy))
+        a_d[i, 1] = ref[7] + ((az * ox - ax * oz) + (wz * cx - wx * cz))
+        a_d[i, 2] = ref[8] + ((ax * oy - ay * ox) + (wx * cy - wy * cx))
+    return r_d, v_d, a_d

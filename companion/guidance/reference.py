@@ -49,6 +49,7 @@ from numpy.typing import ArrayLike, NDArray
 from scipy.interpolate import CubicSpline
 
 from companion.guidance.errors import ConfigError
+from companion.guidance.kernels import slot_references
 from companion.guidance.rotations import rotation_from_yaw, wrap_angle
 
 Array = NDArray[np.float64]
@@ -153,12 +154,6 @@ def _about_z(x: Array) -> Array:
     return out
 
 
-def _skew(w: Array) -> Array:
-    """The matrix of ``w x .`` for one vector ``w`` (3,)."""
-    x, y, z = (float(c) for c in w)
-    return np.array([[0.0, -z, y], [z, 0.0, -x], [-y, x, 0.0]])
-
-
 def vehicle_references(
     ref_state: FormationState, slots_local: ArrayLike
 ) -> tuple[Array, Array, Array]:
@@ -183,15 +178,15 @@ def vehicle_references(
     s = np.asarray(slots_local, dtype=float)
     if s.ndim != 2 or s.shape[1] != 3:
         raise ValueError(f"slots_local must be (N, 3), got {s.shape}")
-    if ref_state.rotation.ndim == 2:  # one time (the guidance tick): three small matmuls
-        offs = s @ ref_state.rotation.T
-        w_x = _skew(ref_state.omega)
-        acc_op = _skew(ref_state.alpha) + w_x @ w_x  # alpha x p + omega x (omega x p)
-        return (
-            ref_state.position + offs,
-            ref_state.velocity + offs @ w_x.T,
-            ref_state.acceleration + offs @ acc_op.T,
+    if ref_state.rotation.ndim == 2:  # one time (the guidance tick): compiled
+        st = ref_state
+        packed = np.concatenate(
+            (st.position, st.velocity, st.acceleration, st.omega, st.alpha, st.rotation.ravel()),
+            dtype=float,
         )
+        if packed.shape == (24,):
+            return slot_references(np.ascontiguousarray(s), packed)
+        raise ValueError("a one-time reference has (3,) vectors and a (3, 3) rotation")
     offs = np.einsum("...ij,nj->...ni", ref_state.rotation, s)
     w = ref_state.omega[..., None, :]
     al = ref_state.alpha[..., None, :]

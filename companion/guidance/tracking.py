@@ -62,6 +62,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 from scipy.optimize import linear_sum_assignment
 
+from companion.guidance.flow import ObstacleSet
 from companion.guidance.kernels import cv_predict_steps, cv_update_steps, screen_detections
 
 FloatArray = NDArray[np.float64]
@@ -250,6 +251,20 @@ class TrackStates(NamedTuple):
     velocities: FloatArray
     semi_axes: FloatArray
     rotations: FloatArray
+
+
+def track_obstacles(tracks: TrackSet | TrackStates) -> ObstacleSet:
+    """The tracks as the law's obstacles: a track whose three semi-axes are equal is a sphere,
+    and one whose shape was never reported a sphere of 1 m."""
+    axes = np.where(np.isfinite(tracks.semi_axes), tracks.semi_axes, 1.0)
+    return ObstacleSet.owning(
+        tracks.positions,
+        tracks.velocities,
+        axes,
+        tracks.rotations,
+        axes.max(axis=1) == axes.min(axis=1),
+        tracks.ids,
+    )
 
 
 @dataclass
