@@ -268,6 +268,10 @@ class Companion(SharedSensing):
         self._land_pending = False
         self._outsiders: dict[int, tuple[np.ndarray, np.ndarray]] = {}  # non-member peers
         self._masses: dict[int, np.ndarray] = {}  # the members' masses, by their number
+        # reaction latency: the stamps of the detection batches fused since the last setpoint,
+        # and the sequence number of each peer's state the law last used
+        self._fused_stamps: list[float] = []
+        self._peer_seq: dict[int, int] = {}
 
     def _open_records(self) -> Path:
         """The authority latch, the event log and the tick records in ``out_dir``; returns the
@@ -772,6 +776,21 @@ class Companion(SharedSensing):
         k = members.index(self.vid)
         self._fly(out, k, pos, vel, masses, float(ref.yaw), tau, t_start)
         self._record(out, k, pos, vel, tau, len(members))
+        self._record_latency(peers)
+
+    def _record_latency(self, peers: dict[int, wire.VehicleState]) -> None:
+        """The reaction latency of the setpoint just sent, ms of swarm time: from the sensing
+        instant of each detection batch fused since the last one (``detection_latency_ms``),
+        and from the measurement instant of each peer state it is the first to use
+        (``peer_latency_ms``)."""
+        now, r = self.swarm_now(), self._records
+        for t in self._fused_stamps:
+            r["detection_latency_ms"].append((now - t) * 1e3)
+        self._fused_stamps.clear()
+        for vid, s in peers.items():
+            if self._peer_seq.get(vid) != s.seq:
+                self._peer_seq[vid] = s.seq
+                r["peer_latency_ms"].append((now - s.send_time_s) * 1e3)
 
     def _fly(self, out, k: int, pos, vel, masses, yaw: float, tau: float, t_start: float) -> None:
         """Row ``k`` of the law's output to the autopilot: the setpoint (the shaper's reference

@@ -7,7 +7,8 @@ avoids; and the watch on its own sensor (``safety.on_sensor_loss``).
 ``sc``, ``vp``, ``cfg``, ``vid``, ``tracker``, ``local_sources``, ``counters``, ``link``, ``bus``,
 its detection queue and latches (``_detections``, ``_lock``, ``_ghosts``, ``_near_sensors``,
 ``_own_batch_s``, ``_perception_batches``, ``_sensing_on``, ``_sensor_lost``, ``_hold_here``,
-``_outsiders``, ``_tracker_updates``) and its ``tau``, ``swarm_now``, ``event`` and ``_land``.
+``_outsiders``, ``_tracker_updates``, ``_fused_stamps``) and its ``tau``, ``swarm_now``,
+``event`` and ``_land``.
 """
 
 from __future__ import annotations
@@ -231,6 +232,7 @@ class SharedSensing:
             return
         t_det = max(b.t_s for b, _ in keep)
         self._tracker_updates += 1
+        self._fused_stamps.extend(b.t_s for b, _ in keep)  # (their reaction latency)
         velocities, velocity_std = self.local_sources.velocities_for(ids, t_det)
         # every sphere comes with the identity, which is what no rotation means to the tracker
         rotations = None if identity else quat_to_dcm(quat)

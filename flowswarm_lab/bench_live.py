@@ -291,18 +291,18 @@ def _startup_s(out: Path, k: int, spawned_wall_s: float) -> float:
 
 def _stack_shares(
     cfg: BenchConfig, zenoh: str, companion_args: tuple[str, ...] = ()
-) -> tuple[dict[str, float], list[np.ndarray]]:
+) -> tuple[dict[str, float], dict[str, np.ndarray]]:
     """One live Table 3 flight (speed 1, the trajectory phase): CPU share (% of a core) of the
     simulator and of the companions together over ``stack_cpu_s`` (from /proc), each
     companion's resident memory (``rss_mb``, the mean) and start-up time (``startup_s``, the
-    mean), and each companion's tick lateness records (ms of mission time) after they stopped."""
+    mean), and the companions' timing records (:func:`launcher.tick_records`: lateness and
+    reaction latencies, ms of mission time) after they stopped."""
     import tempfile
 
     import yaml
 
     from companion.config import CONFIG_DIR
-    from companion.records import read_ticks
-    from flowswarm_lab.launcher import Launch
+    from flowswarm_lab.launcher import Launch, tick_records
 
     d = yaml.safe_load((CONFIG_DIR / "paper_delta_obstacles.yaml").read_text())
     d["vehicle"] = str(CONFIG_DIR / d.get("vehicle", "vehicles/quad_table2.yaml"))
@@ -331,13 +331,9 @@ def _stack_shares(
             span = time.monotonic() - t0
             rss = float(np.mean([_resident_mb(p) for p in pids["companions"]]))
         startup = float(np.mean([_startup_s(out, k, spawned) for k in range(8)]))
-        lates = []
-        for k in range(8):
-            rec = read_ticks(out / f"vehicle_{k}")
-            if "late_ms" in rec:
-                lates.append(rec["late_ms"])
+        records, _ = tick_records(out, 8)
     shares = {k: 100.0 * (b[k] - a[k]) / hz / span for k in a}
-    return shares | {"rss_mb": rss, "startup_s": startup}, lates
+    return shares | {"rss_mb": rss, "startup_s": startup}, records
 
 
 def stack_cpu_rows(cfg: BenchConfig, zenoh: str = "peer") -> list[Row]:
@@ -350,12 +346,16 @@ def stack_cpu_rows(cfg: BenchConfig, zenoh: str = "peer") -> list[Row]:
     ``stack_pairs`` times: each row is the median, the ratio the median of each pair's. Every
     process is stopped."""
     group = "whole stack, live" + ("" if zenoh == "peer" else f" (zenoh {zenoh})")
-    pairs, lates, n = [], [], 8
+    pairs, recs, n = [], [], 8
     for _ in range(max(1, cfg.stack_pairs)):
         floor, _ = _stack_shares(cfg, zenoh, ("--no-guidance",))
-        share, late_k = _stack_shares(cfg, zenoh)
+        share, rec = _stack_shares(cfg, zenoh)
         pairs.append((floor, share))
-        lates += late_k
+        recs.append(rec)
+
+    def pct(column: str, q: float) -> float:  # ms of mission time -> s
+        x = np.concatenate([r[column] for r in recs])
+        return float(np.percentile(x, q)) * 1e-3 if x.size else float("nan")
 
     def med(key: str, which: int = 1, per: float = 1.0) -> float:
         return float(np.median([p[which][key] / per for p in pairs]))
@@ -365,7 +365,6 @@ def stack_cpu_rows(cfg: BenchConfig, zenoh: str = "peer") -> list[Row]:
     share = {k: med(k) for k in ("sim", "rss_mb", "startup_s")}
     share["companions"] = med("companions")
     whole = float(np.median([s["sim"] + s["companions"] for _, s in pairs]))
-    late = np.concatenate(lates) if lates else np.full(1, np.nan)
     return [
         Row(group, "simulator (8 vehicles, 1 kHz physics)", "50 Hz", share["sim"], UNIT_CORE),
         Row(group, "companion floor, each (I/O only)", "1 + 7 peers", floor_each, UNIT_CORE),
@@ -398,9 +397,17 @@ def stack_cpu_rows(cfg: BenchConfig, zenoh: str = "peer") -> list[Row]:
             share["startup_s"],
             UNIT_S,
         ),
-        Row(group, "tick lateness p50", "mission time", np.percentile(late, 50) * 1e-3, UNIT_S),
-        Row(group, "tick lateness p99", "mission time", np.percentile(late, 99) * 1e-3, UNIT_S),
-    ]
+        Row(group, "tick lateness p50", "mission time", pct("late_ms", 50), UNIT_S),
+        Row(group, "tick lateness p99", "mission time", pct("late_ms", 99), UNIT_S),
+        Row(group, "reaction: detection to setpoint p50", "mission time",
+            pct("detection_latency_ms", 50), UNIT_S),
+        Row(group, "reaction: detection to setpoint p99", "mission time",
+            pct("detection_latency_ms", 99), UNIT_S, "< 40 ms (two ticks)"),
+        Row(group, "reaction: peer state to setpoint p50", "mission time",
+            pct("peer_latency_ms", 50), UNIT_S),
+        Row(group, "reaction: peer state to setpoint p99", "mission time",
+            pct("peer_latency_ms", 99), UNIT_S),
+    ]  # fmt: skip
 
 
 def mesh_floor_rows(

@@ -614,28 +614,25 @@ def _collision_events(run) -> list[dict]:
     ]
 
 
-def _tick_records(out: Path, n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, list[float]]:
-    """The companions' tick records, all vehicles together: guidance compute time, whole loop
-    tick and lateness (ms), and each vehicle's setpoint rate (Hz of mission time)."""
-    ticks = []
-    loops = []
-    lates = []
+#: The companions' per-tick record columns the results report, all vehicles together.
+TIMING_COLUMNS = ("compute_ms", "tick_ms", "late_ms", "detection_latency_ms", "peer_latency_ms")
+
+
+def tick_records(out: Path, n: int) -> tuple[dict[str, np.ndarray], list[float]]:
+    """The companions' tick records (:data:`TIMING_COLUMNS`), all vehicles together: guidance
+    compute time, whole loop tick and lateness, the reaction latencies (ms); and each vehicle's
+    setpoint rate (Hz of mission time)."""
+    cols: dict[str, list[np.ndarray]] = {c: [] for c in TIMING_COLUMNS}
     rates = []
     for k in range(n):
         rec = read_ticks(out / f"vehicle_{k}")
-        if not rec:
-            continue
-        if "compute_ms" in rec:
-            ticks.append(rec["compute_ms"])
-        if "tick_ms" in rec:
-            loops.append(rec["tick_ms"])
-        if "late_ms" in rec:
-            lates.append(rec["late_ms"])
+        for c in TIMING_COLUMNS:
+            if c in rec:
+                cols[c].append(rec[c])
         if "tau" in rec and rec["tau"].size > 10:
             span = rec["tau"][-1] - rec["tau"][0]
             rates.append(rec["tau"].size / span if span > 0 else 0.0)
-    joined = [np.concatenate(x) if x else np.zeros(0) for x in (ticks, loops, lates)]
-    return joined[0], joined[1], joined[2], rates
+    return {c: np.concatenate(x) if x else np.zeros(0) for c, x in cols.items()}, rates
 
 
 def _companion_cpu(out: Path, n: int) -> tuple[float, float, float]:
@@ -660,14 +657,21 @@ def _pct_ms(x: np.ndarray, q: float) -> float | None:
 
 def _companion_timing(out: Path, n: int) -> dict:
     """The companions' tick times, CPU load and setpoint rate."""
-    all_ticks, all_loops, all_lates, rates = _tick_records(out, n)
+    rec, rates = tick_records(out, n)
     cpu, wall, sensing = _companion_cpu(out, n)
+    det, peer = rec["detection_latency_ms"], rec["peer_latency_ms"]
     return {
-        "tick_p50_ms": _pct_ms(all_ticks, 50),
-        "tick_p99_ms": _pct_ms(all_ticks, 99),
-        "loop_tick_p99_ms": _pct_ms(all_loops, 99),
-        "tick_late_p50_ms": _pct_ms(all_lates, 50),
-        "tick_late_p99_ms": _pct_ms(all_lates, 99),
+        "tick_p50_ms": _pct_ms(rec["compute_ms"], 50),
+        "tick_p99_ms": _pct_ms(rec["compute_ms"], 99),
+        "loop_tick_p99_ms": _pct_ms(rec["tick_ms"], 99),
+        "tick_late_p50_ms": _pct_ms(rec["late_ms"], 50),
+        "tick_late_p99_ms": _pct_ms(rec["late_ms"], 99),
+        # reaction latency (swarm time): a detection's sensing instant, a peer state's
+        # measurement, to the first setpoint that used it
+        "detection_latency_p50_ms": _pct_ms(det, 50),
+        "detection_latency_p99_ms": _pct_ms(det, 99),
+        "peer_latency_p50_ms": _pct_ms(peer, 50),
+        "peer_latency_p99_ms": _pct_ms(peer, 99),
         "companions_cpu_pct_of_one_core": round(100.0 * cpu / wall, 1) if wall else None,
         # shared sensing: decoding the swarm's detection batches and fusing them, per companion
         "sensing_cpu_pct_of_one_core_each": round(100.0 * sensing / wall / n, 2) if wall else None,
@@ -729,6 +733,14 @@ def print_results(r: dict, out=sys.stdout) -> None:
         (
             "tick lateness p50 / p99 (ms of mission time)",
             f"{r.get('tick_late_p50_ms')} / {r.get('tick_late_p99_ms')}",
+        ),
+        (
+            "reaction latency p50 / p99 (ms): detection to setpoint",
+            f"{r.get('detection_latency_p50_ms')} / {r.get('detection_latency_p99_ms')}",
+        ),
+        (
+            "reaction latency p50 / p99 (ms): peer state to setpoint",
+            f"{r.get('peer_latency_p50_ms')} / {r.get('peer_latency_p99_ms')}",
         ),
         ("setpoint stream rate achieved (Hz of mission time)", r["setpoint_rate_hz"]),
         ("all companions' CPU (% of one core)", r["companions_cpu_pct_of_one_core"]),

@@ -89,6 +89,11 @@ def test_a_range_sensor_gives_tracks_and_its_silence_is_a_lost_sensor(rig):  # n
     assert 4.0 < obs.position[0][1] - me[1] < 5.5
     assert r.comp.local_sources.received["range"] > 50
     assert not r.events("sensor_lost")
+    # and each fused batch's reaction latency is recorded: sensed, then used by the setpoint
+    # of the next tick at the latest (the scripted autopilot answers between ticks)
+    lat = np.array(r.comp._records["detection_latency_ms"])
+    assert lat.size > 50
+    assert lat.min() >= 0.0 and lat.max() <= 2e3 * r.tick_s
     # and when the sensor goes quiet, the companion holds (safety.on_sensor_loss)
     beating = False
     assert r.fly(1.0, until=lambda: r.comp._sensor_lost)
@@ -141,3 +146,20 @@ def test_a_busy_sky_keeps_the_aircraft_table_bounded(rig):  # noqa: F811
     r.ap.send(adsb_from(r, here + [50.0, 0.0, 0.0], np.array([1.0, 0.0, 0.0]), icao=9999))
     r.fly(0.1)
     assert len(ls._velocities) == 1
+
+
+def test_a_peer_state_counts_its_reaction_latency_once_at_its_first_use(rig):  # noqa: F811
+    from companion import wire
+
+    # given a companion in flight, and a peer state measured 30 ms ago
+    r = rig("px4")
+    r.engaged()
+    now = r.comp.swarm_now()
+    state = wire.VehicleState(1, 7, now - 0.03, (0.0, 0.0, 5.0), (0.0, 0.0, 0.0))
+    # when two setpoints use it, then a newer one
+    r.comp._record_latency({1: state})
+    r.comp._record_latency({1: state})
+    r.comp._record_latency({1: wire.VehicleState(1, 8, now, (0.0, 0.0, 5.0), (0.0, 0.0, 0.0))})
+    # then each state's latency is recorded once, from its measurement instant
+    lat = r.comp._records["peer_latency_ms"]
+    assert len(lat) == 2 and lat[0] == pytest.approx(30.0, abs=1.0) and 0.0 <= lat[1] < 1.0
