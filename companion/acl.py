@@ -7,7 +7,8 @@ Every session that accepts links applies it (the router in a router topology, ev
 mesh) to what arrives on each link:
 
 * vehicle ``k`` (common name ``vehicle-<k>``) may put only its own keys
-  (``flowswarm/<swarm>/vehicle/<k>/**``: its state and its sensor's detections) and declare only
+  (``flowswarm/<swarm>/vehicle/<k>/**``: its state, its take-off point and its sensor's
+  detections) and declare only
   its own liveliness token (``flowswarm/<swarm>/alive/<k>``);
 * the ground side (``ground``) may put perception detections (``.../perception/**``);
 * the simulator (``simulator``) may put every vehicle's detections (it simulates their sensors)

@@ -67,6 +67,7 @@ from companion.mission import Membership, MissionTimeline, Phase, formation_refe
 from companion.records import TickRecorder
 from companion.scenario import Scenario
 from companion.shared_sensing import DETECTION_QUEUE, SharedSensing
+from companion.takeoff_slots import TAKEOFF_REPEAT_S, TakeoffSlots
 
 log = logging.getLogger("flowswarm.companion")
 
@@ -289,6 +290,10 @@ class Companion(SharedSensing):
             state=latched,
             flown=flown,
         )
+        # the take-off point and the slots, as a predecessor in the same mission latched them
+        self.slots = TakeoffSlots(self.vid, Path(f"{stem}.slots.json"), cfg.epoch_s)
+        if self.slots.slot_of is not None:
+            self.membership.assign(self.slots.slot_of)
         # appended, never truncated: a restarted process adds to its predecessor's records
         self._events = open(f"{stem}.events.jsonl", "a", encoding="utf-8")  # noqa: SIM115
         self._records = TickRecorder(stem, clock=cfg.clock)  # vehicle_<id>.ticks/<n>.npz
@@ -327,6 +332,7 @@ class Companion(SharedSensing):
             )
             self.bus.subscribe_states()
             self.bus.subscribe_liveliness(on_join=self._on_join, on_leave=self._on_leave)
+            self.bus.subscribe_takeoffs()
             if "zenoh" in sources:  # the swarm's shared sensing (the simulator's, the peers')
                 self.bus.subscribe_detections(
                     self._on_detections,
@@ -577,6 +583,7 @@ class Companion(SharedSensing):
         auth = self.authority
         for t in auth.update(tau, self._observe(phase)):
             self._announce(t)
+        self._share_takeoff_point(st)
         self._check_sensor()
         if phase is Phase.TAKEOFF:
             if auth.may_take_off(phase):
@@ -593,6 +600,41 @@ class Companion(SharedSensing):
                 self.event("landed")
                 self.done = True
         self._publish(phase)
+
+    def _share_takeoff_point(self, st) -> None:
+        """Latch the take-off point (once: the first valid, fresh state on the ground, disarmed)
+        and repeat it on the bus (:mod:`companion.takeoff_slots`)."""
+        slots = self.slots
+        if slots.point is None:
+            fresh = self._state_age_s() <= self.sc.safety.max_state_age_s
+            if not (st.valid and fresh and not st.armed and not st.in_air):
+                return
+            p = slots.latch(st.position_m, self.clock.boot_to_swarm(st.position_boot_s))
+            self.event("takeoff_point", position_enu_m=[round(x, 3) for x in p.position_enu_m])
+        every = max(1, round(TAKEOFF_REPEAT_S / self.tick_s))
+        if self.bus is not None and self._tick_k % every == 0:
+            try:
+                self.bus.publish_takeoff(slots.point)
+            except Exception:  # noqa: BLE001 - a bus problem must not stop the tick
+                self.counters.reject("publish_takeoff")
+
+    def _allocate_slots(self) -> None:
+        """The slots, once, at the first guidance tick: from every take-off point heard (the
+        peers' and the own) to the formation at the trajectory's start; an event and a
+        STATUSTEXT say which slot this vehicle flies to."""
+        heard = self.bus.takeoff_points()
+        slot_of = self.slots.allocate(
+            heard, self.membership.slots, self.trajectory(0.0), self.timeline.takeoff_altitude_m
+        )
+        self.membership.assign(slot_of)
+        own = [self.vid] if self.slots.point is not None else []
+        points = sorted(vid for vid in {*heard, *own} if vid < len(slot_of))
+        self.event("slots", slot_of=list(slot_of), from_takeoff_points=points)
+        self.link.send_statustext(
+            f"flowswarm: slot {slot_of[self.vid]} of {len(slot_of)}"
+            f" ({len(points)} take-off points)",
+            6,
+        )
 
     def _observe(self, phase: Phase) -> Observation:
         st = self.link.state
@@ -740,6 +782,8 @@ class Companion(SharedSensing):
         if not self.cfg.guidance:
             self._hold(st)
             return
+        if self.slots.slot_of is None and self.bus is not None:  # (alone: vehicle k, slot k)
+            self._allocate_slots()
         peers = self._peers()
         members = tuple(sorted({self.vid, *peers}))
         formation = self.membership.formation_for(members)

@@ -56,8 +56,9 @@ log = logging.getLogger(__name__)
 #: ``future`` (a state's ``send_time_s``, or a time-checked detection batch's ``t_s``, more than
 #: ``max_future_s`` ahead of the bus's clock), ``stale`` (a time-checked detection batch older
 #: than ``max_age_s`` by the bus's clock), ``callback_error`` (a user callback raised),
-#: ``bad_kind`` (a DELETE sample on a data key) and ``ring_overflow`` (pull mode: a ring buffer
-#: was found full, so samples may have been dropped unseen).
+#: ``bad_kind`` (a DELETE sample on a data key), ``ring_overflow`` (pull mode: a ring buffer
+#: was found full, so samples may have been dropped unseen) and ``takeoff_changed`` (a peer's
+#: take-off point other than the one it first sent: the first is kept).
 BUS_REJECT_REASONS = wire.REASONS + (
     "id_mismatch",
     "own_id",
@@ -67,6 +68,7 @@ BUS_REJECT_REASONS = wire.REASONS + (
     "callback_error",
     "bad_kind",
     "ring_overflow",
+    "takeoff_changed",
 )
 
 _MODES = ("peer", "client", "router")
@@ -350,7 +352,9 @@ class SwarmBus:
             "detections_skipped": 0,
             "join": 0,
             "leave": 0,
+            "takeoff": 0,
         }
+        self._takeoffs: dict[int, wire.TakeoffPoint] = {}
         #: CPU time (s, this thread's) spent taking detection batches: parse, check, callback.
         self.detections_cpu_s = 0.0
         self._publishers: dict[str, zenoh.Publisher] = {}
@@ -404,7 +408,8 @@ class SwarmBus:
 
     @property
     def received(self) -> dict[str, int]:
-        """Accepted incoming messages: ``state``, ``detections``, ``join``, ``leave`` (a copy),
+        """Accepted incoming messages: ``state``, ``detections``, ``join``, ``leave``,
+        ``takeoff`` (a copy),
         and ``detections_skipped``: valid-keyed batches not decoded because the subscriber did
         not want their sensor (:meth:`subscribe_detections`' ``wanted``)."""
         with self._lock:
@@ -495,6 +500,14 @@ class SwarmBus:
         )
         self._publisher(key).put(wire.encode_detections(batch))
 
+    def publish_takeoff(self, point: wire.TakeoffPoint) -> None:
+        """Publish this vehicle's take-off point (the companion repeats it, for late joiners)."""
+        self._check_open()
+        if self.vehicle_id is not None and point.vehicle_id != self.vehicle_id:
+            raise ValueError(f"take-off of vehicle {point.vehicle_id} on bus of {self.vehicle_id}")
+        key = wire.takeoff_key(self.swarm, point.vehicle_id)
+        self._publisher(key).put(wire.encode_takeoff(point))
+
     def declare_alive(self, vehicle_id: int | None = None) -> None:
         """Declare the liveliness token of ``vehicle_id`` (default: this bus's); idempotent.
         The token lives until :meth:`close` (or the process dies)."""
@@ -525,23 +538,33 @@ class SwarmBus:
 
         self._declare(wire.state_key_all(self.swarm), on_sample, zenoh.Locality.REMOTE)
 
-    def _on_state(self, sample: zenoh.Sample, callback: StateCallback | None) -> None:
+    def _peer_message(self, sample: zenoh.Sample, parse_key, decode) -> Any:
+        """A peer's message on its own key (``parse_key`` of the key, ``decode`` of the
+        payload), or None with the defect counted: a DELETE, a foreign key, a bad payload, a
+        vehicle id other than the key's, this bus's own id."""
         key = str(sample.key_expr)
         if sample.kind != zenoh.SampleKind.PUT:
             self._reject("bad_kind", key)
-            return
+            return None
         try:
-            key_id = wire.parse_state_key(key, self.swarm)
-            state = wire.decode_state(sample.payload.to_bytes())
+            key_id = parse_key(key, self.swarm)
+            msg = decode(sample.payload.to_bytes())
         except WireError as exc:
             self._reject(exc.reason, key)
-            return
-        if state.vehicle_id != key_id:
+            return None
+        if msg.vehicle_id != key_id:
             self._reject("id_mismatch", key)
-            return
-        if state.vehicle_id == self.vehicle_id:
+            return None
+        if msg.vehicle_id == self.vehicle_id:
             self._reject("own_id", key)
+            return None
+        return msg
+
+    def _on_state(self, sample: zenoh.Sample, callback: StateCallback | None) -> None:
+        state = self._peer_message(sample, wire.parse_state_key, wire.decode_state)
+        if state is None:
             return
+        key, key_id = str(sample.key_expr), state.vehicle_id
         now = self._clock()
         if state.send_time_s > now + self.max_future_s:
             self._reject("future", key)
@@ -664,6 +687,38 @@ class SwarmBus:
         if now - t_s > self.max_age_s:
             return "stale"
         return None
+
+    # ------------------------------------------------------------------ take-off points
+    def subscribe_takeoffs(self) -> None:
+        """Receive the peers' take-off points into the table read by :meth:`takeoff_points`.
+        A point is latched: the first valid one of a peer is kept, a different one later is
+        rejected (``takeoff_changed``); the same one again (the peer repeats it) is taken."""
+        self._check_open()
+
+        def on_sample(sample: zenoh.Sample) -> None:
+            try:
+                self._on_takeoff(sample)
+            except Exception:  # never into zenoh's thread
+                self._reject("callback_error", "take-off handler")
+                log.exception("bus take-off handler")
+
+        self._declare(wire.takeoff_key_all(self.swarm), on_sample, zenoh.Locality.REMOTE)
+
+    def _on_takeoff(self, sample: zenoh.Sample) -> None:
+        point = self._peer_message(sample, wire.parse_takeoff_key, wire.decode_takeoff)
+        if point is None:
+            return
+        with self._lock:
+            old = self._takeoffs.setdefault(point.vehicle_id, point)
+            if old == point:
+                self._received["takeoff"] += 1
+                return
+        self._reject("takeoff_changed", str(sample.key_expr))
+
+    def takeoff_points(self) -> dict[int, wire.TakeoffPoint]:
+        """The peers' take-off points received so far, by vehicle id (a copy)."""
+        with self._lock:
+            return dict(self._takeoffs)
 
     # ------------------------------------------------------------------ liveliness
     def subscribe_liveliness(

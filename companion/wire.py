@@ -40,7 +40,20 @@ Messages (sizes in bytes):
      28  12  3 x f32  semi_axes_m (> 0)
      40  16  4 x f32  quat_wxyz (ellipsoid body -> ENU, unit norm)
 
-Key expressions: ``flowswarm/<swarm>/vehicle/<id>/state``, ``.../vehicle/<id>/detections`` and
+``TakeoffPoint`` (magic ``0x48`` 'H', version 1), :data:`TAKEOFF_SIZE` = 40 bytes: where a
+vehicle stood before it took off, latched once; the input of the live slot allocation
+(:mod:`companion.takeoff_slots`)::
+
+    off size type     field
+      0   1  u8       magic 0x48
+      1   1  u8       version 1
+      2   2  u16      vehicle_id
+      4   4  u32      reserved, 0
+      8   8  f64      t_s (when it was latched, swarm time, s)
+     16  24  3 x f64  position_enu_m
+
+Key expressions: ``flowswarm/<swarm>/vehicle/<id>/state``, ``.../vehicle/<id>/detections``,
+``.../vehicle/<id>/takeoff`` and
 the liveliness key ``flowswarm/<swarm>/alive/<id>``; ``<id>`` is the decimal vehicle id without
 leading zeros and ``<swarm>`` matches ``[A-Za-z0-9_-]{1,64}``.
 
@@ -84,6 +97,8 @@ __all__ = [
     "Mode",
     "REASONS",
     "STATE_SIZE",
+    "TAKEOFF_SIZE",
+    "TakeoffPoint",
     "VEHICLE_ID_MAX",
     "VehicleState",
     "WireError",
@@ -91,17 +106,22 @@ __all__ = [
     "alive_key_all",
     "decode_detections",
     "decode_state",
+    "decode_takeoff",
     "detection_batch_size",
     "detections_key",
     "detections_key_all",
     "encode_detections",
     "encode_state",
     "encode_state_values",
+    "encode_takeoff",
     "parse_alive_key",
     "parse_detections_key",
     "parse_state_key",
+    "parse_takeoff_key",
     "state_key",
     "state_key_all",
+    "takeoff_key",
+    "takeoff_key_all",
     "validate_swarm",
 ]
 
@@ -146,6 +166,7 @@ class WireError(ValueError):
 VERSION = 1
 STATE_MAGIC = 0x53  # 'S'
 DETECTIONS_MAGIC = 0x44  # 'D'
+TAKEOFF_MAGIC = 0x48  # 'H' (home)
 VEHICLE_ID_MAX = 0xFFFE  # 0xFFFF is reserved ("no vehicle")
 SEQ_MAX = 0xFFFFFFFF
 OBSTACLE_ID_MAX = 0x7FFFFFFF
@@ -161,7 +182,10 @@ _DET_RECORD = np.dtype(
     [("position", "<f8", (3,)), ("id", "<i4"), ("semi_axes", "<f4", (3,)), ("quat", "<f4", (4,))]
 )
 DETECTION_RECORD_SIZE = _DET_RECORD.itemsize  # 56
+_TAKEOFF = struct.Struct("<BBHId3d")
+TAKEOFF_SIZE = _TAKEOFF.size  # 40
 assert STATE_SIZE == 99 and DETECTION_HEADER_SIZE == 16 and DETECTION_RECORD_SIZE == 56
+assert TAKEOFF_SIZE == 40
 
 
 def detection_batch_size(k: int) -> int:
@@ -691,6 +715,47 @@ def _batch_from_records(vid: int, t_s: float, rec: np.ndarray) -> DetectionBatch
         raise WireError("range", str(exc)) from exc
 
 
+# --------------------------------------------------------------------------------- take-off
+@dataclass(frozen=True)
+class TakeoffPoint:
+    """Where a vehicle stood before it took off (construction validates).
+
+    Attributes:
+        vehicle_id: 0..65534.
+        t_s: when the vehicle latched it, swarm time, s, >= 0.
+        position_enu_m: its position then, ENU (the swarm frame), m.
+    """
+
+    vehicle_id: int
+    t_s: float
+    position_enu_m: tuple[float, float, float]
+
+    def __post_init__(self) -> None:
+        s = object.__setattr__
+        s(self, "vehicle_id", _vehicle_id(self.vehicle_id))
+        s(self, "t_s", _time(self.t_s, "t_s"))
+        s(self, "position_enu_m", _floats(self.position_enu_m, 3, "position_enu_m"))
+
+
+def encode_takeoff(point: TakeoffPoint) -> bytes:
+    """The :data:`TAKEOFF_SIZE` bytes of a :class:`TakeoffPoint`."""
+    return _TAKEOFF.pack(
+        TAKEOFF_MAGIC, VERSION, point.vehicle_id, 0, point.t_s, *point.position_enu_m
+    )
+
+
+def decode_takeoff(data: bytes | bytearray | memoryview) -> TakeoffPoint:
+    """Parse and validate a :class:`TakeoffPoint`; any defect raises :class:`WireError`."""
+    view = _buffer(data)
+    _check_head(view, TAKEOFF_MAGIC, TAKEOFF_SIZE)
+    if len(view) > TAKEOFF_SIZE:
+        raise WireError("length", f"{len(view)} > {TAKEOFF_SIZE} bytes")
+    f = _TAKEOFF.unpack(view)
+    if f[3] != 0:
+        raise WireError("reserved", f"{f[3]}")
+    return TakeoffPoint(vehicle_id=f[2], t_s=f[4], position_enu_m=f[5:8])
+
+
 # --------------------------------------------------------------------------------- keys
 _SWARM_RE = re.compile(r"[A-Za-z0-9_-]{1,64}")
 _ID_RE = re.compile(r"0|[1-9][0-9]{0,4}")
@@ -730,6 +795,16 @@ def perception_key(swarm: str, source_id: int | str) -> str:
     batch's ``vehicle_id`` field. ``"*"``: every source."""
     sid = source_id if source_id == "*" else str(_vehicle_id(source_id))
     return f"{_PREFIX}/{validate_swarm(swarm)}/perception/{sid}/detections"
+
+
+def takeoff_key(swarm: str, vehicle_id: int) -> str:
+    """``flowswarm/<swarm>/vehicle/<id>/takeoff``."""
+    return _vehicle_key(swarm, vehicle_id, "takeoff")
+
+
+def takeoff_key_all(swarm: str) -> str:
+    """``flowswarm/<swarm>/vehicle/*/takeoff``."""
+    return _vehicle_key(swarm, "*", "takeoff")
 
 
 def alive_key(swarm: str, vehicle_id: int) -> str:
@@ -786,6 +861,11 @@ def parse_detections_key(key: Any, swarm: str) -> int:
 def parse_perception_key(key: Any, swarm: str) -> int:
     """The source id of a perception key of ``swarm`` (else WireError('bad_key'))."""
     return _parse(key, swarm, "perception", "detections")
+
+
+def parse_takeoff_key(key: Any, swarm: str) -> int:
+    """The vehicle id of a take-off point key of ``swarm`` (else WireError('bad_key'))."""
+    return _parse(key, swarm, "vehicle", "takeoff")
 
 
 def parse_alive_key(key: Any, swarm: str) -> int:

@@ -515,7 +515,8 @@ def evaluate_run(sc: Scenario, out: Path, epoch: float, timeline: MissionTimelin
     n = pos.shape[1]
     in_flight = (tau >= timeline.offboard_at_s) & (tau <= timeline.land_at_s)
     separation = _separation(pos)
-    edges, lengths, dist, rms = _formation_errors(sc, pos)
+    slot_of, slots_agree = _slot_allocation(out, n)
+    edges, lengths, dist, rms = _formation_errors(sc, pos, slot_of)
     traj = (tau >= timeline.trajectory_at_s) & (tau <= timeline.land_at_s)
     reach = encounter_reach_m(sc.guidance.buffer_m)
     enc0, enc1 = encounter_window(tau[traj], clearance[traj], reach)
@@ -533,6 +534,8 @@ def evaluate_run(sc: Scenario, out: Path, epoch: float, timeline: MissionTimelin
         "formation_rms_during_max_m": windows["rms_during_max_m"],
         "formation_rms_after_max_m": windows["rms_after_max_m"],
         "reform_time_s": windows["reform_time_s"],
+        "slot_of": list(slot_of),
+        "slots_agree": slots_agree,
         **_companion_timing(out, n),
         "encounter_s": [enc0, enc1],
     }
@@ -579,10 +582,26 @@ def _separation(pos: np.ndarray) -> np.ndarray:
     return d[:, iu[0], iu[1]].min(axis=1) if n > 1 else np.full(pos.shape[0], np.inf)
 
 
-def _formation_errors(sc: Scenario, pos: np.ndarray) -> tuple:
+def _slot_allocation(out: Path, n: int) -> tuple[tuple[int, ...], bool]:
+    """The slots the companions flew to (their ``slots`` events: the last of each, as a
+    restarted process keeps its predecessor's) and whether all of them agree; vehicle ``k``
+    in slot ``k`` when none allocated."""
+    seen = []
+    for k in range(n):
+        path = out / f"vehicle_{k}.events.jsonl"
+        lines = path.read_text().splitlines() if path.exists() else []
+        found = [e["slot_of"] for e in map(json.loads, lines) if e.get("event") == "slots"]
+        if found:
+            seen.append(tuple(found[-1]))
+    if not seen:
+        return tuple(range(n)), True
+    return seen[0], all(s == seen[0] for s in seen)
+
+
+def _formation_errors(sc: Scenario, pos: np.ndarray, slot_of: tuple[int, ...]) -> tuple:
     """The rigid graph's edges and lengths, the edge distances at each sample and their RMS
-    error, m (vehicle k in slot k, as flown)."""
-    formation = Formation.from_slots(sc.slots_local_m)
+    error, m (vehicle k in slot ``slot_of[k]``, as flown)."""
+    formation = Formation.from_slots(sc.slots_local_m[list(slot_of)])
     edges, lengths = formation.edges, formation.lengths
     if len(edges):
         dist = np.linalg.norm(pos[:, edges[:, 0]] - pos[:, edges[:, 1]], axis=-1)

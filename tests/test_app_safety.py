@@ -373,6 +373,27 @@ def test_a_restarted_companion_keeps_the_latch(rig, tmp_path):
     assert r.ap.mode == "AUTO.LOITER"
 
 
+def test_the_takeoff_point_is_latched_on_the_ground_once_and_kept_by_a_restart(rig):
+    # given a companion on the ground before the take-off window
+    r = rig("px4")
+    r.fly(0.5)
+    ground = r.ap.position_enu_m.copy()
+    # then it has latched where the vehicle stands, once, for the whole flight
+    [ev] = r.events("takeoff_point")
+    np.testing.assert_allclose(ev["position_enu_m"], ground, atol=0.01)
+    r.engaged()
+    r.fly(1.0)
+    assert len(r.events("takeoff_point")) == 1
+    # and, flying without a swarm bus, allocates no slots: vehicle 0 flies slot 0
+    assert not r.events("slots") and r.comp.slots.slot_of is None
+    assert r.comp.membership.slot_of == (0,)
+    # and a restarted process of the same mission keeps the point
+    point = r.comp.slots.point
+    r.comp.close()
+    r.comp = Companion(dataclasses.replace(r.comp.cfg))
+    assert r.comp.slots.point == point
+
+
 def _batch(r: Rig, ids, positions, radius_m: float) -> wire.DetectionBatch:
     n = len(ids)
     return wire.DetectionBatch(

@@ -144,6 +144,27 @@ def test_two_buses_exchange_states(bus_factory):
         a.publish_state(make_state(5))  # not this bus's vehicle
 
 
+def test_a_takeoff_point_is_latched_first_come_and_a_changed_one_is_refused(bus_factory):
+    # given two buses, one following the swarm's take-off points
+    a = bus_factory.bus(1)
+    b = bus_factory.bus(2, connect=[a.endpoint])
+    a.subscribe_takeoffs()
+    first = wire.TakeoffPoint(2, 100.0, (3.0, -1.0, 0.0))
+
+    def heard() -> bool:
+        b.publish_takeoff(first)  # (repeated, as a companion does)
+        return 2 in a.takeoff_points()
+
+    # when vehicle 2 publishes its point, then another one
+    assert wait_until(heard, 3.0, period_s=0.02)
+    b.publish_takeoff(wire.TakeoffPoint(2, 101.0, (9.0, 9.0, 0.0)))
+    assert wait_until(lambda: a.rejected["takeoff_changed"] == 1, 3.0, period_s=0.02)
+    # then the first is kept; its repeats are taken, a point of another vehicle is refused
+    assert a.takeoff_points() == {2: first} and a.received["takeoff"] >= 1
+    with pytest.raises(ValueError):
+        b.publish_takeoff(wire.TakeoffPoint(5, 100.0, (0.0, 0.0, 0.0)))
+
+
 def test_gossip_completes_the_mesh_from_one_seed(bus_factory):
     seed = bus_factory.bus(1)
     b = bus_factory.bus(2, connect=[seed.endpoint])

@@ -38,7 +38,9 @@ from live_flights import (
 
 from companion import mavsign, wire
 from companion.config import CONFIG_DIR
+from companion.guidance.reference import trajectory_from_dict
 from companion.guidance.setpoints import SETPOINT_MODES
+from companion.mission import takeoff_allocation
 from companion.records import read_ticks
 from flowswarm_lab.launcher import Launch
 from flowswarm_lab.metrics import REFORM_THRESHOLD_M
@@ -258,6 +260,38 @@ def surface_clearance(out: Path) -> np.ndarray:
 KILL_SPEED = LIVE_SPEED * 8 / 5
 
 
+def test_the_delta_forms_up_live_from_scrambled_takeoff_points(tmp_path):
+    """Slots live: the eight vehicles of delta_formup take off from the scenario's scrambled
+    points (the simulator puts them on the ground there), every companion allocates the same
+    slots from the take-off points it heard, those a batch run starting from them allocates
+    (not vehicle k in slot k), and the delta forms without a contact."""
+    mission = {"takeoff_at_s": 1.0, "offboard_at_s": 5.0, "trajectory_at_s": 24.0}
+    # the scenario's trajectory 12 m lower (a shorter climb); it hovers for 35 s anyway
+    hold = yaml.safe_load((CONFIG_DIR / "delta_formup.yaml").read_text())["trajectory"]
+    hold["waypoints_m"] = [[0.0, 0.0, 8.0], [0.0, 15.0, 8.0]]
+    path = scenario(tmp_path, "delta_formup", mission=mission, duration_s=2.0, trajectory=hold)
+    out = tmp_path / "run"
+    res, launch = fly(path, out)
+    sc = launch.sc
+    ground = {k: p * [1.0, 1.0, 0.0] for k, p in enumerate(sc.initial_positions_m)}
+    ref0 = trajectory_from_dict(sc.trajectory)(0.0)
+    want = takeoff_allocation(ground, sc.slots_local_m, ref0, launch.timeline.takeoff_altitude_m)
+    assert want != tuple(range(8))  # (scrambled: the identity is not the answer)
+    for k in range(8):
+        [ev] = [e for e in events(out, k) if e["event"] == "slots"]
+        assert tuple(ev["slot_of"]) == want and ev["from_takeoff_points"] == list(range(8)), k
+    assert res["slots_agree"] and tuple(res["slot_of"]) == want
+    assert res["collisions"] == 0, res["collision_events"]
+    # formed: every companion's own view of the rigid graph at the end of form-up (the spread
+    # of repeated runs on the 2-core VM, at speed 0.6: see the closing figures below)
+    for k in range(8):
+        rec = read_ticks(out / f"vehicle_{k}")
+        end = (rec["tau"] > mission["trajectory_at_s"] - 1.0) & (
+            rec["tau"] < mission["trajectory_at_s"]
+        )
+        assert end.any() and rec["formation_rms"][end].max() < 0.1, k
+
+
 def test_kill_one_companion_then_restart_it(tmp_path):
     """SIGKILL the pyramid's apex companion mid-flight: its vehicle goes to the offboard-loss
     failsafe, the others see it leave within a second and fly on without it; restarted, it
@@ -288,6 +322,7 @@ def test_kill_one_companion_then_restart_it(tmp_path):
     out = tmp_path / "run"
     res, launch = fly(path, out, during=during, speed=KILL_SPEED, secure=True)
     assert res["collisions"] == 0, res["collision_events"]
+    assert res["slots_agree"]  # (the restarted companion kept its predecessor's allocation)
     assert launch.sim_zenoh.startswith("tls/")
     for k in range(n):  # every companion heard every other one through the secured mesh
         stop = [e for e in events(out, k) if e["event"] == "stop"][-1]

@@ -5,9 +5,11 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from companion import wire
 from companion.config import ConfigError
+from companion.guidance.law import Formation
 from companion.guidance.reference import trajectory_from_dict
-from companion.mission import Membership, MissionTimeline, formation_reference
+from companion.mission import Membership, MissionTimeline, formation_reference, takeoff_allocation
 from companion.scenario import load_formation, load_scenario
 
 
@@ -106,3 +108,69 @@ def test_every_subset_of_the_delta_gives_a_formation_that_flies():
                 r, f.edges, f.lengths
             ) + 1e-9
     assert collinear > 0  # the delta has collinear rows: the case is exercised
+
+
+def _formup():
+    sc = load_scenario("delta_formup")
+    ref0 = trajectory_from_dict(sc.trajectory)(0.0)
+    ground = {k: p * [1.0, 1.0, 0.0] for k, p in enumerate(sc.initial_positions_m)}
+    return sc, ref0, ground
+
+
+def test_takeoff_allocation_is_the_batch_allocation_of_the_lifted_points():
+    # given the delta's scrambled take-off points (on the ground) and a 2.5 m take-off
+    sc, ref0, ground = _formup()
+    slot_of = takeoff_allocation(ground, sc.slots_local_m, ref0, 2.5)
+    # then it is what a batch run starting there allocates, not the identity
+    lifted = np.array([ground[k] for k in range(8)]) + [0.0, 0.0, 2.5]
+    batch = Formation.allocate(sc.slots_local_m, lifted, ref0).slots_local_m
+    np.testing.assert_array_equal(sc.slots_local_m[list(slot_of)], batch)
+    assert sorted(slot_of) == list(range(8)) and slot_of != tuple(range(8))
+    # and the same bytes in any order give the same answer (every companion's table)
+    shuffled = dict(reversed(list(ground.items())))
+    assert takeoff_allocation(shuffled, sc.slots_local_m, ref0, 2.5) == slot_of
+
+
+def test_vehicles_whose_points_were_not_heard_get_the_slots_left_over_in_id_order():
+    sc, ref0, ground = _formup()
+    heard = {k: p for k, p in ground.items() if k not in (2, 5)}
+    slot_of = takeoff_allocation(heard, sc.slots_local_m, ref0, 2.5)
+    lifted = np.array([heard[k] for k in sorted(heard)]) + [0.0, 0.0, 2.5]
+    batch = Formation.allocate(sc.slots_local_m, lifted, ref0).slots_local_m
+    np.testing.assert_array_equal(sc.slots_local_m[[slot_of[k] for k in sorted(heard)]], batch)
+    left = sorted(set(range(8)) - {slot_of[k] for k in heard})
+    assert [slot_of[2], slot_of[5]] == left
+    assert takeoff_allocation({}, sc.slots_local_m, ref0, 2.5) == tuple(range(8))
+    with pytest.raises(ValueError):
+        takeoff_allocation({8: np.zeros(3)}, sc.slots_local_m, ref0, 2.5)
+
+
+def test_membership_flies_the_assigned_slots_and_restarts_the_law_state():
+    slots = load_formation("delta8")
+    m = Membership(slots)
+    m.formation_for(range(8))
+    m.law_state = "state"
+    m.assign((7, 6, 5, 4, 3, 2, 1, 0))
+    np.testing.assert_array_equal(m.formation_for([0, 1]).slots_local_m, slots[[7, 6]])
+    assert m.law_state is None and m.slot_of[0] == 7
+    with pytest.raises(ValueError):
+        m.assign((0, 0, 1, 2, 3, 4, 5, 6))
+
+
+def test_the_takeoff_point_and_the_allocation_outlive_a_restart_of_the_same_mission(tmp_path):
+    from companion.takeoff_slots import TakeoffSlots
+
+    sc, ref0, ground = _formup()
+    path = tmp_path / "vehicle_3.slots.json"
+    # given a companion that latched its point and allocated from all eight
+    first = TakeoffSlots(3, path, mission=1000.0)
+    assert first.point is None and first.slot_of is None
+    first.latch(ground[3] + 1e-9, 1001.5)
+    peers = {k: wire.TakeoffPoint(k, 1001.0, tuple(p)) for k, p in ground.items() if k != 3}
+    slot_of = first.allocate(peers, sc.slots_local_m, ref0, 2.5)
+    # then a restarted process of the same mission has both, bit for bit; another mission none
+    again = TakeoffSlots(3, path, mission=1000.0)
+    assert again.point == first.point and again.slot_of == slot_of
+    assert TakeoffSlots(3, path, mission=2000.0).slot_of is None
+    path.write_text("{not json")
+    assert TakeoffSlots(3, path, mission=1000.0).point is None

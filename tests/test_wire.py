@@ -455,6 +455,30 @@ def test_detections_construction_validates():
     assert not b.ids.flags.writeable and not b.position_enu_m.flags.writeable
 
 
+def test_a_takeoff_point_round_trips_exactly_and_every_defect_is_named():
+    p = wire.TakeoffPoint(7, 1.7e9 + 0.125, (12.5, -3.0000001, 0.02))
+    data = wire.encode_takeoff(p)
+    assert len(data) == wire.TAKEOFF_SIZE == 40 and data[:2] == b"\x48\x01"
+    assert wire.decode_takeoff(data) == p
+    assert struct.unpack_from("<d3d", data, 8) == (p.t_s, *p.position_enu_m)  # the layout
+    for n in range(len(data)):
+        assert reason(wire.decode_takeoff, data[:n]) == "short", n
+    assert reason(wire.decode_takeoff, data + b"\x00") == "length"
+    assert reason(wire.decode_takeoff, b"\x53" + data[1:]) == "magic"
+    assert reason(wire.decode_takeoff, data[:1] + b"\x02" + data[2:]) == "version"
+    assert reason(wire.decode_takeoff, patched(data, 2, "H", 0xFFFF)) == "bad_id"
+    assert reason(wire.decode_takeoff, patched(data, 4, "I", 1)) == "reserved"
+    assert reason(wire.decode_takeoff, patched(data, 8, "d", -1.0)) == "range"
+    for off in (8, 16, 24, 32):
+        assert reason(wire.decode_takeoff, patched(data, off, "d", math.nan)) == "non_finite"
+    assert reason(wire.decode_takeoff, "not bytes") == "type"
+    assert wire.parse_takeoff_key(wire.takeoff_key("s1", 7), "s1") == 7
+    assert wire.takeoff_key_all("s1") == "flowswarm/s1/vehicle/*/takeoff"
+    assert reason(lambda: wire.parse_takeoff_key("flowswarm/s1/vehicle/7/state", "s1")) == (
+        "bad_key"
+    )
+
+
 def test_every_reason_is_listed():
     assert set(wire.REASONS) >= {
         "short", "length", "magic", "version", "non_finite", "bad_id", "bad_key", "bad_swarm",
