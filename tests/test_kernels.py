@@ -181,9 +181,11 @@ def _law_case(rng: np.random.Generator):
 
 @pytest.mark.parametrize("seed", range(30))
 def test_compiled_law_tail_equals_numpy_formation_command(seed: int) -> None:
-    """formation_command with the compiled tail (kernels.blend_tail) gives the numpy code's
-    forces, errors, weights and next state, over ticks of random formations, obstacles (some
-    vehicles inside), gains and carried states."""
+    """formation_command compiled (the whole tick in kernels.law_step for the flow law past
+    spheres, else the compiled tail kernels.blend_tail after the field) gives the numpy code's
+    references, flow, forces, errors, weights and next state, over ticks of random formations,
+    obstacles (some vehicles inside), gains and carried states."""
+    from companion.guidance import law
     from companion.guidance.law import formation_command
 
     rng = np.random.default_rng(100 + seed)
@@ -194,8 +196,15 @@ def test_compiled_law_tail_equals_numpy_formation_command(seed: int) -> None:
         args = (ref, pos, vel, masses, formation, obs, gains, 9.81)
         fast = formation_command(*args, fast_state, dt, compiled=True)
         slow = formation_command(*args, ref_state, dt, compiled=False)
-        for name in ("f_cmd", "f_h", "f_s", "f_g", "f_c", "c", "c_dot", "edge_weights"):
+        whole = law._compiled_law(*args, fast_state, dt)
+        assert (whole is not None) == (gains.avoidance == "flow")  # the one-call path ran
+        for name in ("f_cmd", "f_h", "f_s", "f_g", "f_c", "c", "c_dot", "edge_weights",
+                     "r_d", "v_d", "a_d"):  # fmt: skip
             _close(getattr(fast, name), getattr(slow, name))
+        for name in ("velocity", "force", "deflection"):
+            _close(getattr(fast.flow, name), getattr(slow.flow, name))
+        for name in ("active", "inside", "order"):
+            np.testing.assert_array_equal(getattr(fast.flow, name), getattr(slow.flow, name))
         for name in ("integral", "activity", "release"):
             _close(getattr(fast.state, name), getattr(slow.state, name))
         fast_state, ref_state = fast.state, slow.state

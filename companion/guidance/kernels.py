@@ -12,6 +12,8 @@ scalar loops:
   optionally edge-weighted) together with :func:`vrb.constraint_errors`;
 * :func:`blend_tail` - :func:`law.formation_command` after the avoidance field (``"blend"``):
   activity, edge release, slot force, gravity, edge weights and the dense solve in one call;
+* :func:`law_step` - the three above and :func:`slot_references` in sequence: one call for a
+  companion's whole tick of the law (``tests/test_kernels.py`` holds it to the numpy law);
 * :func:`shaper_step` - :meth:`setpoints.SetpointShaper.setpoints` in ``position_velocity``
   mode: the force limited and made an acceleration, the reference state propagated, leashed
   and looked ahead;
@@ -789,3 +791,42 @@ def slot_references(s: np.ndarray, ref: np.ndarray):
         a_d[i, 1] = ref[7] + ((az * ox - ax * oz) + (wz * cx - wx * cz))
         a_d[i, 2] = ref[8] + ((ax * oy - ay * ox) + (wx * cy - wy * cx))
     return r_d, v_d, a_d
+
+
+@njit(cache=True)
+def law_step(
+    slots: np.ndarray,  # (N, 3) the formation's slots, local frame
+    ref: np.ndarray,  # (24,) the formation reference (slot_references)
+    r: np.ndarray,  # (N, 3) positions
+    v: np.ndarray,  # (N, 3) velocities
+    mass: np.ndarray,  # (N,) kg
+    reference_freestream: bool,  # v_inf = v_d (else the vehicles' own velocities)
+    op: np.ndarray,  # (M, 3) sphere centres
+    ov: np.ndarray,  # (M, 3) their velocities
+    bound: np.ndarray,  # (M,) their physical radii
+    flow: np.ndarray,  # (7,) k_h, eps, sensing r, sensing h, min |U|^2, escape speed, ramp
+    prev_activity: np.ndarray,  # (N,)
+    prev_release: np.ndarray,  # (N,)
+    prev_integral: np.ndarray,  # (m,)
+    e: np.ndarray,  # (m, 2) edges
+    lengths: np.ndarray,  # (m,)
+    dt: float,
+    law: np.ndarray,  # (13,) blend_tail's gains, kp .. damping, in its order
+):
+    """One tick of :func:`law.formation_command` (``"blend"``, spheres, the dense damped solve)
+    in one call: :func:`slot_references`, :func:`sphere_chain` and :func:`blend_tail` in
+    sequence, as ``formation_command`` runs them one by one. Returns ``ok, r_d, v_d, a_d, v_h,
+    f_h, active, inside, deflection, order`` then what :func:`blend_tail` returns after ok."""
+    r_d, v_d, a_d = slot_references(slots, ref)
+    vinf = v_d if reference_freestream else v
+    v_h, active, inside, deflection, order = sphere_chain(
+        r, v, vinf, op, ov, bound, flow[1], flow[2], flow[3], flow[4], flow[5], flow[6]
+    )
+    f_h = flow[0] * (v_h - v)
+    ok, f_cmd, f_s, f_g, f_c, c, c_dot, w_edge, integral, act, rel = blend_tail(
+        r, v, mass, r_d, a_d, vinf, v_h, f_h, deflection, inside, prev_activity, prev_release,
+        prev_integral, e, lengths, dt, law[0], law[1], law[2], law[3], law[4], law[5], law[6],
+        law[7], law[8], law[9], law[10], law[11], law[12],
+    )  # fmt: skip
+    return (ok, r_d, v_d, a_d, v_h, f_h, active, inside, deflection, order,
+            f_cmd, f_s, f_g, f_c, c, c_dot, w_edge, integral, act, rel)  # fmt: skip

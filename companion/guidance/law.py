@@ -26,9 +26,9 @@ import numpy as np
 
 from companion.guidance.avoidance import AVOIDANCE_LAWS, avoidance_field
 from companion.guidance.command import gravity_force, slot_force
-from companion.guidance.flow import FlowGains, FlowResult, ObstacleSet
-from companion.guidance.kernels import blend_tail
-from companion.guidance.reference import FormationState, vehicle_references
+from companion.guidance.flow import FlowGains, FlowResult, ObstacleSet, induced_velocity
+from companion.guidance.kernels import blend_tail, law_step
+from companion.guidance.reference import FormationState, packed_reference, vehicle_references
 from companion.guidance.slots import assign_slots
 from companion.guidance.vrb import (
     DENSE_MAX_VEHICLES,
@@ -87,7 +87,7 @@ class LawGains:
         if not 0.0 <= lo < hi:
             raise ValueError(f"release_slot_error_m must be 0 <= lo < hi, got {(lo, hi)}")
 
-    @property
+    @functools.cached_property
     def flow_gains(self) -> FlowGains:
         return FlowGains(
             k_h=self.k_h,
@@ -97,6 +97,28 @@ class LawGains:
             min_freestream_mps=self.min_freestream_mps,
             ellipsoid_model=self.ellipsoid_model,  # type: ignore[arg-type]
         )
+
+
+    @functools.cached_property
+    def _flow_params(self) -> np.ndarray:
+        """The flow's gains as :func:`kernels.law_step` takes them."""
+        g = self.flow_gains
+        return np.array([g.k_h, g.buffer_m, g.sensing_radius_m, g.sensing_half_height_m,
+                         g.min_freestream_mps**2, g.min_escape_speed_mps,
+                         g.escape_ramp])  # fmt: skip
+
+    def _law_params(self, gravity_mps2: float) -> np.ndarray:
+        """The blended law's gains as :func:`kernels.law_step` takes them (made once per
+        gravity: a companion flies one)."""
+        cached = self.__dict__.get("_law_params_cache")
+        if cached is not None and cached[0] == gravity_mps2:
+            return cached[1]
+        lo, hi = self.release_slot_error_m
+        p = np.array([self.kp, self.kd, gravity_mps2, self.activity_scale, self.activity_decay_s,
+                      lo, hi, self.release_decay_s, self.edge_hold_fraction, self.alpha,
+                      self.beta, self.gamma, self.vrb_damping], dtype=float)  # fmt: skip
+        self.__dict__["_law_params_cache"] = (gravity_mps2, p)
+        return p
 
 
 @dataclass(frozen=True)
@@ -296,6 +318,11 @@ def formation_command(
     numpy code); False forces the numpy code.
     """
     prev = LawState.initial(formation) if state is None else state
+    if compiled and gains.blending == "blend":
+        out = _compiled_law(reference, positions, velocities, masses, formation, obstacles,
+                            gains, gravity_mps2, prev, dt_s)  # fmt: skip
+        if out is not None:
+            return out
     r_d, v_d, a_d = vehicle_references(reference, formation.slots_local_m)
     freestream = v_d if gains.freestream == "reference" else velocities
     flow = avoidance_field(
@@ -361,6 +388,60 @@ def _numpy_tail(
     )
 
 
+def _f64(x, shape: tuple[int, ...]) -> np.ndarray | None:
+    """``x`` as a contiguous float array of ``shape`` (None if it is not of that shape)."""
+    a = np.ascontiguousarray(x, dtype=float)
+    return a if a.shape == shape else None
+
+
+def _compiled_law(
+    reference: FormationState, positions: np.ndarray, velocities: np.ndarray,
+    masses: np.ndarray, formation: Formation, obstacles: ObstacleSet, gains: LawGains,
+    gravity_mps2: float, prev: LawState, dt_s: float,
+) -> LawOutput | None:  # fmt: skip
+    """formation_command in one compiled call (:func:`kernels.law_step`) where it applies:
+    one reference time, the flow law past spheres only, a compiled graph with a damped solve,
+    finite input; None elsewhere (the stage-by-stage path then runs)."""
+    graph = formation._compiled_graph
+    if (
+        graph is None
+        or gains.avoidance != "flow"
+        or reference.rotation.ndim != 2
+        or not bool(obstacles.is_sphere.all())
+        or not (gains.vrb_damping > 0.0 and gains.edge_hold_fraction > 0.0)
+    ):
+        return None
+    n, m = formation.n, graph[0].shape[0]
+    arrays = (
+        _f64(positions, (n, 3)),
+        _f64(velocities, (n, 3)),
+        _f64(np.broadcast_to(np.asarray(masses, dtype=float), (n,)), (n,)),
+        _f64(prev.activity, (n,)),
+        _f64(prev.release, (n,)),
+        _f64(prev.integral, (m,)),
+    )
+    if any(a is None for a in arrays):
+        return None
+    r, v, mass, activity, release, integral = arrays
+    k = len(obstacles)
+    res = law_step(
+        _f64(formation.slots_local_m, (n, 3)), packed_reference(reference), r, v, mass,
+        gains.freestream == "reference", _f64(obstacles.position, (k, 3)),
+        _f64(obstacles.velocity, (k, 3)), _f64(obstacles.bounding_radius, (k,)),
+        gains._flow_params, activity, release, integral, graph[0], graph[1], float(dt_s),
+        gains._law_params(float(gravity_mps2)),
+    )  # fmt: skip
+    (ok, r_d, v_d, a_d, v_h, f_h, active, inside, deflection, order,
+     f_cmd, f_s, f_g, f_c, c, c_dot, edge_w, integral, act, rel) = res  # fmt: skip
+    if not ok:
+        return None
+    flow = FlowResult(v_h, f_h, active, inside, deflection, order)
+    return LawOutput(
+        f_cmd, f_h, f_s, f_g, f_c, r_d, v_d, a_d, flow, c, c_dot, edge_w,
+        LawState(integral, act, rel),
+    )  # fmt: skip
+
+
 def _compiled_tail(
     positions: np.ndarray,
     velocities: np.ndarray,
@@ -382,11 +463,7 @@ def _compiled_tail(
     if graph is None or not (gains.vrb_damping > 0.0 and gains.edge_hold_fraction > 0.0):
         return None
     n, m = formation.n, graph[0].shape[0]
-
-    def f64(x, shape):
-        a = np.ascontiguousarray(x, dtype=float)
-        return a if a.shape == shape else None
-
+    f64 = _f64
     args = (
         f64(positions, (n, 3)),
         f64(velocities, (n, 3)),
@@ -423,9 +500,9 @@ def _compiled_tail(
 
 
 def warm_up() -> None:
-    """Compile (or load from numba's cache) the kernels one tick of the law, of its setpoint and
-    of the obstacle tracker use, on a tiny case: a process calls this before its real-time loop,
-    not in its first tick."""
+    """Compile (or load from numba's cache) the kernels one tick of the law, of its setpoint, of
+    the obstacle tracker and of a companion's peers and detections use, on a tiny case: a
+    process calls this before its real-time loop, not in its first tick."""
     from companion.guidance.reference import trajectory_from_dict
 
     slots = np.array([[0.0, 0.0, 0.0], [2.0, 0.0, 0.0], [0.0, 2.0, 0.0], [0.0, 0.0, 2.0]])
@@ -434,6 +511,11 @@ def warm_up() -> None:
     obstacle = ObstacleSet.spheres([[3.0, 0.0, 0.0]], [[-1.0, 0.0, 0.0]], 0.5)
     out = formation_command(ref(0.0), slots, np.zeros((4, 3)), np.ones(4), formation, obstacle,
                             LawGains(), 9.81, None, 0.02)  # fmt: skip
+    # the stage-by-stage path too, which an ellipsoid takes (and the sphere kernel alone)
+    ellipsoid = ObstacleSet.ellipsoids([[3.0, 0.0, 0.0]], [[-1.0, 0.0, 0.0]], [[1.0, 0.5, 0.5]])
+    formation_command(ref(0.0), slots, np.zeros((4, 3)), np.ones(4), formation, ellipsoid,
+                      LawGains(), 9.81, None, 0.02)  # fmt: skip
+    induced_velocity(slots, np.zeros((4, 3)), None, obstacle)
     from companion.guidance.setpoints import SetpointMapping, SetpointShaper
 
     SetpointShaper(SetpointMapping()).setpoints(out.f_cmd[:1], slots[:1], slots[:1], 0.0, 1.0, 10.0)
@@ -443,3 +525,9 @@ def warm_up() -> None:
     for t in (0.0, 0.05):
         tracker.update(t, slots[:2], ids=[0, 0], semi_axes=np.ones((2, 3)),
                        velocities=np.zeros((2, 3)), now=t)  # fmt: skip
+    # and the companion's: its peers flown forward, its detections screened and merged
+    from companion.guidance.kernels import extrapolate_rows, screen_merge
+
+    extrapolate_rows(np.zeros((2, 10)), 1.0, 0.0, 0.6, 7.0)
+    screen_merge(slots, slots, np.arange(4), np.ones((4, 3)), np.tile([1.0, 0, 0, 0], (4, 1)),
+                 10.0, 3.0, 20.0, 0.5)  # fmt: skip

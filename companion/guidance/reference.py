@@ -154,6 +154,18 @@ def _about_z(x: Array) -> Array:
     return out
 
 
+def packed_reference(st: FormationState) -> Array:
+    """A one-time reference as :func:`kernels.slot_references` takes it: (24,) position,
+    velocity, acceleration, angular rate and acceleration, then the rotation row by row."""
+    packed = np.concatenate(
+        (st.position, st.velocity, st.acceleration, st.omega, st.alpha, st.rotation.ravel()),
+        dtype=float,
+    )
+    if packed.shape != (24,):
+        raise ValueError("a one-time reference has (3,) vectors and a (3, 3) rotation")
+    return packed
+
+
 def vehicle_references(
     ref_state: FormationState, slots_local: ArrayLike
 ) -> tuple[Array, Array, Array]:
@@ -179,14 +191,7 @@ def vehicle_references(
     if s.ndim != 2 or s.shape[1] != 3:
         raise ValueError(f"slots_local must be (N, 3), got {s.shape}")
     if ref_state.rotation.ndim == 2:  # one time (the guidance tick): compiled
-        st = ref_state
-        packed = np.concatenate(
-            (st.position, st.velocity, st.acceleration, st.omega, st.alpha, st.rotation.ravel()),
-            dtype=float,
-        )
-        if packed.shape == (24,):
-            return slot_references(np.ascontiguousarray(s), packed)
-        raise ValueError("a one-time reference has (3,) vectors and a (3, 3) rotation")
+        return slot_references(np.ascontiguousarray(s), packed_reference(ref_state))
     offs = np.einsum("...ij,nj->...ni", ref_state.rotation, s)
     w = ref_state.omega[..., None, :]
     al = ref_state.alpha[..., None, :]
