@@ -805,11 +805,11 @@ def law_step(
     ov: np.ndarray,  # (M, 3) their velocities
     bound: np.ndarray,  # (M,) their physical radii
     flow: np.ndarray,  # (7,) k_h, eps, sensing r, sensing h, min |U|^2, escape speed, ramp
-    prev_activity: np.ndarray,  # (N,)
-    prev_release: np.ndarray,  # (N,)
-    prev_integral: np.ndarray,  # (m,)
-    e: np.ndarray,  # (m, 2) edges
-    lengths: np.ndarray,  # (m,)
+    prev_activity: np.ndarray,  # the law's state, its graph and dt: as blend_tail's
+    prev_release: np.ndarray,
+    prev_integral: np.ndarray,
+    e: np.ndarray,
+    lengths: np.ndarray,
     dt: float,
     law: np.ndarray,  # (13,) blend_tail's gains, kp .. damping, in its order
 ):
