@@ -337,10 +337,16 @@ class Companion(SharedSensing):
                 self.bus.subscribe_detections(
                     self._on_detections,
                     wanted=self._sensor_wanted,
+                    empty_wanted=self._heartbeat_wanted,  # the own sensor's, for its watch
                     check_time=True,  # no batch from the future, none stale
                 )
                 # and the sources that are not vehicles (a ground radar, a test obstacle)
-                self.bus.subscribe_detections(self._on_perception, check_time=True, perception=True)
+                self.bus.subscribe_detections(
+                    self._on_perception,
+                    empty_wanted=self._heartbeat_wanted,  # (none of theirs is)
+                    check_time=True,
+                    perception=True,
+                )
             self.bus.declare_alive(self.vid)
 
     # --- events and bus callbacks (zenoh threads) ------------------------------------------

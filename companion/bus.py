@@ -601,6 +601,7 @@ class SwarmBus:
         *,
         include_local: bool = False,
         wanted: Callable[[int], bool] | None = None,
+        empty_wanted: Callable[[int], bool] | None = None,
         check_time: bool = False,
         perception: bool = False,
     ) -> None:
@@ -620,6 +621,10 @@ class SwarmBus:
         companion pays only for the sensors whose detections can reach its own sensing region,
         not for every vehicle of the swarm.
 
+        ``empty_wanted(sensor_id)``, asked for a batch without detections (a bare header: a
+        sensor's heartbeat), likewise: False skips it undecoded (``detections_skipped``). A
+        companion needs its own sensor's heartbeats, not its neighbours'.
+
         ``perception``: the batches of the sources that are not vehicles
         (``flowswarm/<swarm>/perception/<id>/detections``, :func:`companion.wire.perception_key`)
         instead of the vehicles' sensors; ``vehicle_id`` then names one such source."""
@@ -638,7 +643,7 @@ class SwarmBus:
         def on_sample(sample: zenoh.Sample) -> None:
             t0 = time.thread_time()
             try:
-                self._on_detections(sample, callback, wanted, check_time, parse)
+                self._on_detections(sample, callback, wanted, check_time, parse, empty_wanted)
             except Exception:
                 self._reject("callback_error", "detections handler")
                 log.exception("bus detections handler")
@@ -654,6 +659,7 @@ class SwarmBus:
         wanted: Callable[[int], bool] | None = None,
         check_time: bool = False,
         parse: Callable[[Any, str], int] = wire.parse_detections_key,
+        empty_wanted: Callable[[int], bool] | None = None,
     ) -> None:
         key = str(sample.key_expr)
         if sample.kind != zenoh.SampleKind.PUT:
@@ -661,11 +667,15 @@ class SwarmBus:
             return
         try:
             key_id = parse(key, self.swarm)
-            if wanted is not None and not wanted(key_id):
+            skip = wanted is not None and not wanted(key_id)
+            payload = None if skip else sample.payload.to_bytes()
+            if not skip and empty_wanted is not None and len(payload) == wire.DETECTION_HEADER_SIZE:
+                skip = not empty_wanted(key_id)
+            if skip:
                 with self._lock:
                     self._received["detections_skipped"] += 1
                 return
-            batch = wire.decode_detections(sample.payload.to_bytes())
+            batch = wire.decode_detections(payload)
         except WireError as exc:
             self._reject(exc.reason, key)
             return

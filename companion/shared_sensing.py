@@ -143,6 +143,12 @@ class SharedSensing:
         peer's that was near enough at the last tick (:meth:`_note_near_sensors`)."""
         return vid == self.vid or vid in self._near_sensors
 
+    def _heartbeat_wanted(self, vid: int) -> bool:
+        """Whether a batch without detections is worth decoding: only the own sensor's, whose
+        heartbeat the sensor watch needs; a neighbour's or a perception source's tells this
+        vehicle nothing."""
+        return vid == self.vid
+
     def _note_near_sensors(self, me: np.ndarray, peers: dict[int, np.ndarray]) -> None:
         """The peers whose sensing cylinders come within ``detection_margin_m`` of this
         vehicle's: an obstacle they see is in, or about to enter, this vehicle's own region.

@@ -332,6 +332,29 @@ def test_unwanted_sensors_are_skipped_before_decoding(bus_factory):
     assert vehicle.detections_cpu_s > 0.0
 
 
+def test_empty_batches_of_unwanted_heartbeats_are_skipped_before_decoding(bus_factory):
+    """Given a subscriber that wants only sensor 1's heartbeats, when sensors 1 and 2 publish
+    empty batches and sensor 2 a batch with a detection, then 2's empty ones are skipped
+    undecoded and counted, 1's and 2's detection arrive."""
+    vehicle = bus_factory.bus(1)
+    sim = bus_factory.bus(None, connect=[vehicle.endpoint])
+    got: list[DetectionBatch] = []
+    vehicle.subscribe_detections(got.append, empty_wanted=lambda vid: vid == 1)
+    empty = [DetectionBatch(k, 3.5, [], np.zeros((0, 3)), np.zeros((0, 3)), np.zeros((0, 4)))
+             for k in (1, 2)]  # fmt: skip
+    seen = DetectionBatch(2, 3.5, [4], [[1.0, 2.0, 3.0]], [[1.0, 1.0, 1.0]], [[1.0, 0, 0, 0]])
+
+    def step():
+        for b in (*empty, seen):
+            sim.publish_detections(b)
+        kinds = {(b.vehicle_id, len(b)) for b in got}
+        return kinds >= {(1, 0), (2, 1)} and vehicle.received["detections_skipped"] >= 1
+
+    assert wait_until(step, 3.0, 0.02)
+    assert (2, 0) not in {(b.vehicle_id, len(b)) for b in got}
+    assert sum(vehicle.rejected.values()) == 0
+
+
 # ----------------------------------------------------------------------------- other processes
 def test_subprocess_peer_states_latency_and_sigkill(bus_factory):
     a = bus_factory.bus(1)
