@@ -251,12 +251,12 @@ class SetpointShaper:
         seeded = seeded and self._p.shape[0] == n
         lim = mp.limits
         m = np.array(np.broadcast_to(np.asarray(masses, dtype=float), (n,)))
-        zero = np.zeros((n, 3))
+        if seeded:
+            p0, v0, a0 = self._p, self._v, self._a
+        else:
+            p0 = v0 = a0 = np.zeros((n, 3))  # (not read)
         ok, p_sp, v_sp, a_sp, p_ref, v_ref, leashed = shaper_step(
-            f, r, v, m,
-            self._p if seeded else zero,
-            self._v if seeded else zero,
-            self._a if seeded else zero,
+            f, r, v, m, p0, v0, a0,
             seeded, dt, mp.period_s, float(gravity_mps2),
             lim.max_tilt_rad, lim.min_thrust_n, lim.max_thrust_n,
             lim.max_accel_up_mps2, lim.max_accel_down_mps2,
