@@ -282,8 +282,10 @@ def test_the_delta_forms_up_live_from_scrambled_takeoff_points(tmp_path):
         assert tuple(ev["slot_of"]) == want and ev["from_takeoff_points"] == list(range(8)), k
     assert res["slots_agree"] and tuple(res["slot_of"]) == want
     assert res["collisions"] == 0, res["collision_events"]
-    # formed: every companion's own view of the rigid graph at the end of form-up (the spread
-    # of repeated runs on the 2-core VM, at speed 0.6: see the closing figures below)
+    # formed: every companion's own view of the rigid graph in the last second of form-up
+    # (measured on the 2-core VM at speed 0.6: 0.0001 m in every view; the simulator's truth
+    # 0.003 m, formed about 10 s after OFFBOARD; the allocation flies 58 m in all, slot k for
+    # vehicle k would fly 75 m)
     for k in range(8):
         rec = read_ticks(out / f"vehicle_{k}")
         end = (rec["tau"] > mission["trajectory_at_s"] - 1.0) & (
