@@ -293,7 +293,10 @@ class Companion(SharedSensing):
         # the take-off point and the slots, as a predecessor in the same mission latched them
         self.slots = TakeoffSlots(self.vid, Path(f"{stem}.slots.json"), cfg.epoch_s)
         if self.slots.slot_of is not None:
-            self.membership.assign(self.slots.slot_of)
+            try:
+                self.membership.assign(self.slots.slot_of)
+            except ValueError:  # saved for another formation: allocate anew
+                self.slots.slot_of = None
         # appended, never truncated: a restarted process adds to its predecessor's records
         self._events = open(f"{stem}.events.jsonl", "a", encoding="utf-8")  # noqa: SIM115
         self._records = TickRecorder(stem, clock=cfg.clock)  # vehicle_<id>.ticks/<n>.npz

@@ -63,7 +63,7 @@ def screen_seen_reference(
     margin: float,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, bool, int, int]:
     """The screening and merge of a tick's detections, in numpy: the reference of
-    :func:`kernels.screen_merge`, which the companion runs (``tests/test_app_sources.py`` holds
+    :func:`kernels.screen_merge`, which the companion runs (``tests/test_kernels.py`` holds
     them equal).
 
     Screening: a detection larger than ``max_radius`` is no obstacle (``n_oversized``); one

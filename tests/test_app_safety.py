@@ -394,6 +394,20 @@ def test_the_takeoff_point_is_latched_on_the_ground_once_and_kept_by_a_restart(r
     assert r.comp.slots.point == point
 
 
+def test_a_saved_allocation_of_another_formation_is_not_flown(rig, tmp_path):
+    # given a slots file of this mission saved for an eight-slot formation
+    out = tmp_path / "r0"
+    out.mkdir()
+    epoch = ScriptedAutopilot.UNIX_AT_BOOT_S + EPOCH_AFTER_BOOT_S
+    saved = {"mission": epoch, "point": [epoch + 1.0, 0.0, 0.0, 0.0], "slot_of": list(range(8))}
+    (out / "vehicle_0.slots.json").write_text(json.dumps(saved))
+    # when a one-vehicle companion starts there, then it starts, without that allocation
+    r = rig("px4")
+    assert r.comp.slots.slot_of is None and r.comp.membership.slot_of == (0,)
+    assert r.comp.slots.point is not None  # (its take-off point is its own, kept)
+    r.engaged()
+
+
 def _batch(r: Rig, ids, positions, radius_m: float) -> wire.DetectionBatch:
     n = len(ids)
     return wire.DetectionBatch(
