@@ -30,10 +30,11 @@ scalar loops:
 * :func:`screen_merge` - the companion's screening and merge of a tick's detections (held to
   ``shared_sensing.screen_seen_reference`` by ``tests/test_kernels.py``).
 
-For the first four, the numpy functions remain the reference; ``tests/test_kernels.py`` and
-``tests/test_setpoints.py`` check that both give the same numbers (to round-off) on random
-problems, inside-the-body and degenerate cases included. The callers choose the kernel only where
-it applies (all spheres; dense solve with damping > 0; finite input).
+Except for the Kalman filter and the tracker's screening, the numpy functions remain the
+reference; ``tests/test_kernels.py``, ``tests/test_setpoints.py`` and ``tests/test_peers.py``
+check that both give the same numbers (to round-off) on random problems, inside-the-body and
+degenerate cases included. The callers choose the kernel only where it applies (all spheres;
+dense solve with damping > 0; one reference time; finite input).
 ``cache=True``: compiled once per machine into ``__pycache__``.
 """
 
