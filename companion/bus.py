@@ -667,11 +667,13 @@ class SwarmBus:
             return
         try:
             key_id = parse(key, self.swarm)
-            skip = wanted is not None and not wanted(key_id)
-            payload = None if skip else sample.payload.to_bytes()
-            if not skip and empty_wanted is not None and len(payload) == wire.DETECTION_HEADER_SIZE:
-                skip = not empty_wanted(key_id)
-            if skip:
+            payload = None
+            if wanted is None or wanted(key_id):
+                payload = sample.payload.to_bytes()
+                empty = len(payload) == wire.DETECTION_HEADER_SIZE  # (a bare header)
+                if empty and empty_wanted is not None and not empty_wanted(key_id):
+                    payload = None
+            if payload is None:
                 with self._lock:
                     self._received["detections_skipped"] += 1
                 return

@@ -812,7 +812,8 @@ def law_step(
     e: np.ndarray,
     lengths: np.ndarray,
     dt: float,
-    law: np.ndarray,  # (13,) blend_tail's gains, kp .. damping, in its order
+    gravity: float,
+    law: np.ndarray,  # (12,) blend_tail's gains but gravity: kp, kd, activity_scale .. damping
 ):
     """One tick of :func:`law.formation_command` (``"blend"``, spheres, the dense damped solve)
     in one call: :func:`slot_references`, :func:`sphere_chain` and :func:`blend_tail` in
@@ -826,8 +827,8 @@ def law_step(
     f_h = flow[0] * (v_h - v)
     ok, f_cmd, f_s, f_g, f_c, c, c_dot, w_edge, integral, act, rel = blend_tail(
         r, v, mass, r_d, a_d, vinf, v_h, f_h, deflection, inside, prev_activity, prev_release,
-        prev_integral, e, lengths, dt, law[0], law[1], law[2], law[3], law[4], law[5], law[6],
-        law[7], law[8], law[9], law[10], law[11], law[12],
+        prev_integral, e, lengths, dt, law[0], law[1], gravity, law[2], law[3], law[4], law[5],
+        law[6], law[7], law[8], law[9], law[10], law[11],
     )  # fmt: skip
     return (ok, r_d, v_d, a_d, v_h, f_h, active, inside, deflection, order,
             f_cmd, f_s, f_g, f_c, c, c_dot, w_edge, integral, act, rel)  # fmt: skip

@@ -107,18 +107,14 @@ class LawGains:
                          g.min_freestream_mps**2, g.min_escape_speed_mps,
                          g.escape_ramp])  # fmt: skip
 
-    def _law_params(self, gravity_mps2: float) -> np.ndarray:
-        """The blended law's gains as :func:`kernels.law_step` takes them (made once per
-        gravity: a companion flies one)."""
-        cached = self.__dict__.get("_law_params_cache")
-        if cached is not None and cached[0] == gravity_mps2:
-            return cached[1]
+    @functools.cached_property
+    def _law_params(self) -> np.ndarray:
+        """The blended law's gains in :func:`kernels.blend_tail`'s order, gravity left out
+        (kp, kd, then activity_scale .. damping)."""
         lo, hi = self.release_slot_error_m
-        p = np.array([self.kp, self.kd, gravity_mps2, self.activity_scale, self.activity_decay_s,
-                      lo, hi, self.release_decay_s, self.edge_hold_fraction, self.alpha,
-                      self.beta, self.gamma, self.vrb_damping], dtype=float)  # fmt: skip
-        self.__dict__["_law_params_cache"] = (gravity_mps2, p)
-        return p
+        return np.array([self.kp, self.kd, self.activity_scale, self.activity_decay_s, lo, hi,
+                         self.release_decay_s, self.edge_hold_fraction, self.alpha, self.beta,
+                         self.gamma, self.vrb_damping], dtype=float)  # fmt: skip
 
 
 @dataclass(frozen=True)
@@ -394,24 +390,20 @@ def _f64(x, shape: tuple[int, ...]) -> np.ndarray | None:
     return a if a.shape == shape else None
 
 
-def _compiled_law(
-    reference: FormationState, positions: np.ndarray, velocities: np.ndarray,
-    masses: np.ndarray, formation: Formation, obstacles: ObstacleSet, gains: LawGains,
-    gravity_mps2: float, prev: LawState, dt_s: float,
-) -> LawOutput | None:  # fmt: skip
-    """formation_command in one compiled call (:func:`kernels.law_step`) where it applies:
-    one reference time, the flow law past spheres only, a compiled graph with a damped solve,
-    finite input; None elsewhere (the stage-by-stage path then runs)."""
-    graph = formation._compiled_graph
-    if (
-        graph is None
-        or gains.avoidance != "flow"
-        or reference.rotation.ndim != 2
-        or not bool(obstacles.is_sphere.all())
-        or not (gains.vrb_damping > 0.0 and gains.edge_hold_fraction > 0.0)
-    ):
+def _compiled_graph(formation: Formation, gains: LawGains) -> tuple[np.ndarray, np.ndarray] | None:
+    """The formation's graph as the compiled blended law takes it, or None where that law does
+    not apply (no compiled graph, no damped solve, no edge hold)."""
+    if not (gains.vrb_damping > 0.0 and gains.edge_hold_fraction > 0.0):
         return None
-    n, m = formation.n, graph[0].shape[0]
+    return formation._compiled_graph
+
+
+def _compiled_inputs(
+    positions: np.ndarray, velocities: np.ndarray, masses: np.ndarray, prev: LawState,
+    n: int, m: int,
+) -> tuple[np.ndarray, ...] | None:  # fmt: skip
+    """Positions, velocities, masses and the carried state as the kernels take them, or None
+    when a shape does not fit the formation (the numpy code then says what is wrong)."""
     arrays = (
         _f64(positions, (n, 3)),
         _f64(velocities, (n, 3)),
@@ -420,16 +412,36 @@ def _compiled_law(
         _f64(prev.release, (n,)),
         _f64(prev.integral, (m,)),
     )
-    if any(a is None for a in arrays):
+    return None if any(a is None for a in arrays) else arrays
+
+
+def _compiled_law(
+    reference: FormationState, positions: np.ndarray, velocities: np.ndarray,
+    masses: np.ndarray, formation: Formation, obstacles: ObstacleSet, gains: LawGains,
+    gravity_mps2: float, prev: LawState, dt_s: float,
+) -> LawOutput | None:  # fmt: skip
+    """formation_command in one compiled call (:func:`kernels.law_step`) where it applies:
+    one reference time, the flow law past spheres only, a compiled graph with a damped solve,
+    finite input; None elsewhere (the stage-by-stage path then runs)."""
+    graph = _compiled_graph(formation, gains)
+    if (
+        graph is None
+        or gains.avoidance != "flow"
+        or reference.rotation.ndim != 2
+        or not bool(obstacles.is_sphere.all())
+    ):
         return None
-    r, v, mass, activity, release, integral = arrays
-    k = len(obstacles)
+    n, k = formation.n, len(obstacles)
+    inputs = _compiled_inputs(positions, velocities, masses, prev, n, graph[0].shape[0])
+    if inputs is None:
+        return None
+    r, v, mass, activity, release, integral = inputs
     res = law_step(
         _f64(formation.slots_local_m, (n, 3)), packed_reference(reference), r, v, mass,
         gains.freestream == "reference", _f64(obstacles.position, (k, 3)),
         _f64(obstacles.velocity, (k, 3)), _f64(obstacles.bounding_radius, (k,)),
         gains._flow_params, activity, release, integral, graph[0], graph[1], float(dt_s),
-        gains._law_params(float(gravity_mps2)),
+        float(gravity_mps2), gains._law_params,
     )  # fmt: skip
     (ok, r_d, v_d, a_d, v_h, f_h, active, inside, deflection, order,
      f_cmd, f_s, f_g, f_c, c, c_dot, edge_w, integral, act, rel) = res  # fmt: skip
@@ -459,37 +471,27 @@ def _compiled_tail(
 ) -> LawOutput | None:
     """formation_command after the flow field by :func:`kernels.blend_tail`; None where that
     does not apply (see ``compiled``) or an input is not finite (the numpy code then raises)."""
-    graph = formation._compiled_graph
-    if graph is None or not (gains.vrb_damping > 0.0 and gains.edge_hold_fraction > 0.0):
+    graph = _compiled_graph(formation, gains)
+    if graph is None:
         return None
-    n, m = formation.n, graph[0].shape[0]
-    f64 = _f64
-    args = (
-        f64(positions, (n, 3)),
-        f64(velocities, (n, 3)),
-        f64(np.broadcast_to(np.asarray(masses, dtype=float), (n,)), (n,)),
-        f64(r_d, (n, 3)),
-        f64(a_d, (n, 3)),
-        f64(freestream, (n, 3)),
-        f64(flow.velocity, (n, 3)),
-        f64(flow.force, (n, 3)),
-        f64(flow.deflection, (n,)),
-    )
-    state = (
-        f64(prev.activity, (n,)),
-        f64(prev.release, (n,)),
-        f64(prev.integral, (m,)),
+    n = formation.n
+    inputs = _compiled_inputs(positions, velocities, masses, prev, n, graph[0].shape[0])
+    field = (
+        _f64(r_d, (n, 3)),
+        _f64(a_d, (n, 3)),
+        _f64(freestream, (n, 3)),
+        _f64(flow.velocity, (n, 3)),
+        _f64(flow.force, (n, 3)),
+        _f64(flow.deflection, (n,)),
     )
     inside = np.ascontiguousarray(flow.inside, dtype=np.bool_)
-    if any(a is None for a in args + state) or inside.ndim != 2 or inside.shape[0] != n:
+    if inputs is None or any(a is None for a in field) or inside.ndim != 2 or len(inside) != n:
         return None
-    lo, hi = gains.release_slot_error_m
+    r, v, mass, activity, release, integral = inputs
+    p = gains._law_params
     ok, f_cmd, f_s, f_g, f_c, c, c_dot, edge_w, integral, act, release = blend_tail(
-        *args, inside, *state, graph[0], graph[1], float(dt_s), float(gains.kp),
-        float(gains.kd), float(gravity_mps2), float(gains.activity_scale),
-        float(gains.activity_decay_s), float(lo), float(hi), float(gains.release_decay_s),
-        float(gains.edge_hold_fraction), float(gains.alpha), float(gains.beta),
-        float(gains.gamma), float(gains.vrb_damping),
+        r, v, mass, *field, inside, activity, release, integral, graph[0], graph[1],
+        float(dt_s), p[0], p[1], float(gravity_mps2), *p[2:],
     )  # fmt: skip
     if not ok:
         return None
