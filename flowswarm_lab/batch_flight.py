@@ -12,8 +12,9 @@ from typing import Any
 import numpy as np
 
 import flowswarm_lab.rivals  # noqa: F401  (registers the rival laws with the guidance core)
+from companion.guidance import avoidance
 from companion.guidance.flow import ObstacleSet
-from companion.guidance.law import Formation, formation_command
+from companion.guidance.law import PRESETS, Formation, LawGains, formation_command
 from companion.guidance.reference import FormationState, trajectory_from_dict
 from companion.guidance.tracking import (
     ObstacleTracker,
@@ -24,6 +25,7 @@ from companion.guidance.tracking import (
 )
 from companion.guidance.vrb import edge_lengths
 from flowswarm_lab.encounter_metrics import (
+    edge_error_fraction_series,
     formation_rms_series,
     min_separation,
     path_length_ratio,
@@ -37,6 +39,7 @@ from flowswarm_lab.encounters import (
     Setup,
     encounter_end_time,
 )
+from sim_bridge.batch import QuadcopterSwarm
 from sim_bridge.pointmass import PointMassSwarm
 from sim_bridge.world import ellipsoid_surface_distance, in_sensing_region
 
@@ -327,6 +330,42 @@ class _BatchSensing:
             self.tracker.update(t, ids, zs[ids] / cnt[ids, None])
 
 
+#: flowswarm's own law: the flow field under the ``flowswarm`` preset (companion.guidance.law).
+OWN_LAW = "flowswarm"
+
+
+def campaign_laws() -> tuple[str, ...]:
+    """The laws a campaign flies: flowswarm's own, then every avoidance law of the guidance core
+    (read at call time, the rivals included once registered)."""
+    return (OWN_LAW, *avoidance.AVOIDANCE_LAWS)
+
+
+def law_gains(base: LawGains, law: str, tuned: dict[str, dict[str, Any]]) -> LawGains:
+    """The gains ``law`` flies with: the scenario's ``base`` under the law's preset (``flowswarm``
+    for flowswarm's own law, ``paper`` for every other: the paper's flow and the rivals fly
+    Algorithm 1's tail as the paper has it), then the law's tuned values (the campaign file's
+    ``tuned`` section, :mod:`flowswarm_lab.tuning`) on top."""
+    preset = "flowswarm" if law == OWN_LAW else "paper"
+    over = {**PRESETS[preset], **tuned.get(law, {})}
+    return dataclasses.replace(base, avoidance="flow" if law == OWN_LAW else law, **over)
+
+
+def vehicle_model(
+    cfg: CampaignConfig, setup: Setup, positions: np.ndarray, velocities: np.ndarray
+) -> PointMassSwarm | QuadcopterSwarm:
+    """The campaign's vehicles (``model`` of the campaign file), in flight at the given states:
+    the paper's point masses, or the scenario's quadcopter under the emulated flight stack
+    through the scenario's setpoint mode (the companion's, ``position_velocity`` by default)."""
+    if cfg.model == "quadcopter":
+        if abs(setup.setpoints.period_s - cfg.dt_s) > 1e-9:
+            period = setup.setpoints.period_s
+            raise ValueError(f"the quadcopter model flies the setpoint period ({period} s) as "
+                             f"its guidance tick, not dt_s = {cfg.dt_s}")  # fmt: skip
+        return QuadcopterSwarm(setup.vehicle, setup.setpoints, positions, 0.0, velocities)
+    masses = np.full(positions.shape[0], setup.mass_kg)
+    return PointMassSwarm(positions, velocities, masses, setup.gravity_mps2)
+
+
 def fly_batch(
     batch: Batch,
     law: str,
@@ -336,7 +375,7 @@ def fly_batch(
 ) -> dict[str, Any]:
     """Fly every encounter of ``batch`` with avoidance law ``law``; per-encounter results, the
     law's compute time and the decimated trajectories of the encounters in ``keep`` (indices)."""
-    gains = dataclasses.replace(setup.gains, avoidance=law)
+    gains = law_gains(setup.gains, law, cfg.tuned)
     dt, steps = cfg.dt_s, cfg.steps
     refs = _references(cfg)
     form = batch.formation
@@ -344,7 +383,7 @@ def fly_batch(
     masses = np.full(n, setup.mass_kg)
     g = setup.gravity_mps2
     r_d0 = refs[0].position + form.slots_local_m
-    swarm = PointMassSwarm(r_d0.copy(), np.tile(refs[0].velocity, (n, 1)), masses, g)
+    swarm = vehicle_model(cfg, setup, r_d0.copy(), np.tile(refs[0].velocity, (n, 1)))
     sensing = _BatchSensing(batch, cfg, setup)
     pos_hist = np.zeros((steps + 1, n, 3))
     rd_hist = np.zeros((steps + 1, n, 3))
@@ -367,7 +406,7 @@ def fly_batch(
         acc = out.f_cmd / masses[:, None]
         acc[:, 2] -= g
         acc_hist[k] = acc
-        swarm.step(out.f_cmd, dt)
+        swarm.step(out.f_cmd, dt)  # (the campaign's references keep yaw 0)
     wall = time.perf_counter() - t_wall
     t_s = np.arange(steps + 1) * dt
     results, traj_out = _batch_results(batch, cfg, setup, t_s, pos_hist, rd_hist, acc_hist, keep)
@@ -446,6 +485,7 @@ def _encounter_metrics(
         "path_ratio": path_length_ratio(pos, ref),
         "rms_jerk_mps3": rms_jerk(acc, cfg.dt_s),
         "final_slot_error_m": float(np.linalg.norm(pos[-1] - ref[-1], axis=1).mean()),
+        "stalled": bool(np.linalg.norm(pos[-1] - ref[-1], axis=1).max() > cfg.stall_slot_error_m),
         "max_slot_error_m": float(np.linalg.norm(pos - ref, axis=2).max()),
     }
     if enc.kind == "formation":
@@ -458,5 +498,24 @@ def _encounter_metrics(
             "vehicle_contact": bool(sep < 2.0 * setup.vehicle_radius_m),
             "formation_rms_after_m": rms_after(t_s, series, t_end),
             "reform_time_s": reform_time(t_s, series, t_end, cfg.reform_threshold_m),
-        }
+            "edge_reform_time_s": reform_time(
+                t_s, edge_error_fraction_series(pos, enc.edges, enc.lengths_m), t_end,
+                cfg.success_edge_fraction,
+            ),
+        }  # fmt: skip
+    res["success"] = joint_success(res, cfg)
     return res
+
+
+def joint_success(res: dict[str, Any], cfg: CampaignConfig) -> bool:
+    """Joint success of one encounter, as the rigid-formation literature reports it: no
+    collision, no vehicle-vehicle contact, no vehicle left behind its slot (stalled: more than
+    ``stall_slot_error_m`` from it at the end), and a formation back within
+    ``success_edge_fraction`` on every edge within ``success_within_s`` of the encounter's end
+    (and staying there)."""
+    if res["collided"] or res["stalled"] or res.get("vehicle_contact", False):
+        return False
+    if "edge_reform_time_s" not in res:
+        return True
+    t = res["edge_reform_time_s"]
+    return bool(math.isfinite(t) and t <= cfg.success_within_s)

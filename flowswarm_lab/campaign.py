@@ -1,12 +1,18 @@
 """Monte-Carlo campaign: every avoidance law on the same randomised encounters.
 
-``python -m flowswarm_lab.campaign --config configs/campaign.yaml --out runs/campaign`` flies each
-law of :data:`companion.guidance.avoidance.AVOIDANCE_LAWS` (read at run time) through the same
-encounters: the same per-encounter seeds, obstacles and sensing-noise realisations. Algorithm 1
-(:func:`companion.guidance.law.formation_command`) with the gains of the scenario named in the
-campaign file (``guidance`` section of ``configs/paper_delta_obstacles.yaml``: Table 3's
-``k_h = 0.3`` with the blended law), only ``LawGains.avoidance`` changing from law to law.
-Vehicle model: the paper's point mass (:mod:`sim_bridge.pointmass`), as in its avoidance studies.
+``python -m flowswarm_lab.campaign --config configs/campaign.yaml --out runs/campaign`` flies
+flowswarm's own law and each law of :data:`companion.guidance.avoidance.AVOIDANCE_LAWS` (read at
+run time) through the same encounters: the same per-encounter seeds, obstacles and sensing-noise
+realisations. Algorithm 1 (:func:`companion.guidance.law.formation_command`) with the gains of
+the scenario named in the campaign file (``guidance`` section of
+``configs/paper_delta_obstacles.yaml``: Table 3's ``k_h = 0.3`` with the blended law), the
+avoidance law, its preset and its tuned tail gains changing from law to law.
+Vehicle model (``model``): the paper's point mass (:mod:`sim_bridge.pointmass`), as in its
+avoidance studies, or the scenario's quadcopter under the emulated flight stack through the
+scenario's setpoint mode (:class:`sim_bridge.batch.QuadcopterSwarm`). A campaign file may
+``extends:`` another and change only some settings (configs/campaign_quadcopter.yaml,
+configs/campaign_hard.yaml). Laws: flowswarm's own (:func:`flowswarm_lab.batch_flight.law_gains`)
+and every avoidance law; each flies its tuned tail gains (``tuned``, :mod:`flowswarm_lab.tuning`).
 ENU (z up), SI units.
 
 Encounters (:func:`flowswarm_lab.encounters.generate_encounter`, seeded: master seed ->
@@ -72,13 +78,14 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from companion.config import CONFIG_DIR
-from companion.guidance import avoidance
 from companion.guidance.flow import ObstacleSet
 from companion.guidance.law import Formation, LawGains, formation_command
 from companion.guidance.reference import trajectory_from_dict
 from flowswarm_lab.batch_flight import (
     Batch,
+    campaign_laws,
     fly_batch,
+    law_gains,
 )
 from flowswarm_lab.encounters import (
     CampaignConfig,
@@ -89,10 +96,13 @@ from flowswarm_lab.encounters import (
     load_campaign,
 )
 
-MODEL_NOTE = (
-    "point mass (sim_bridge.pointmass.PointMassSwarm: m r'' = f_cmd - m g, zero-order hold), "
-    "the paper's vehicle model for its avoidance studies"
-)
+MODEL_NOTES = {
+    "point_mass": "point mass (sim_bridge.pointmass.PointMassSwarm: m r'' = f_cmd - m g, "
+    "zero-order hold), the paper's vehicle model for its avoidance studies",
+    "quadcopter": "the scenario's quadcopter (Table 2) under the emulated PX4-style flight stack "
+    "at 1 kHz (sim_bridge.batch.QuadcopterSwarm), f_cmd through the scenario's setpoint mode as "
+    "a companion sends it",
+}
 
 
 # ================================================================================================
@@ -101,6 +111,8 @@ MODEL_NOTE = (
 
 #: Each law in words, as the report first names it.
 LAW_NAMES = {
+    "flowswarm": "flowswarm's own law: the flow field with a smooth risk gate, a side choice on"
+    " the stagnation line, the peers as moving doublets and an avoidance velocity gain",
     "flow": "the paper's hydrodynamic flow field (doublets, exact Lamb ellipsoids)",
     "flow_sphere": "the same flow field on the obstacles' bounding spheres",
     "none": "no avoidance (the baseline)",
@@ -131,6 +143,8 @@ METRICS: tuple[str, ...] = (
     "reformed_fraction",
     "final_slot_error_median_m",
     "final_slot_error_p95_m",
+    "success_rate",
+    "stall_rate",
     "us_per_vehicle_tick",
     "us_per_encounter_tick",
     "latency_single_us",
@@ -175,16 +189,19 @@ def _subset_metrics(rows: list[dict[str, Any]]) -> dict[str, Any]:
         ),
         "final_slot_error_median_m": _pct([r["final_slot_error_m"] for r in rows], 50),
         "final_slot_error_p95_m": _pct([r["final_slot_error_m"] for r in rows], 95),
+        "success_rate": float(np.mean([r["success"] for r in rows])) if n else None,
+        "stall_rate": float(np.mean([r["stalled"] for r in rows])) if n else None,
     }
     return out
 
 
 def tick_latency(
-    gains: LawGains, law: str, setup: Setup, n_vehicles: int, calls: int = 40
-) -> float:
+    gains: LawGains, law: str, setup: Setup, n_vehicles: int, calls: int = 40,
+    tuned: dict[str, dict[str, Any]] | None = None,
+) -> float:  # fmt: skip
     """Seconds per unbatched ``formation_command`` call: one vehicle or the delta, two obstacles
     in sensing range (a sphere coming head-on, an ellipsoid crossing); best of 5 loops."""
-    g = dataclasses.replace(gains, avoidance=law)
+    g = law_gains(gains, law, tuned or {})
     kind = "single" if n_vehicles == 1 else "formation"
     slots, edges, lengths = formation_arrays(setup, kind)
     form = Formation(slots, edges, lengths)
@@ -253,11 +270,12 @@ def _campaign_config(
 
 
 def _known_laws(laws: Sequence[str] | None) -> tuple[str, ...]:
-    """The laws to fly (default: every law of :data:`AVOIDANCE_LAWS` now); an unknown one fails."""
-    laws = tuple(avoidance.AVOIDANCE_LAWS if laws is None else laws)
+    """The laws to fly (default: :func:`campaign_laws` now); an unknown one fails."""
+    known = campaign_laws()
+    laws = tuple(known if laws is None else laws)
     for law in laws:
-        if law not in avoidance.AVOIDANCE_LAWS:
-            raise ValueError(f"unknown law {law!r} (known: {', '.join(avoidance.AVOIDANCE_LAWS)})")
+        if law not in known:
+            raise ValueError(f"unknown law {law!r} (known: {', '.join(known)})")
     return laws
 
 
@@ -326,7 +344,9 @@ def _fly_in_pool(
     return outs
 
 
-def _compute_times(mine: list[dict[str, Any]], law: str, setup: Setup) -> dict[str, float]:
+def _compute_times(
+    mine: list[dict[str, Any]], law: str, setup: Setup, tuned: dict[str, dict[str, Any]]
+) -> dict[str, float]:
     """A law's compute time: in ``formation_command`` over its batches, and one unbatched tick."""
     fc = sum(o["fc_time_s"] for o in mine)
     return {
@@ -334,13 +354,14 @@ def _compute_times(mine: list[dict[str, Any]], law: str, setup: Setup) -> dict[s
         "wall_s": sum(o["wall_s"] for o in mine),
         "us_per_vehicle_tick": 1e6 * fc / sum(o["vehicle_ticks"] for o in mine),
         "us_per_encounter_tick": 1e6 * fc / sum(o["encounter_ticks"] for o in mine),
-        "latency_single_us": 1e6 * tick_latency(setup.gains, law, setup, 1),
-        "latency_formation8_us": 1e6 * tick_latency(setup.gains, law, setup, 8),
+        "latency_single_us": 1e6 * tick_latency(setup.gains, law, setup, 1, tuned=tuned),
+        "latency_formation8_us": 1e6 * tick_latency(setup.gains, law, setup, 8, tuned=tuned),
     }
 
 
 def _collect(
-    outs: list[dict[str, Any]], laws: Sequence[str], setup: Setup
+    outs: list[dict[str, Any]], laws: Sequence[str], setup: Setup,
+    tuned: dict[str, dict[str, Any]],
 ) -> tuple[dict[str, list[dict[str, Any]]], dict[str, dict[int, Any]], dict[str, dict[str, float]]]:
     """The batches' outputs put back together per law, in encounter order: (results,
     trajectories, compute times)."""
@@ -352,7 +373,7 @@ def _collect(
         results[law] = [r for o in mine for r in o["results"]]
         for o in mine:
             trajectories[law].update(o["trajectories"])
-        compute[law] = _compute_times(mine, law, setup)
+        compute[law] = _compute_times(mine, law, setup, tuned)
     return results, trajectories, compute
 
 
@@ -381,11 +402,11 @@ def run_campaign(
     t0 = time.perf_counter()
     outs = _fly_tasks(tasks, workers, progress)
     t_fly = time.perf_counter() - t0
-    results, trajectories, compute = _collect(outs, laws, setup)
+    results, trajectories, compute = _collect(outs, laws, setup, cfg.tuned)
     summary = _summary(encounters, results, compute, laws)
     return {
         "config": {**cfg.raw, "seed": cfg.seed, "encounters": cfg.encounters},
-        "model": MODEL_NOTE,
+        "model": MODEL_NOTES[cfg.model],
         "gains": dataclasses.asdict(setup.gains),
         "laws": list(laws),
         "encounters": [e.to_dict() for e in encounters],
@@ -485,6 +506,8 @@ def _f(v: Any, digits: int = 2) -> str:
 
 
 _COLUMNS = (
+    ("success_rate", "success", 3),
+    ("stall_rate", "stall", 3),
     ("collisions", "collisions", 0),
     ("collision_rate", "rate", 3),
     ("min_clearance_p1_m", "clear p1 (m)", 2),
@@ -531,14 +554,24 @@ def _report_header(res: dict[str, Any]) -> list[str]:
         "* Laws: "
         + "; ".join(f"{k} = {v}" for k, v in LAW_NAMES.items() if k in res["laws"])
         + ".",
-        f"* Gains: scenario `{cfg.get('scenario')}` guidance section, for every law alike "
-        f"(k_h = {res['gains']['k_h']}, kp = {res['gains']['kp']}, kd = {res['gains']['kd']}, "
-        f"blending = {res['gains']['blending']}, buffer = {res['gains']['buffer_m']} m); "
+        f"* Gains: scenario `{cfg.get('scenario')}` guidance section for every law "
+        f"(k_h = {res['gains']['k_h']}, blending = {res['gains']['blending']}, buffer = "
+        f"{res['gains']['buffer_m']} m), under each law's preset (flowswarm: its own; the others:"
+        " the paper's), with the tail gains the tuning procedure chose for each law ("
+        + "; ".join(f"{law}: " + ", ".join(f"{k} {v}" for k, v in p.items())
+                    for law, p in (cfg.get("tuned") or {}).items() if law in res["laws"])
+        + "); "
         f"guidance tick {cfg.get('dt_s')} s, {cfg.get('duration_s')} s per encounter, "
         f"sensing {cfg['sensing']['rate_hz']} Hz through the tracker "
         f"({cfg['sensing']['tracker']}).",
         f"* Wall time: {tm['total_s']:.0f} s ({tm['flying_s']:.0f} s flying, "
         f"{tm['workers']} worker(s), {tm['tasks']} batch tasks).",
+        f"* success: joint success, as the rigid-formation literature reports it: no collision,"
+        f" no vehicle contact, no stall, and every formation edge back within "
+        f"{100 * cfg['metrics'].get('success_edge_fraction', 0.1):.0f} % of its length within "
+        f"{cfg['metrics'].get('success_within_s', 8.0)} s of the encounter's end. stall: a "
+        f"vehicle more than {cfg['metrics'].get('stall_slot_error_m', 1.0)} m from its slot at "
+        "the end of the run (left behind).",
         "* Collision: a vehicle centre inside an obstacle's physical body at some tick "
         "(exact signed surface distance < 0). Clearance: minimum over the run of that distance. "
         "sep: vehicle-vehicle distance (formations). path: flown / reference path length. "

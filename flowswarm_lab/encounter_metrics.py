@@ -40,6 +40,18 @@ def formation_rms_series(
     return np.sqrt(np.mean((dist - lengths) ** 2, axis=1))
 
 
+def edge_error_fraction_series(
+    positions: np.ndarray, edges: np.ndarray, lengths: np.ndarray
+) -> np.ndarray:
+    """(T,) the largest relative distance error over the rigid-graph edges, ``max |d - L| / L``,
+    at each sample (zeros without edges): the formation is "within 10 %" where it is <= 0.1."""
+    e = as_edge_array(edges)
+    if e.shape[0] == 0:
+        return np.zeros(positions.shape[0])
+    dist = np.linalg.norm(positions[:, e[:, 0]] - positions[:, e[:, 1]], axis=-1)
+    return np.max(np.abs(dist - lengths) / lengths, axis=1)
+
+
 def min_separation(positions: np.ndarray) -> float:
     """Minimum over samples of the smallest vehicle-vehicle distance (inf for one vehicle)."""
     n = positions.shape[1]

@@ -13,8 +13,9 @@ from typing import Any
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from companion.config import CONFIG_DIR, ConfigError, load_yaml
+from companion.config import CONFIG_DIR, ConfigError, VehicleParams, load_yaml
 from companion.guidance.law import Formation, LawGains
+from companion.guidance.setpoints import SetpointMapping
 from companion.scenario import load_formation, load_scenario
 from sim_bridge.world import in_sensing_region
 
@@ -65,6 +66,11 @@ class CampaignConfig:
     tracker: str
     reform_threshold_m: float
     encounter_end_margin_m: float
+    model: str
+    success_edge_fraction: float
+    success_within_s: float
+    stall_slot_error_m: float
+    tuned: dict[str, dict[str, Any]]
     example: str | int
     named_cases: tuple[dict[str, Any], ...]
     raw: dict[str, Any] = field(default_factory=dict, repr=False, compare=False)
@@ -106,10 +112,17 @@ class CampaignConfig:
             tracker=str(se.get("tracker", "vectorised")),
             reform_threshold_m=float(me.get("reform_threshold_m", 0.15)),
             encounter_end_margin_m=float(me.get("encounter_end_margin_m", 1.0)),
+            model=str(d.get("model", "point_mass")),
+            success_edge_fraction=float(me.get("success_edge_fraction", 0.10)),
+            success_within_s=float(me.get("success_within_s", 8.0)),
+            stall_slot_error_m=float(me.get("stall_slot_error_m", 1.0)),
+            tuned={str(k): dict(v or {}) for k, v in (d.get("tuned") or {}).items()},
             example=d.get("example", "formation"),
             named_cases=tuple(d.get("named_cases") or ()),
             raw=d,
         )
+        if cfg.model not in ("point_mass", "quadcopter"):
+            raise ConfigError(f"{w}.model must be point_mass | quadcopter: {cfg.model!r}")
         if cfg.tracker not in ("vectorised", "companion"):
             raise ConfigError(
                 f"{w}.sensing.tracker must be vectorised | companion: {cfg.tracker!r}"
@@ -138,6 +151,8 @@ class Setup:
     formation_slots_m: np.ndarray  # (8, 3) formation frame, centroid 0
     formation_edges: np.ndarray  # (3N-6, 2)
     formation_lengths: np.ndarray
+    vehicle: VehicleParams  # the scenario's vehicle file (the quadcopter model flies it)
+    setpoints: SetpointMapping  # the scenario's setpoint mode (the quadcopter model's)
 
     @property
     def sensing_radius_m(self) -> float:
@@ -160,16 +175,47 @@ class Setup:
             formation_slots_m=slots,
             formation_edges=form.edges,
             formation_lengths=form.lengths,
+            vehicle=sc.vehicle,
+            setpoints=sc.setpoints,
         )
 
 
-def load_campaign(config: dict[str, Any] | str | Path) -> CampaignConfig:
+def _merged(base: dict[str, Any], over: dict[str, Any]) -> dict[str, Any]:
+    """``over`` on top of ``base``: mappings merged key by key, anything else replaced."""
+    out = dict(base)
+    for k, v in over.items():
+        out[k] = _merged(out[k], v) if isinstance(v, dict) and isinstance(out.get(k), dict) else v
+    return out
+
+
+def _campaign_dict(config: dict[str, Any] | str | Path, seen: tuple[Path, ...] = ()) -> dict:
+    """A campaign file as a dict, ``extends: NAME`` resolved: the file named (a path, or a bare
+    name in configs/) with this file's keys merged on top."""
     if isinstance(config, dict):
-        return CampaignConfig.from_dict(config)
-    p = Path(config)
-    if not p.suffix:
-        p = CONFIG_DIR / f"{p.name}.yaml"
-    return CampaignConfig.from_dict(load_yaml(p))
+        d = dict(config)
+        here = Path(".")
+    else:
+        p = Path(config)
+        if not p.suffix:
+            p = CONFIG_DIR / f"{p.name}.yaml"
+        if p.resolve() in seen:
+            raise ConfigError(f"campaign {p}: extends itself")
+        seen = (*seen, p.resolve())
+        d = load_yaml(p)
+        here = p.parent
+    base = d.pop("extends", None)
+    if base is None:
+        return d
+    bp = Path(str(base))
+    if bp.suffix and not bp.is_absolute():
+        bp = here / bp
+    return _merged(_campaign_dict(bp if bp.suffix else str(base), seen), d)
+
+
+def load_campaign(config: dict[str, Any] | str | Path) -> CampaignConfig:
+    """A campaign file (a path, or a bare name in configs/), or its dict; ``extends:`` another
+    campaign file to change only some of its settings."""
+    return CampaignConfig.from_dict(_campaign_dict(config))
 
 
 # ================================================================================================

@@ -21,6 +21,7 @@ from __future__ import annotations
 import argparse
 import datetime as _dt
 import json
+import math
 import os
 import platform
 import shutil
@@ -178,17 +179,50 @@ def _fmt(x: Any, digits: int = 3) -> str:
     return str(x)
 
 
+#: The campaign files of the report, in order: the reported campaign (point masses, the
+#: paper's avoidance model), the same encounters' settings on quadcopters, and the harder one.
+CAMPAIGNS = (
+    ("campaign", "point masses"),
+    ("campaign_quadcopter", "quadcopters under the emulated flight stack"),
+    ("campaign_hard", "the harder settings"),
+)
+
+
 def campaign_section(
     out: Path, n_encounters: int | None, workers: int, seed: int | None
 ) -> tuple[str, dict]:
+    """Section 2: every campaign file of :data:`CAMPAIGNS` flown, tabulated and judged (the
+    main campaign's ``n_encounters``/``seed`` may be overridden; the others fly their own)."""
+    parts = [
+        "## 2. flowswarm's law against its rivals",
+        "",
+        "Every law flies exactly the same randomised encounters (seeds recorded in each "
+        "campaign's `campaign.json`), under the same acceleration and speed limits, sensing, "
+        "tracker and tick. Each law's share of Algorithm 1's tail (slot gains, hand-back, "
+        "avoidance velocity gain) was tuned by one written procedure on encounters from another "
+        "master seed (`python -m flowswarm_lab.tuning`, configs/campaign.yaml's `tuning`); the "
+        "values each law flies are listed under Gains below.",
+        "",
+    ]
+    first = None
+    for name, what in CAMPAIGNS:
+        text, result = _one_campaign(out, name, what, n_encounters if first is None else None,
+                                     workers, seed if first is None else None)  # fmt: skip
+        parts.append(text)
+        first = first or result
+    return "\n".join(parts), first
+
+
+def _one_campaign(out: Path, name: str, what: str, n_encounters: int | None, workers: int,
+                  seed: int | None) -> tuple[str, dict]:  # fmt: skip
     from flowswarm_lab import campaign
 
-    cdir = out / "figures" / "campaign"
+    cdir = out / "figures" / name
     if cdir.exists():
         shutil.rmtree(cdir)
     cdir.mkdir(parents=True)
-    config = CONFIG_DIR / "campaign.yaml"
-    _log("Monte-Carlo campaign ...")
+    config = CONFIG_DIR / f"{name}.yaml"
+    _log(f"campaign {name} ...")
     t0 = time.perf_counter()
     result = campaign.run_campaign(
         config, n_encounters=n_encounters, workers=workers, seed=seed, progress=True
@@ -196,17 +230,17 @@ def campaign_section(
     wall = time.perf_counter() - t0
     campaign.write_outputs(result, cdir)
     md = campaign.markdown_report(result)
-    # the campaign's own title becomes a sub-heading here
-    md = "\n".join("###" + ln[1:] if ln.startswith("# ") else ln for ln in md.splitlines())
-    cmd = f"python -m flowswarm_lab.campaign --config configs/campaign.yaml --workers {workers}"
+    # the campaign's own title becomes a sub-heading here, its sections one level below
+    md = "\n".join(
+        "###" + ln[1:] if ln.startswith("# ") else ("##" + ln if ln.startswith("## ") else ln)
+        for ln in md.splitlines()
+    )
+    cmd = f"python -m flowswarm_lab.campaign --config configs/{name}.yaml --workers {workers}"
     if n_encounters:
         cmd += f" --encounters {n_encounters}"
     parts = [
-        "## 2. Flow-field avoidance against its rivals",
-        "",
-        f"Command: `{cmd} --out DIR` ({wall / 60:.1f} min of wall time here, {workers} worker "
-        "processes). Every law flies exactly the same randomised encounters (seeds recorded in "
-        f"`{_rel(cdir / 'campaign.json', out)}`).",
+        f"Campaign `{name}` ({what}). Command: `{cmd} --out DIR` ({wall / 60:.1f} min of wall "
+        f"time here, {workers} worker processes).",
         "",
         md.strip(),
         "",
@@ -221,7 +255,9 @@ def campaign_section(
 
 #: Metrics of the campaign summary that decide "who does best", and which way is better.
 VERDICT_METRICS = (
+    ("success_rate", "joint success rate", max),
     ("collision_rate", "collision rate", min),
+    ("stall_rate", "stall rate", min),
     ("min_clearance_p1_m", "clearance p1 (m)", max),
     ("min_clearance_p5_m", "clearance p5 (m)", max),
     ("min_separation_min_m", "closest vehicle pair (m)", max),
@@ -232,34 +268,40 @@ VERDICT_METRICS = (
     ("us_per_encounter_tick", "compute per encounter-tick (us)", min),
 )
 
+#: The law the verdict judges (flowswarm's own, as shipped) and the one it started from.
+JUDGED, BEFORE = "flowswarm", "flow"
+
 
 def verdicts(result: dict) -> str:
     """Metric by metric over all encounters: the best law among the avoiding ones (``none``
-    excluded: it wins path length and jerk by not avoiding), and where the flow field stands.
-    Generated from the numbers, so a loss of the flow field is stated whatever the run says."""
+    excluded: it wins path length and jerk by not avoiding), where flowswarm's law stands, and
+    the paper's flow field beside it. Generated from the numbers, so a loss is stated whatever
+    the run says."""
     allr = result["summary"]["subsets"]["all"]
     laws = [law for law in allr if law != "none"]
     rows = []
     losses = []
     for key, label, pick in VERDICT_METRICS:
         vals = {law: allr[law].get(key) for law in laws if allr[law].get(key) is not None}
+        vals = {k: v for k, v in vals.items() if not (isinstance(v, float) and math.isnan(v))}
         if not vals:
             continue
         best = pick(vals, key=vals.get)
-        flow = vals.get("flow")
-        rows.append([label, best, _fmt(vals[best], 3), _fmt(flow, 3)])
-        if flow is not None and best != "flow" and flow != vals[best]:
-            losses.append(f"{label} ({best} {_fmt(vals[best], 3)} against flow {_fmt(flow, 3)})")
+        mine, before = vals.get(JUDGED), vals.get(BEFORE)
+        rows.append([label, best, _fmt(vals[best], 3), _fmt(mine, 3), _fmt(before, 3)])
+        if mine is not None and best != JUDGED and mine != vals[best]:
+            losses.append(f"{label} ({best} {_fmt(vals[best], 3)} against {_fmt(mine, 3)})")
     text = [
-        "### Who does best, metric by metric (generated from the table above)",
+        "#### Who does best, metric by metric (generated from the table above)",
         "",
-        _md_table(["metric", "best avoiding law", "its value", "flow (exact ellipsoids)"], rows),
+        _md_table(["metric", "best avoiding law", "its value", f"{JUDGED} (as shipped)",
+                   f"{BEFORE} (the paper's)"], rows),  # fmt: skip
         "",
     ]
     if losses:
-        text.append("The flow field loses on: " + "; ".join(losses) + ".")
+        text.append(f"{JUDGED} loses on: " + "; ".join(losses) + ".")
     else:
-        text.append("The flow field is best or tied on every metric in this run.")
+        text.append(f"{JUDGED} is best or tied on every metric in this run.")
     return "\n".join(text)
 
 

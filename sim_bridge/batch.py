@@ -125,23 +125,27 @@ class _PointMasses:
         )
 
 
-class _Quadcopters:
-    """Table 2 quadcopters under the emulated flight stack, hovering at the initial positions at
-    t = 0 (in OFFBOARD, as after take-off); each guidance tick maps ``f_cmd`` to the scenario's
-    setpoint mode (through a :class:`SetpointShaper`, which keeps the ``position_velocity``
-    reference state between ticks) and runs the 1 kHz kernel for one setpoint period."""
+class QuadcopterSwarm:
+    """Table 2 quadcopters under the emulated flight stack, in flight at ``positions`` with
+    ``velocities`` at t = 0 (in OFFBOARD, as after take-off); each guidance tick maps ``f_cmd``
+    to the setpoint mode of ``mapping`` (through a :class:`SetpointShaper`, which keeps the
+    ``position_velocity`` reference state between ticks) and runs the 1 kHz kernel for one
+    setpoint period. The batch runs and the campaign's quadcopter model
+    (:mod:`flowswarm_lab.batch_flight`) fly it."""
 
-    def __init__(self, sc: Scenario, yaw0: float):
+    def __init__(self, vp, mapping, positions: np.ndarray, yaw0: float,
+                 velocities: np.ndarray | None = None):  # fmt: skip
         from sim_bridge.flight_stack import Swarm
 
-        vp = sc.vehicle
-        n = sc.n_vehicles
+        n = positions.shape[0]
         self.vp = vp
-        self.mapping = sc.setpoints
+        self.mapping = mapping
         self.shaper = SetpointShaper(self.mapping)
-        self.swarm = Swarm(vp, n, positions_enu_m=sc.initial_positions_m, yaw_rad=yaw0)
+        self.swarm = Swarm(vp, n, positions_enu_m=positions, yaw_rad=yaw0)
         self.swarm.state.motor_speed[:] = vp.hover_motor_speed_radps
         self.swarm.state.landed[:] = False
+        if velocities is not None:
+            self.swarm.state.vel[:] = velocities
         self.masses = np.full(n, vp.mass_kg)
         self.tick_s = self.mapping.period_s
         self.steps_per_tick = int(round(self.tick_s / self.swarm.dt_s))
@@ -160,9 +164,9 @@ class _Quadcopters:
     def attitudes(self) -> np.ndarray:
         return self.swarm.state.quat.copy()
 
-    def apply(self, f_cmd: np.ndarray, yaw: float, contacts: ContactMonitor, t: float) -> None:
-        """One setpoint period of the 1 kHz kernel, contacts checked at every physics step in
-        which one is possible."""
+    def command(self, f_cmd: np.ndarray, yaw: float) -> None:
+        """``f_cmd`` (N, 3) as the setpoints of the next period, converted per vehicle as a
+        MAVLink link does."""
         from sim_bridge.flight_stack import ControllerSetpoint
 
         sp = self.shaper.setpoints(
@@ -185,10 +189,30 @@ class _Quadcopters:
                     yaw_rad=float(sp.yaw_rad[i]),
                 )
             self.swarm.setpoints.set(i, csp)
+
+    def apply(self, f_cmd: np.ndarray, yaw: float, contacts: ContactMonitor, t: float) -> None:
+        """One setpoint period of the 1 kHz kernel, contacts checked at every physics step in
+        which one is possible."""
+        self.command(f_cmd, yaw)
         st = self.swarm.state
         contacts.advance(
             t, lambda: st.pos, st.vel, self.swarm.dt_s, self.steps_per_tick, self.swarm.step
         )
+
+    def step(self, f_cmd: np.ndarray, dt_s: float, yaw: float = 0.0) -> None:
+        """:meth:`PointMassSwarm.step`'s face: one setpoint period (``dt_s`` must be it)."""
+        if abs(dt_s - self.tick_s) > 1e-9:
+            raise ValueError(f"a quadcopter steps a setpoint period ({self.tick_s} s), not {dt_s}")
+        self.command(f_cmd, yaw)
+        self.swarm.step(self.steps_per_tick)
+
+    @property
+    def position_m(self) -> np.ndarray:
+        return self.swarm.state.pos
+
+    @property
+    def velocity_mps(self) -> np.ndarray:
+        return self.swarm.state.vel
 
 
 #: What a peer's shared snapshot carries as its acceleration (``run_batch(peer_acceleration=)``):
@@ -297,12 +321,12 @@ def _peer_share(
     return _PeerShare(n, float(period_s), acceleration, horizon_s)
 
 
-def _vehicle_model(sc: Scenario, model: str, yaw0: float) -> _PointMasses | _Quadcopters:
+def _vehicle_model(sc: Scenario, model: str, yaw0: float) -> _PointMasses | QuadcopterSwarm:
     """The simulated vehicles of ``model`` ("point_mass" | "quadcopter"), initial yaw ``yaw0``."""
     if model == "point_mass":
         return _PointMasses(sc)
     if model == "quadcopter":
-        return _Quadcopters(sc, yaw0)
+        return QuadcopterSwarm(sc.vehicle, sc.setpoints, sc.initial_positions_m, yaw0)
     raise ValueError(f"unknown vehicle model {model!r} (point_mass | quadcopter)")
 
 

@@ -8,12 +8,20 @@ import dataclasses
 import numpy as np
 import pytest
 
-from companion.config import CONFIG_DIR, load_yaml
+from companion.config import CONFIG_DIR, ConfigError, load_yaml
 from companion.guidance.avoidance import AVOIDANCE_LAWS
 from companion.guidance.tracking import ObstacleTracker, TrackerConfig
-from flowswarm_lab.batch_flight import Batch, VectorTracker, batch_clearance, fly_batch
+from flowswarm_lab.batch_flight import (
+    Batch,
+    VectorTracker,
+    batch_clearance,
+    fly_batch,
+    joint_success,
+    law_gains,
+)
 from flowswarm_lab.campaign import LAW_NAMES, METRICS, markdown_report, run_campaign
 from flowswarm_lab.encounter_metrics import (
+    edge_error_fraction_series,
     formation_rms_series,
     min_separation,
     path_length_ratio,
@@ -29,6 +37,7 @@ from flowswarm_lab.encounters import (
     encounter_seed,
     generate_encounter,
     load_campaign,
+    named_encounter,
 )
 from sim_bridge.world import ellipsoid_surface_distance, in_sensing_region
 
@@ -254,7 +263,7 @@ def campaign():
 
 def test_every_law_flew_the_same_encounters(campaign):
     cfg = load_yaml(CONFIG)
-    assert campaign["laws"] == list(AVOIDANCE_LAWS)
+    assert campaign["laws"] == ["flowswarm", *AVOIDANCE_LAWS]
     idx = [e["index"] for e in campaign["encounters"]]
     named = [e for e in campaign["encounters"] if e["name"] != "random"]
     rnd = [e for e in campaign["encounters"] if e["name"] == "random"]
@@ -307,3 +316,71 @@ def test_campaign_is_reproducible(campaign):
     again = run_campaign(CONFIG, n_encounters=N_RANDOM, workers=1, laws=["flow"])
     assert again["encounters"] == campaign["encounters"]
     assert again["results"]["flow"] == campaign["results"]["flow"]
+
+
+def test_flowswarm_does_not_stall_head_on_where_the_paper_flow_does(campaign):
+    """The named head-on case without noise: the paper's flow stalls at the stagnation point
+    and is pushed back tens of metres; flowswarm's side choice passes it."""
+    case = campaign["summary"]["named"]["head_on_symmetric"]
+    assert case["flow"]["final_slot_error_m"] > 10.0
+    assert case["flowswarm"]["final_slot_error_m"] < 1.0
+    assert not case["flowswarm"]["collided"]
+    assert not any(r["collided"] for r in campaign["results"]["flowswarm"])
+
+
+def test_edge_error_fraction_series():
+    slots = np.array([[0.0, 0.0, 0.0], [2.0, 0.0, 0.0], [0.0, 2.0, 0.0]])
+    edges = np.array([[0, 1], [0, 2], [1, 2]])
+    lengths = np.linalg.norm(slots[edges[:, 0]] - slots[edges[:, 1]], axis=1)
+    pos = np.stack([slots, slots * [1.1, 1.0, 1.0]])  # edge 0-1 stretched by 10 %
+    err = edge_error_fraction_series(pos, edges, lengths)
+    np.testing.assert_allclose(err, [0.0, 0.1], atol=1e-12)
+
+
+def test_joint_success_needs_every_condition(cfg):
+    ok = {"collided": False, "stalled": False, "vehicle_contact": False,
+          "edge_reform_time_s": cfg.success_within_s}  # fmt: skip
+    assert joint_success(ok, cfg)
+    assert joint_success({"collided": False, "stalled": False}, cfg)  # one vehicle
+    for bad in ({"collided": True}, {"stalled": True}, {"vehicle_contact": True},
+                {"edge_reform_time_s": cfg.success_within_s + 0.1},
+                {"edge_reform_time_s": float("nan")}):  # fmt: skip
+        assert not joint_success(ok | bad, cfg), bad
+
+
+def test_law_gains_presets_and_tuned_values(setup):
+    from companion.guidance.law import PRESETS
+
+    tuned = {"orca": {"kp": 0.9}, "flowswarm": {"avoid_kd": 3.0}}
+    own = law_gains(setup.gains, "flowswarm", tuned)
+    assert own.avoidance == "flow" and own.side_offset == PRESETS["flowswarm"]["side_offset"]
+    assert own.avoid_kd == 3.0
+    orca = law_gains(setup.gains, "orca", tuned)
+    assert orca.avoidance == "orca" and orca.kp == 0.9 and orca.side_offset == 0.0
+    flow = law_gains(setup.gains, "flow", tuned)
+    assert flow == dataclasses.replace(setup.gains, **PRESETS["paper"])
+
+
+def test_a_campaign_file_extends_another(tmp_path):
+    hard = load_campaign("campaign_hard")
+    base = load_campaign("campaign")
+    assert hard.obstacle_count == (2, 6) and hard.encounters == 400
+    assert hard.named_cases == base.named_cases and hard.tuned == base.tuned
+    assert hard.sensing_rate_hz == base.sensing_rate_hz
+    loop = tmp_path / "loop.yaml"
+    loop.write_text("extends: loop.yaml\n")
+    with pytest.raises(ConfigError, match="extends itself"):
+        load_campaign(loop)
+
+
+def test_the_quadcopter_model_flies_the_campaign(cfg, setup):
+    """Two encounters on the Table 2 quadcopter under the emulated flight stack, through the
+    scenario's setpoint mode: flowswarm clears the obstacle the undeflected vehicle hits."""
+    qcfg = load_campaign("campaign_quadcopter")
+    assert qcfg.model == "quadcopter"
+    encs = [named_encounter(qcfg, setup, k, spec) for k, spec in enumerate(qcfg.named_cases[2:])]
+    out = {law: fly_batch(Batch(encs, qcfg), law, qcfg, setup)["results"]
+           for law in ("flowswarm", "none")}  # fmt: skip
+    assert all(r["collided"] for r in out["none"])
+    assert not any(r["collided"] for r in out["flowswarm"])
+    assert all(r["min_clearance_m"] > 0.3 for r in out["flowswarm"])

@@ -41,11 +41,22 @@ def test_sphere_chain_equals_numpy_induced_velocity(seed: int) -> None:
     rng = np.random.default_rng(seed)
     n, m = int(rng.integers(1, 12)), int(rng.integers(0, 12))
     p, vi, vinf, obs = _flow_case(rng, n, m)
+    flowswarm = seed % 2 == 1  # flowswarm's options: smooth gate, side choice, peers
     gains = FlowGains(
         k_h=float(rng.uniform(0.1, 3)),
         buffer_m=float(rng.uniform(0, 1.5)),
         min_freestream_mps=float(rng.choice([0.0, 0.05, 0.5])),
+        gate_width=float(rng.uniform(0.05, 1.0)) if flowswarm else 0.0,
+        miss_gate=float(rng.choice([0.0, 1.2, 2.0])) if flowswarm else 0.0,
+        side_offset=float(rng.uniform(0.05, 1.0)) if flowswarm else 0.0,
+        peer_radius_m=float(rng.choice([0.0, 0.44, 1.5])) if flowswarm else 0.0,
+        peer_buffer_m=float(rng.uniform(0.0, 1.0)),
     )
+    if flowswarm and n > 1:  # a vehicle inside a peer's buffer, one on an obstacle's axis
+        p[-1] = p[0] + rng.normal(size=3) * 0.2
+        if m:
+            u0 = vinf[-2 % n] - obs.velocity[0]
+            p[-2 % n] = obs.position[0] - 3.0 * u0 / max(np.linalg.norm(u0), 1e-9)
     for freestream in (vinf, None):
         fast = induced_velocity(p, vi, freestream, obs, gains, compiled=True)
         ref = induced_velocity(p, vi, freestream, obs, gains, compiled=False)
@@ -151,7 +162,7 @@ def test_vehicle_references_one_time_equals_batched() -> None:
 
 
 def _law_case(rng: np.random.Generator):
-    from companion.guidance.law import Formation, LawGains, LawState
+    from companion.guidance.law import Formation, LawState, preset_gains
 
     n = int(rng.integers(2, 11))
     slots = rng.uniform(-6, 6, (n, 3)) * [1, 1, 0.3]
@@ -166,12 +177,16 @@ def _law_case(rng: np.random.Generator):
     m_obs = int(rng.integers(0, 5))
     op = pos[rng.integers(0, n, m_obs)] + rng.normal(scale=2.0, size=(m_obs, 3))
     obs = ObstacleSet.spheres(op, rng.normal(size=(m_obs, 3)), rng.uniform(0.3, 1.5, m_obs))
-    gains = LawGains(
+    preset = str(rng.choice(["paper", "flowswarm"]))
+    gains = preset_gains(
+        preset,
         avoidance=str(rng.choice(["flow", "flow_sphere", "apf", "none"])),
         freestream=str(rng.choice(["reference", "vehicle"])),
         gamma=float(rng.choice([0.0, 0.3])),
         edge_hold_fraction=float(rng.uniform(0.3, 0.9)),
         vrb_damping=float(rng.choice([1e-3, 1e-2])),
+        avoid_kd=float(rng.choice([0.0, 2.0])),
+        miss_gate=float(rng.choice([0.0, 1.5])),
     )
     m_e = formation.edges.shape[0]
     state = LawState(rng.normal(scale=0.1, size=m_e), rng.uniform(0, 1, n), rng.uniform(0, 1, n))

@@ -10,10 +10,11 @@ def _summary(values: dict[str, dict[str, float]]) -> dict:
     return {"summary": {"subsets": {"all": values}}}
 
 
-def test_verdicts_state_where_flow_loses_and_ignore_none():
+def test_verdicts_state_where_flowswarm_loses_and_ignore_none():
     res = _summary(
         {
-            "flow": {"collision_rate": 0.003, "rms_jerk_median_mps3": 2.0},
+            "flowswarm": {"collision_rate": 0.003, "rms_jerk_median_mps3": 2.0},
+            "flow": {"collision_rate": 0.01, "rms_jerk_median_mps3": 2.5},
             "orca": {"collision_rate": 0.0, "rms_jerk_median_mps3": 3.0},
             "none": {
                 "collision_rate": 0.6,
@@ -22,13 +23,13 @@ def test_verdicts_state_where_flow_loses_and_ignore_none():
         }
     )
     text = verdicts(res)
-    assert "| collision rate | orca | 0 | 0.003 |" in text
-    assert "| RMS jerk, median (m/s^3) | flow | 2 | 2 |" in text  # none is not a candidate
-    assert "The flow field loses on: collision rate (orca 0 against flow 0.003)." in text
+    assert "| collision rate | orca | 0 | 0.003 | 0.01 |" in text
+    assert "| RMS jerk, median (m/s^3) | flowswarm | 2 | 2 | 2.5 |" in text  # none is no candidate
+    assert "flowswarm loses on: collision rate (orca 0 against 0.003)." in text
 
 
-def test_verdicts_when_flow_wins_everything():
-    res = _summary({"flow": {"collision_rate": 0.0}, "apf": {"collision_rate": 0.1}})
+def test_verdicts_when_flowswarm_wins_everything():
+    res = _summary({"flowswarm": {"collision_rate": 0.0}, "apf": {"collision_rate": 0.1}})
     assert "best or tied on every metric" in verdicts(res)
 
 

@@ -13,9 +13,11 @@ import yaml
 from companion.config import CONFIG_DIR, ConfigError, load_vehicle, vehicle_from_dict
 from companion.scenario import load_formation, load_scenario, scenario_from_dict
 
-#: every scenario file (formations.yaml holds shapes, campaign.yaml the avoidance campaign)
+#: every scenario file (formations.yaml holds shapes, campaign*.yaml the avoidance campaigns)
 SCENARIOS = sorted(
-    p.stem for p in CONFIG_DIR.glob("*.yaml") if p.stem not in ("formations", "campaign")
+    p.stem
+    for p in CONFIG_DIR.glob("*.yaml")
+    if p.stem != "formations" and not p.stem.startswith("campaign")
 )
 
 

@@ -46,9 +46,31 @@ sensing:
   tracker: vectorised
 metrics:
   reform_threshold_m: 0.15   # formation re-formed: rigid-graph RMS error below this for good
+  # joint success: no collision, no vehicle contact, no stall (a vehicle more than
+  # stall_slot_error_m from its slot at the end) and every formation edge back within
+  # success_edge_fraction of its length within success_within_s of the encounter's end
+  success_edge_fraction: 0.10
+  success_within_s: 8.0
+  stall_slot_error_m: 1.0
   # the encounter ends (for the formation metrics) when every obstacle's bounding sphere plus
   # the buffer plus this margin has left every reference slot for good (straight-line geometry)
   encounter_end_margin_m: 1.0
+# The tuning procedure (python -m flowswarm_lab.tuning, the same for every law): each law flies
+# every grid point of Algorithm 1's shared tail gains on `encounters` drawn from `seed` (not the
+# reported master seed) and keeps the point of best joint success, then 1st-percentile
+# clearance, then median re-form time. Point 1 is the scenario's own gains.
+tuning:
+  seed: 777
+  encounters: 200
+  grid:
+    - {kp: 0.5, kd: 1.2, activity_decay_s: 2.0, avoid_kd: 0.0}
+    - {kp: 1.0, kd: 2.0, activity_decay_s: 1.0, avoid_kd: 0.0}
+    - {kp: 1.0, kd: 2.0, activity_decay_s: 1.0, avoid_kd: 2.0}
+    - {kp: 1.0, kd: 2.0, activity_decay_s: 1.0, avoid_kd: 4.0}
+    - {kp: 2.0, kd: 2.8, activity_decay_s: 1.0, avoid_kd: 2.0}
+    - {kp: 2.0, kd: 2.8, activity_decay_s: 1.0, avoid_kd: 4.0}
+# What the tuning chose per law (its output, pasted; a law not listed flies the scenario's gains).
+tuned: {}
 # Which encounter's trajectories to plot per law: "formation" (first formation encounter with at
 # least two obstacles), "single", or an encounter index.
 example: formation

@@ -22,6 +22,9 @@ trajectory:
   # yaw (rad, ENU: 0 = east, pi/2 = north): hold 0, turn to north between 20 s and 35 s
   yaw_schedule: [[0.0, 0.0], [20.0, 0.0], [35.0, 1.5707963267948966]]
 guidance:
+  # the paper's Algorithm 1 (section III reproduced; the live tests' margins were measured
+  # with it); a scenario that names no preset flies flowswarm's own law
+  preset: paper
   k_h: 0.3
   buffer_m: 1.0
   freestream: reference

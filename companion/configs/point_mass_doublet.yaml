@@ -15,6 +15,9 @@ trajectory:
   start_m: [-15.0, 0.0, 10.0]
   velocity_mps: [1.5, 0.0, 0.0]
 guidance:
+  # the paper's Algorithm 1 (section III reproduced; the live tests' margins were measured
+  # with it); a scenario that names no preset flies flowswarm's own law
+  preset: paper
   # K_h = 0.3 (Table 3) is too soft for a point mass: it collides at 2 m/s (the README's
   # "What the paper gets wrong"); the point-mass cases use 3.0.
   k_h: 3.0

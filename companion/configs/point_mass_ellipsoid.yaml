@@ -15,6 +15,9 @@ trajectory:
   start_m: [-15.0, 0.3, 10.0]
   velocity_mps: [1.5, 0.0, 0.0]
 guidance:
+  # the paper's Algorithm 1 (section III reproduced; the live tests' margins were measured
+  # with it); a scenario that names no preset flies flowswarm's own law
+  preset: paper
   k_h: 3.0
   buffer_m: 1.0
   freestream: reference

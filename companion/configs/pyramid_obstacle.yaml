@@ -17,11 +17,12 @@ trajectory:
   start_m: [0.0, 0.0, 12.0]
   velocity_mps: [1.2, 0.0, 0.0]
 guidance:
+  # flowswarm's own law (the preset of a scenario that names none; README, "flowswarm's own
+  # law"): its gates, side choice, peers as doublets and tuned gains
+  preset: flowswarm
   k_h: 0.3
   buffer_m: 1.0
   freestream: reference
-  kp: 0.5
-  kd: 1.2
 sensing:
   noise_std_m: 0.05
   rate_hz: 20.0

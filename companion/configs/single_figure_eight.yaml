@@ -19,6 +19,9 @@ trajectory:
   half_width_m: 6.0
   period_s: 60.0
 guidance:
+  # the paper's Algorithm 1 (section III reproduced; the live tests' margins were measured
+  # with it); a scenario that names no preset flies flowswarm's own law
+  preset: paper
   k_h: 1.0
   buffer_m: 1.0
   freestream: reference

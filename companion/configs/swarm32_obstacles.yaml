@@ -18,6 +18,9 @@ trajectory:
   start_m: [20.0, 5.0, 20.0]
   velocity_mps: [0.0, 1.5, 0.0]
 guidance:
+  # the paper's Algorithm 1 (section III reproduced; the live tests' margins were measured
+  # with it); a scenario that names no preset flies flowswarm's own law
+  preset: paper
   k_h: 0.3
   buffer_m: 1.0
   freestream: reference

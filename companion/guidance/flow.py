@@ -417,6 +417,35 @@ class FlowGains:
     * ``min_escape_speed_mps`` (m/s, > 0): lower bound of the outward escape speed inside a body.
     * ``escape_ramp`` (-, in (0, 1]): depth fraction over which the escape blend reaches 1.
     * ``ellipsoid_model``: ``"lamb"`` (exact) or ``"rankine"`` (the paper's source-sink body).
+
+    flowswarm's own law (each 0 = the paper's Algorithm 1; :data:`companion.guidance.law.PRESETS`
+    switches them together):
+
+    * ``gate_width`` (-, in [0, 1]): the collision-risk gate made smooth. The paper applies an
+      obstacle while ``r_col = U . d < 0`` and drops it at once when ``r_col`` changes sign, where
+      its flow differs from the freestream by up to ``0.5 |U|``. With ``c = U . d / (|U| |d|)``
+      the obstacle's flow is blended in with ``smoothstep((gate_width - c) / (2 gate_width))``:
+      all of it while ``c <= -gate_width``, none once ``c >= gate_width``.
+    * ``miss_gate`` (-, 0 or > 1): the miss-distance gate. An obstacle is applied only to a vehicle
+      whose straight relative path (along the chain's ``U``) would pass it closer than
+      ``miss_gate R`` (``R`` its buffered radius), fully within ``R``:
+      ``smoothstep((miss_gate R - rho) / ((miss_gate - 1) R))`` with ``rho`` the distance from
+      the centre to that path. A vehicle that would miss the body is not deflected (the paper's
+      doublet deflects every vehicle near it, and a formation pays for it in re-forming); one
+      deflected out of the collision cylinder is let go at its edge. 0: off.
+    * ``side_offset`` (-, in [0, 1]): a deterministic side choice on the stagnation line. With
+      ``U0 = v_inf - v_o`` (the chain's first freestream) and ``rho`` the distance of the vehicle
+      from the line through the centre along ``U0``, the flow is evaluated at the offset moved by
+      ``rho0 (1 - rho^2/rho0^2)^2 min(1, (r - R) / rho0) (U0/|U0| x z)`` for ``rho < rho0 =
+      side_offset R``: a vehicle on or near the line passes the obstacle on the right of its
+      relative motion (every companion the same way, from the geometry alone) instead of
+      stalling at the stagnation point. Zero inside and on the buffered body (the escape policy
+      is untouched), never moving the evaluation point into it (the shift is at most ``r - R``).
+    * ``peer_radius_m``, ``peer_buffer_m`` (m): peers as moving doublets. With ``peer_radius_m``
+      > 0, every other vehicle of the call, at its position and with its velocity, is a sphere of
+      radius ``peer_radius_m`` (the contact distance, twice the vehicle radius) and buffer
+      ``peer_buffer_m`` in the same chain as the obstacles, so vehicles flow around each other.
+      Formation mates flying their slots have ``|U| ~ 0`` and are skipped by the freestream gate.
     """
 
     k_h: float = 0.3
@@ -427,6 +456,11 @@ class FlowGains:
     min_escape_speed_mps: float = 0.5
     escape_ramp: float = 0.25
     ellipsoid_model: EllipsoidModel = "lamb"
+    gate_width: float = 0.0
+    miss_gate: float = 0.0
+    side_offset: float = 0.0
+    peer_radius_m: float = 0.0
+    peer_buffer_m: float = 0.5
 
     def __post_init__(self) -> None:
         checks = (
@@ -438,6 +472,11 @@ class FlowGains:
             ("min_escape_speed_mps", self.min_escape_speed_mps > 0.0),
             ("escape_ramp", 0.0 < self.escape_ramp <= 1.0),
             ("ellipsoid_model", self.ellipsoid_model in ("lamb", "rankine")),
+            ("gate_width", 0.0 <= self.gate_width <= 1.0),
+            ("miss_gate", self.miss_gate == 0.0 or self.miss_gate > 1.0),
+            ("side_offset", 0.0 <= self.side_offset <= 1.0),
+            ("peer_radius_m", self.peer_radius_m >= 0.0),
+            ("peer_buffer_m", self.peer_buffer_m >= 0.0),
         )
         for name, ok in checks:
             if not ok:  # also catches NaN, whose comparisons are False
@@ -528,7 +567,7 @@ def induced_velocity(
     vinf = vi if freestreams is None else np.asarray(freestreams, dtype=float).reshape(-1, 3)
     n_veh = p.shape[0]
     m_obs = len(obstacles)
-    if m_obs == 0 or n_veh == 0:
+    if (m_obs == 0 and not (g.peer_radius_m > 0.0 and n_veh > 1)) or n_veh == 0:
         v = vinf.copy()
         return FlowResult(
             velocity=v,
@@ -539,14 +578,19 @@ def induced_velocity(
             order=np.broadcast_to(np.arange(m_obs), (n_veh, m_obs)).copy(),
         )
 
+    cols = chain_columns(p, vi, obstacles, g)
     if compiled and bool(obstacles.is_sphere.all()):
-        v, active, inside, deflection, order = _compiled_spheres(p, vi, vinf, obstacles, g)
+        v, active, inside, deflection, order = _compiled_spheres(p, vi, vinf, cols, g)
+        active, inside, order = obstacle_columns(active, inside, order, m_obs)
         return FlowResult(v, g.k_h * (v - vi), active, inside, deflection, order)
-    d, r2, sensed, F, e, inside, eff_bound = _flow_operators(p, obstacles, g)
+    d, r2, sensed, F, e, inside, eff_bound = _flow_operators(p, vinf, obstacles, cols, g)
     relevant = sensed | inside
-    order = _chain_order(obstacles, r2, eff_bound, relevant)
-    v, active = _apply_chain(p, vinf, obstacles, g, d, sensed, F, e, inside, relevant, order)
+    if cols.peers:
+        relevant[:, m_obs:] &= ~np.eye(n_veh, dtype=bool)  # a vehicle is not its own peer
+    order = _chain_order(cols.position, r2, eff_bound, relevant)
+    v, active = _apply_chain(p, vinf, obstacles, cols, g, d, sensed, F, e, inside, relevant, order)
     dv = v - vinf
+    active, inside, order = obstacle_columns(active, inside, order, m_obs)
     return FlowResult(
         velocity=v,
         force=g.k_h * (v - vi),
@@ -557,50 +601,121 @@ def induced_velocity(
     )
 
 
-def _compiled_spheres(p, vi, vinf, obstacles: ObstacleSet, g: FlowGains):
+@dataclass(frozen=True, eq=False)
+class ChainColumns:
+    """The bodies of the chain as arrays: the M obstacles, then (peers as doublets, ``peers``)
+    the N vehicles as spheres; ``owner[j]`` is the vehicle a column is (-1: an obstacle)."""
+
+    position: FloatArray  # (M', 3)
+    velocity: FloatArray  # (M', 3)
+    bound: FloatArray  # (M',) physical bounding radius
+    buffer: FloatArray  # (M',) buffer added to it (and to an ellipsoid's semi-axes)
+    owner: NDArray[np.intp]  # (M',)
+    peers: bool
+
+
+def chain_columns(
+    p: FloatArray, vi: FloatArray, obstacles: ObstacleSet, g: FlowGains
+) -> ChainColumns:
+    """The chain's columns for the vehicles at ``p`` with velocities ``vi`` (see
+    :class:`ChainColumns`): the peers are appended when ``g.peer_radius_m > 0`` and there are at
+    least two vehicles. The one construction both the numpy chain and the kernel use."""
+    m = len(obstacles)
+    n = p.shape[0]
+    if g.peer_radius_m > 0.0 and n > 1:
+        return ChainColumns(
+            np.concatenate((obstacles.position, p)),
+            np.concatenate((obstacles.velocity, vi)),
+            np.concatenate((obstacles.bounding_radius, np.full(n, g.peer_radius_m))),
+            np.concatenate((np.full(m, g.buffer_m), np.full(n, g.peer_buffer_m))),
+            np.concatenate((np.full(m, -1, dtype=np.intp), np.arange(n, dtype=np.intp))),
+            True,
+        )
+    return ChainColumns(
+        obstacles.position, obstacles.velocity, obstacles.bounding_radius,
+        np.full(m, g.buffer_m), np.full(m, -1, dtype=np.intp), False,
+    )  # fmt: skip
+
+
+def obstacle_columns(active, inside, order, m_obs: int):
+    """``active``, ``inside`` and ``order`` of the obstacles alone (the peers' columns dropped;
+    the order keeps the obstacles' relative order)."""
+    if active.shape[1] == m_obs:
+        return active, inside, order
+    n = order.shape[0]
+    return active[:, :m_obs], inside[:, :m_obs], order[order < m_obs].reshape(n, m_obs)
+
+
+def _compiled_spheres(p, vi, vinf, cols: ChainColumns, g: FlowGains):
     """The chain past spheres only, by :func:`kernels.sphere_chain`: ``v, active, inside,
-    deflection, order``."""
+    deflection, order`` over the chain's columns."""
     return sphere_chain(
         np.ascontiguousarray(p),
         np.ascontiguousarray(vi),
         np.ascontiguousarray(vinf),
-        np.ascontiguousarray(obstacles.position, dtype=float),
-        np.ascontiguousarray(obstacles.velocity, dtype=float),
-        np.ascontiguousarray(obstacles.bounding_radius, dtype=float),
-        g.buffer_m,
+        np.ascontiguousarray(cols.position, dtype=float),
+        np.ascontiguousarray(cols.velocity, dtype=float),
+        np.ascontiguousarray(cols.bound, dtype=float),
+        np.ascontiguousarray(cols.buffer, dtype=float),
+        np.ascontiguousarray(cols.owner, dtype=np.intp),
         g.sensing_radius_m,
         g.sensing_half_height_m,
         g.min_freestream_mps**2,
         g.min_escape_speed_mps,
         g.escape_ramp,
+        g.gate_width,
+        g.miss_gate,
+        g.side_offset,
     )
 
 
-def _flow_operators(p: FloatArray, obstacles: ObstacleSet, g: FlowGains):
-    """The geometry of every vehicle-obstacle pair, before the chain: ``d`` (N, M, 3) vehicle
+def side_shift(d: FloatArray, u0: FloatArray, big_r: FloatArray, side_offset: float) -> FloatArray:
+    """The offset of the side choice (see ``FlowGains.side_offset``) for offsets ``d`` (..., 3),
+    first freestreams ``u0`` (..., 3) and buffered radii ``big_r`` (...): the point the flow is
+    evaluated at is ``d + side_shift(...)``."""
+    uu = _dot(u0, u0)
+    uhat = u0 / np.sqrt(np.maximum(uu, _TINY))[..., None]
+    along = _dot(d, uhat)
+    rho2 = _dot(d, d) - along * along
+    rho0 = side_offset * big_r
+    near = np.maximum(1.0 - rho2 / np.maximum(rho0 * rho0, _TINY), 0.0)
+    fade = np.clip((np.sqrt(_dot(d, d)) - big_r) / np.maximum(rho0, _TINY), 0.0, 1.0)
+    right = np.stack((uhat[..., 1], -uhat[..., 0], np.zeros_like(uu)), axis=-1)  # uhat x z
+    return (rho0 * near * near * fade)[..., None] * right
+
+
+def _flow_operators(p: FloatArray, vinf: FloatArray, obstacles: ObstacleSet, cols: ChainColumns,
+                    g: FlowGains):  # fmt: skip
+    """The geometry of every vehicle-column pair, before the chain: ``d`` (N, M', 3) vehicle
     minus centre, ``r2`` its square length, ``sensed`` (the sensing-cylinder gate), the
-    operators ``F`` (N, M, 3, 3) and escape directions ``e`` (None: nobody inside) with
+    operators ``F`` (N, M', 3, 3) and escape directions ``e`` (None: nobody inside) with
     ``v_h = v_o + F U + max(|U|, v_esc) e``, ``inside`` the buffered body, and the buffered
-    bounding radii ``eff_bound`` (M,). Sphere operators are computed for every column (cheap)
-    and replaced for ellipsoids (Lamb; Rankine bodies are evaluated in the chain itself)."""
-    eps = g.buffer_m
-    d = p[:, None, :] - obstacles.position[None, :, :]  # (N, M, 3)
+    bounding radii ``eff_bound`` (M',). Sphere operators are computed for every column (cheap)
+    and replaced for ellipsoids (Lamb; Rankine bodies are evaluated in the chain itself). With
+    the side choice, the operators are evaluated at the shifted offsets (the gates are not)."""
+    d = p[:, None, :] - cols.position[None, :, :]  # (N, M', 3)
     r2 = _dot(d, d)
-    bound = obstacles.bounding_radius  # (M,) physical
+    bound = cols.bound  # (M',) physical
     sensed = np.hypot(d[..., 0], d[..., 1]) - bound <= g.sensing_radius_m
     sensed &= np.abs(d[..., 2]) - bound <= g.sensing_half_height_m
-    sph = obstacles.is_sphere
-    eff_bound = bound + eps
-    F, e, inside = _sphere_operator_r2(d, r2, np.square(eff_bound), g.escape_ramp)
-    if not bool(sph.all()):
-        ell = ~sph
-        eff = obstacles.semi_axes[ell] + eps
+    eff_bound = bound + cols.buffer
+    d_flow, r2_flow = d, r2
+    if g.side_offset > 0.0:
+        d_flow = d + side_shift(d, vinf[:, None, :] - cols.velocity[None, :, :], eff_bound,
+                                g.side_offset)  # fmt: skip
+        r2_flow = _dot(d_flow, d_flow)
+    R2 = np.square(eff_bound)
+    F, e, _ = _sphere_operator_r2(d_flow, r2_flow, R2, g.escape_ramp)
+    inside = r2 < R2  # (the shift is zero there: d_flow = d)
+    if not bool(obstacles.is_sphere.all()):
+        ell = np.flatnonzero(~obstacles.is_sphere)
+        eff = obstacles.semi_axes[ell] + g.buffer_m
         rot = obstacles.rotation[ell]
         if g.ellipsoid_model == "rankine":
             inside[:, ell] = _ellipsoid_inside(d[:, ell], eff, rot)
         else:
             F[:, ell], e_ell, inside[:, ell] = ellipsoid_operator(
-                d[:, ell], eff, rot, escape_ramp=g.escape_ramp
+                d_flow[:, ell], eff, rot, escape_ramp=g.escape_ramp
             )
             if e is None:
                 e = np.zeros(d.shape)
@@ -609,58 +724,84 @@ def _flow_operators(p: FloatArray, obstacles: ObstacleSet, g: FlowGains):
 
 
 def _chain_order(
-    obstacles: ObstacleSet, r2: FloatArray, eff_bound: FloatArray, relevant: NDArray[np.bool_]
+    position: FloatArray, r2: FloatArray, eff_bound: FloatArray, relevant: NDArray[np.bool_]
 ) -> NDArray[np.intp]:
-    """Each vehicle's obstacles in the order of the chain (N, M): irrelevant pairs first (never
-    applied), then farthest first, nearest last; exact ties broken by the obstacle position, so
+    """Each vehicle's columns in the order of the chain (N, M'): irrelevant pairs first (never
+    applied), then farthest first, nearest last; exact ties broken by the body's position, so
     that the result does not depend on the input order."""
     keys = np.empty((4, *r2.shape))
-    keys[0] = obstacles.position[:, 2]
-    keys[1] = obstacles.position[:, 1]
-    keys[2] = obstacles.position[:, 0]
+    keys[0] = position[:, 2]
+    keys[1] = position[:, 1]
+    keys[2] = position[:, 0]
     np.subtract(eff_bound, np.sqrt(r2), out=keys[3])  # minus the clearance
     keys[3][~relevant] = -np.inf
     return np.lexsort(keys, axis=-1)
 
 
-def _apply_chain(p, vinf, obstacles, g, d, sensed, F, e, inside, relevant, order):
-    """Sequential superposition along ``order``: each relevant obstacle, when its gates pass
-    with the chain's current freestream, replaces the velocity by its flow. Returns ``v``
-    (N, 3) and ``active`` (N, M). Vectorised over vehicles; the loop is over the ranks."""
-    n_veh, m_obs = order.shape
+def risk_gate(u: FloatArray, d: FloatArray, uu: FloatArray, gate_width: float,
+              miss_gate: float = 0.0, big_r: FloatArray | float = 1.0) -> FloatArray:  # fmt: skip
+    """The collision-risk gate's weight in [0, 1] (N,) for relative freestreams ``u``, offsets
+    ``d`` (N, 3) and buffered radii ``big_r``: the paper's ``U . d < 0`` (``gate_width = 0``) or
+    its smooth version (``FlowGains.gate_width``), times the miss-distance gate
+    (``FlowGains.miss_gate``)."""
+    ud = _dot(u, d)
+    if gate_width <= 0.0:
+        w = (ud < 0.0).astype(float)
+    else:
+        c = ud / np.sqrt(np.maximum(uu * _dot(d, d), _TINY))
+        s = np.clip((gate_width - c) / (2.0 * gate_width), 0.0, 1.0)
+        w = s * s * (3.0 - 2.0 * s)
+    if miss_gate > 0.0:
+        rho = np.sqrt(np.maximum(_dot(d, d) - ud * ud / np.maximum(uu, _TINY), 0.0))
+        s = np.clip((miss_gate * big_r - rho) / ((miss_gate - 1.0) * big_r), 0.0, 1.0)
+        w *= s * s * (3.0 - 2.0 * s)
+    return w
+
+
+def _apply_chain(p, vinf, obstacles, cols, g, d, sensed, F, e, inside, relevant, order):
+    """Sequential superposition along ``order``: each relevant column, when its gates pass
+    with the chain's current freestream, replaces the velocity by its flow (blended by the
+    smooth gate's weight). Returns ``v`` (N, 3) and ``active`` (N, M'). Vectorised over
+    vehicles; the loop is over the ranks."""
+    n_veh, m_cols = order.shape
     n_rank = int(relevant.sum(axis=1).max())
     v = vinf.copy()
     active = np.zeros(order.shape, dtype=bool)
     if not n_rank:
         return v, active
-    sph = obstacles.is_sphere
+    m_obs = len(obstacles)
+    sph = np.ones(m_cols, dtype=bool)
+    sph[:m_obs] = obstacles.is_sphere
     use_rankine = g.ellipsoid_model == "rankine" and not bool(sph.all())
-    # Gather each vehicle's last n_rank obstacles, rank-major so rank slices are contiguous.
+    # Gather each vehicle's last n_rank columns, rank-major so rank slices are contiguous.
     rows = np.arange(n_veh)[None, :]
-    sel = order[:, m_obs - n_rank :].T  # (K, N)
+    sel = order[:, m_cols - n_rank :].T  # (K, N)
     F_s = F[rows, sel]  # (K, N, 3, 3): [j, i] = F[i, sel[j, i]]
     d_s = d[rows, sel]
-    vo_s = obstacles.velocity[sel]
+    vo_s = cols.velocity[sel]
     sensed_s = sensed[rows, sel]
     inside_s = inside[rows, sel]
+    relevant_s = relevant[rows, sel]
+    big_r_s = (cols.bound + cols.buffer)[sel]
     e_s = None if e is None else e[rows, sel]
     any_inside = inside_s.any(axis=1).tolist()
     ell_s = (~sph)[sel] if use_rankine else None
     act_s = np.zeros((n_rank, n_veh), dtype=bool)
     umin2 = g.min_freestream_mps**2
     vesc = g.min_escape_speed_mps
-    dot, matvec, less = _dot, _matvec, np.less
+    dot, matvec = _dot, _matvec
     for j in range(n_rank):
         vo = vo_s[j]
         u = v - vo
         uu = dot(u, u)
         act = act_s[j]
-        less(dot(u, d_s[j]), 0.0, out=act)  # r_col < 0: closing, with the chain's freestream
+        w = risk_gate(u, d_s[j], uu, g.gate_width, g.miss_gate, big_r_s[j])  # with the chain's U
         if umin2 > 0.0:
-            act &= uu >= umin2
-        act &= sensed_s[j]
+            w[uu < umin2] = 0.0
+        w[~(sensed_s[j] & relevant_s[j])] = 0.0
         if any_inside[j]:
-            act |= inside_s[j]
+            w[inside_s[j] & relevant_s[j]] = 1.0
+        np.greater(w, 0.0, out=act)
         vn = matvec(F_s[j], u)
         vn += vo
         if any_inside[j] and e_s is not None:
@@ -679,6 +820,10 @@ def _apply_chain(p, vinf, obstacles, g, d, sensed, F, e, inside, relevant, order
                     min_escape_speed=vesc,
                     escape_ramp=g.escape_ramp,
                 )
-        np.copyto(v, vn, where=act[:, None])
+        full = w >= 1.0
+        np.copyto(v, vn, where=full[:, None])
+        part = act & ~full
+        if part.any():
+            v[part] += w[part, None] * (vn[part] - v[part])
     active[rows, sel] = act_s
     return v, active

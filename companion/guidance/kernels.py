@@ -55,18 +55,23 @@ def sphere_chain(
     p: np.ndarray,  # (N, 3) vehicle positions
     vi: np.ndarray,  # (N, 3) vehicle velocities
     vinf: np.ndarray,  # (N, 3) freestreams
-    op: np.ndarray,  # (M, 3) obstacle centres
-    ov: np.ndarray,  # (M, 3) obstacle velocities
+    op: np.ndarray,  # (M, 3) centres of the chain's columns (flow.chain_columns)
+    ov: np.ndarray,  # (M, 3) their velocities
     bound: np.ndarray,  # (M,) physical radii
-    eps: float,
+    eps: np.ndarray,  # (M,) buffers
+    owner: np.ndarray,  # (M,) the vehicle a column is (-1: an obstacle)
     sensing_r: float,
     sensing_h: float,
     umin2: float,
     vesc: float,
     ramp: float,
+    gate_width: float,
+    miss_gate: float,
+    side_offset: float,
 ):
-    """Sphere-only :func:`flow.induced_velocity`: returns ``v (N,3), active (N,M), inside (N,M),
-    deflection (N,), order (N,M)`` (the force is ``k_h (v - v_i)``, left to the caller)."""
+    """Sphere-only :func:`flow.induced_velocity` over the chain's columns: returns ``v (N,3),
+    active (N,M), inside (N,M), deflection (N,), order (N,M)`` (the force is ``k_h (v - v_i)``,
+    left to the caller)."""
     n = p.shape[0]
     m = op.shape[0]
     v_out = vinf.copy()
@@ -78,8 +83,13 @@ def sphere_chain(
     sensed = np.zeros(m, dtype=np.bool_)
     d = np.empty((m, 3))
     r2 = np.empty(m)
+    df = np.empty(3)
     for i in range(n):
         _sphere_gates(p[i], op, bound, eps, sensing_r, sensing_h, d, r2, sensed, inside[i], key)
+        for j in range(m):
+            if owner[j] == i:  # a vehicle is not its own peer
+                key[j] = -np.inf
+                inside[i, j] = False
         _chain_order(key, op, order[i])
         vx = vinf[i, 0]
         vy = vinf[i, 1]
@@ -92,18 +102,35 @@ def sphere_chain(
             uy = vy - ov[j, 1]
             uz = vz - ov[j, 2]
             uu = ux * ux + uy * uy + uz * uz
-            act = (ux * d[j, 0] + uy * d[j, 1] + uz * d[j, 2]) < 0.0
-            if umin2 > 0.0:
-                act = act and uu >= umin2
-            act = (act and sensed[j]) or inside[i, j]
-            if not act:
+            big_r = bound[j] + eps[j]
+            w = _risk_gate(ux * d[j, 0] + uy * d[j, 1] + uz * d[j, 2], uu, r2[j], gate_width,
+                           miss_gate, big_r)  # fmt: skip
+            if umin2 > 0.0 and uu < umin2:
+                w = 0.0
+            if not sensed[j]:
+                w = 0.0
+            if inside[i, j]:
+                w = 1.0
+            if w <= 0.0:
                 continue
             active[i, j] = True
-            fx, fy, fz = _sphere_step(ux, uy, uz, uu, d[j], r2[j], bound[j] + eps, inside[i, j],
-                                      vesc, ramp)  # fmt: skip
-            vx = fx + ov[j, 0]
-            vy = fy + ov[j, 1]
-            vz = fz + ov[j, 2]
+            df[0] = d[j, 0]
+            df[1] = d[j, 1]
+            df[2] = d[j, 2]
+            rr = r2[j]
+            if side_offset > 0.0:
+                _side_shift(df, rr, vinf[i, 0] - ov[j, 0], vinf[i, 1] - ov[j, 1],
+                            vinf[i, 2] - ov[j, 2], big_r, side_offset)  # fmt: skip
+                rr = df[0] * df[0] + df[1] * df[1] + df[2] * df[2]
+            fx, fy, fz = _sphere_step(ux, uy, uz, uu, df, rr, big_r, inside[i, j], vesc, ramp)
+            if w >= 1.0:
+                vx = fx + ov[j, 0]
+                vy = fy + ov[j, 1]
+                vz = fz + ov[j, 2]
+            else:
+                vx += w * (fx + ov[j, 0] - vx)
+                vy += w * (fy + ov[j, 1] - vy)
+                vz += w * (fz + ov[j, 2] - vz)
         v_out[i, 0] = vx
         v_out[i, 1] = vy
         v_out[i, 2] = vz
@@ -112,6 +139,39 @@ def sphere_chain(
         ez = vz - vinf[i, 2]
         defl[i] = math.sqrt(ex * ex + ey * ey + ez * ez)
     return v_out, active, inside, defl, order
+
+
+@njit(inline="always")
+def _risk_gate(ud, uu, rr, gate_width, miss_gate, big_r):
+    """:func:`flow.risk_gate` of one pair from ``U . d``, ``|U|^2`` and ``|d|^2``."""
+    if gate_width <= 0.0:
+        w = 1.0 if ud < 0.0 else 0.0
+    else:
+        c = ud / math.sqrt(max(uu * rr, _TINY))
+        s = min(max((gate_width - c) / (2.0 * gate_width), 0.0), 1.0)
+        w = s * s * (3.0 - 2.0 * s)
+    if miss_gate > 0.0:
+        rho = math.sqrt(max(rr - ud * ud / max(uu, _TINY), 0.0))
+        s = min(max((miss_gate * big_r - rho) / ((miss_gate - 1.0) * big_r), 0.0), 1.0)
+        w *= s * s * (3.0 - 2.0 * s)
+    return w
+
+
+@njit(inline="always")
+def _side_shift(df, rr, u0x, u0y, u0z, big_r, side_offset):
+    """:func:`flow.side_shift` of one pair, added to the offset ``df`` in place."""
+    un = math.sqrt(max(u0x * u0x + u0y * u0y + u0z * u0z, _TINY))
+    hx = u0x / un
+    hy = u0y / un
+    hz = u0z / un
+    along = df[0] * hx + df[1] * hy + df[2] * hz
+    rho2 = rr - along * along
+    rho0 = side_offset * big_r
+    near = max(1.0 - rho2 / max(rho0 * rho0, _TINY), 0.0)
+    fade = min(max((math.sqrt(rr) - big_r) / max(rho0, _TINY), 0.0), 1.0)
+    k = rho0 * near * near * fade
+    df[0] += k * hy
+    df[1] -= k * hx
 
 
 @njit(inline="always")
@@ -131,7 +191,7 @@ def _sphere_gates(pi, op, bound, eps, sensing_r, sensing_h, d, r2, sensed, insid
         b = bound[j]
         s = (math.hypot(dx, dy) - b <= sensing_r) and (abs(dz) - b <= sensing_h)
         sensed[j] = s
-        big_r = b + eps
+        big_r = b + eps[j]
         ins = rr < big_r * big_r
         inside_i[j] = ins
         if s or ins:
@@ -330,6 +390,7 @@ def blend_tail(
     beta: float,
     gamma: float,
     damping: float,  # > 0
+    avoid_kd: float,  # 1/s, the extra velocity gain towards v_h while avoiding
 ):
     """The blended law after the flow field, :func:`law.formation_command` with
     ``blending="blend"`` and the dense damped VRB solve: activity, edge release, slot force,
@@ -359,9 +420,10 @@ def blend_tail(
         s = min(max((err - release_lo) / (release_hi - release_lo), 0.0), 1.0)
         rel[i] = max(a, prev_release[i] * math.exp(-dt * (1.0 - s) / release_decay_s))
         kpi = kp * (1.0 - a)
+        kdi = kd + a * avoid_kd
         for k in range(3):
             f_s[i, k] = mass[i] * (
-                a_d[i, k] + kpi * (r_d[i, k] - r[i, k]) + kd * (v_h[i, k] - v[i, k])
+                a_d[i, k] + kpi * (r_d[i, k] - r[i, k]) + kdi * (v_h[i, k] - v[i, k])
             )
         f_g[i, 2] = mass[i] * gravity
     w_edge = np.empty(m)
@@ -805,7 +867,10 @@ def law_step(
     op: np.ndarray,  # (M, 3) sphere centres
     ov: np.ndarray,  # (M, 3) their velocities
     bound: np.ndarray,  # (M,) their physical radii
-    flow: np.ndarray,  # (7,) k_h, eps, sensing r, sensing h, min |U|^2, escape speed, ramp
+    eps: np.ndarray,  # (M,) their buffers
+    owner: np.ndarray,  # (M,) the vehicle a column is (-1: an obstacle)
+    flow: np.ndarray,  # (9,) k_h, sensing r, sensing h, min |U|^2, escape speed, ramp,
+    # gate width, miss gate, side offset
     prev_activity: np.ndarray,  # the law's state, its graph and dt: as blend_tail's
     prev_release: np.ndarray,
     prev_integral: np.ndarray,
@@ -813,7 +878,8 @@ def law_step(
     lengths: np.ndarray,
     dt: float,
     gravity: float,
-    law: np.ndarray,  # (12,) blend_tail's gains but gravity: kp, kd, activity_scale .. damping
+    law: np.ndarray,  # (13,) blend_tail's gains but gravity: kp, kd, activity_scale .. avoid_kd
+    m_obs: int,  # the first m_obs columns are obstacles, the others peers
 ):
     """One tick of :func:`law.formation_command` (``"blend"``, spheres, the dense damped solve)
     in one call: :func:`slot_references`, :func:`sphere_chain` and :func:`blend_tail` in
@@ -822,13 +888,15 @@ def law_step(
     r_d, v_d, a_d = slot_references(slots, ref)
     vinf = v_d if reference_freestream else v
     v_h, active, inside, deflection, order = sphere_chain(
-        r, v, vinf, op, ov, bound, flow[1], flow[2], flow[3], flow[4], flow[5], flow[6]
+        r, v, vinf, op, ov, bound, eps, owner, flow[1], flow[2], flow[3], flow[4], flow[5],
+        flow[6], flow[7], flow[8],
     )
     f_h = flow[0] * (v_h - v)
     ok, f_cmd, f_s, f_g, f_c, c, c_dot, w_edge, integral, act, rel = blend_tail(
-        r, v, mass, r_d, a_d, vinf, v_h, f_h, deflection, inside, prev_activity, prev_release,
+        r, v, mass, r_d, a_d, vinf, v_h, f_h, deflection, inside[:, :m_obs], prev_activity,
+        prev_release,
         prev_integral, e, lengths, dt, law[0], law[1], gravity, law[2], law[3], law[4], law[5],
-        law[6], law[7], law[8], law[9], law[10], law[11],
+        law[6], law[7], law[8], law[9], law[10], law[11], law[12],
     )  # fmt: skip
     return (ok, r_d, v_d, a_d, v_h, f_h, active, inside, deflection, order,
             f_cmd, f_s, f_g, f_c, c, c_dot, w_edge, integral, act, rel)  # fmt: skip

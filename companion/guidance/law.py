@@ -26,7 +26,14 @@ import numpy as np
 
 from companion.guidance.avoidance import AVOIDANCE_LAWS, avoidance_field
 from companion.guidance.command import gravity_force, slot_force
-from companion.guidance.flow import FlowGains, FlowResult, ObstacleSet, induced_velocity
+from companion.guidance.flow import (
+    FlowGains,
+    FlowResult,
+    ObstacleSet,
+    chain_columns,
+    induced_velocity,
+    obstacle_columns,
+)
 from companion.guidance.kernels import blend_tail, law_step
 from companion.guidance.reference import FormationState, packed_reference, vehicle_references
 from companion.guidance.slots import assign_slots
@@ -71,6 +78,16 @@ class LawGains:
     edge_hold_fraction: float = 0.75  # a released edge is re-taken below this fraction of length
     release_slot_error_m: tuple[float, float] = (0.3, 1.0)  # edge release latched beyond 1.0 m
     release_decay_s: float = 1.0
+    # flowswarm's own law (FlowGains; 0 = the paper's Algorithm 1; PRESETS switches them)
+    gate_width: float = 0.0
+    miss_gate: float = 0.0
+    side_offset: float = 0.0
+    peer_radius_m: float = 0.0
+    peer_buffer_m: float = 0.5
+    # 1/s: with "blend", an avoiding vehicle (activity a) tracks the flow's velocity with
+    # kd + a avoid_kd instead of kd, so the flow is followed in time; the slot's dynamics, once
+    # the vehicle is handed back (a = 0), are the paper's
+    avoid_kd: float = 0.0
 
     def __post_init__(self) -> None:
         if self.freestream not in ("reference", "vehicle"):
@@ -86,6 +103,8 @@ class LawGains:
         lo, hi = self.release_slot_error_m
         if not 0.0 <= lo < hi:
             raise ValueError(f"release_slot_error_m must be 0 <= lo < hi, got {(lo, hi)}")
+        if not self.avoid_kd >= 0.0:
+            raise ValueError(f"avoid_kd must be >= 0, got {self.avoid_kd!r}")
 
     @functools.cached_property
     def flow_gains(self) -> FlowGains:
@@ -96,6 +115,11 @@ class LawGains:
             sensing_half_height_m=self.sensing_half_height_m,
             min_freestream_mps=self.min_freestream_mps,
             ellipsoid_model=self.ellipsoid_model,  # type: ignore[arg-type]
+            gate_width=self.gate_width,
+            miss_gate=self.miss_gate,
+            side_offset=self.side_offset,
+            peer_radius_m=self.peer_radius_m,
+            peer_buffer_m=self.peer_buffer_m,
         )
 
 
@@ -103,18 +127,50 @@ class LawGains:
     def _flow_params(self) -> np.ndarray:
         """The flow's gains as :func:`kernels.law_step` takes them."""
         g = self.flow_gains
-        return np.array([g.k_h, g.buffer_m, g.sensing_radius_m, g.sensing_half_height_m,
-                         g.min_freestream_mps**2, g.min_escape_speed_mps,
-                         g.escape_ramp])  # fmt: skip
+        return np.array([g.k_h, g.sensing_radius_m, g.sensing_half_height_m,
+                         g.min_freestream_mps**2, g.min_escape_speed_mps, g.escape_ramp,
+                         g.gate_width, g.miss_gate, g.side_offset])  # fmt: skip
 
     @functools.cached_property
     def _law_params(self) -> np.ndarray:
         """The blended law's gains in :func:`kernels.blend_tail`'s order, gravity left out
-        (kp, kd, then activity_scale .. damping)."""
+        (kp, kd, then activity_scale .. damping, avoid_kd)."""
         lo, hi = self.release_slot_error_m
         return np.array([self.kp, self.kd, self.activity_scale, self.activity_decay_s, lo, hi,
                          self.release_decay_s, self.edge_hold_fraction, self.alpha, self.beta,
-                         self.gamma, self.vrb_damping], dtype=float)  # fmt: skip
+                         self.gamma, self.vrb_damping, self.avoid_kd], dtype=float)  # fmt: skip
+
+
+#: flowswarm's own law (``guidance.preset: flowswarm``, the default of a scenario that names no
+#: preset): the flow field made to win (docs/results.md, section 2). Its options (FlowGains
+#: documents each): the smooth risk gate, the miss-distance gate, the side choice on the
+#: stagnation line, the peers as moving doublets (the contact distance of two 0.22 m vehicles,
+#: 0.44 m, plus a 0.3 m buffer); and the tail's gains that the campaign's tuning procedure
+#: chose for it (flowswarm_lab.tuning, on seeds disjoint from the reported ones): slot gains
+#: kp/kd, the hand-back time and the avoidance velocity gain.
+_FLOWSWARM: dict[str, float] = {
+    "gate_width": 0.3, "miss_gate": 1.5, "side_offset": 0.3, "peer_radius_m": 0.44,
+    "peer_buffer_m": 0.3, "kp": 2.0, "kd": 2.8, "activity_decay_s": 1.0, "avoid_kd": 2.0,
+}  # fmt: skip
+
+#: The law's presets: what each sets unless the scenario gives the value itself. ``paper`` is
+#: Algorithm 1 with the paper's flow, every value flowswarm's sets back at LawGains' defaults
+#: (section III's reproduction).
+PRESETS: dict[str, dict[str, float]] = {
+    "paper": {k: LawGains.__dataclass_fields__[k].default for k in _FLOWSWARM},
+    "flowswarm": _FLOWSWARM,
+}
+
+
+#: The preset of a scenario whose guidance section names none.
+DEFAULT_PRESET = "flowswarm"
+
+
+def preset_gains(preset: str, **values) -> LawGains:
+    """:class:`LawGains` of ``preset`` (:data:`PRESETS`), with ``values`` taking precedence."""
+    if preset not in PRESETS:
+        raise ValueError(f"unknown guidance preset {preset!r} (known: {', '.join(PRESETS)})")
+    return LawGains(**{**PRESETS[preset], **values})
 
 
 @dataclass(frozen=True)
@@ -353,7 +409,8 @@ def _numpy_tail(
         slot_error = np.linalg.norm(positions - r_d, axis=1)
         release = edge_release(act, prev.release, slot_error, gains, dt_s)
         kp = gains.kp * (1.0 - act)
-        f_s = slot_force(positions, velocities, r_d, flow.velocity, a_d, masses, kp, gains.kd)
+        kd = gains.kd + act * gains.avoid_kd
+        f_s = slot_force(positions, velocities, r_d, flow.velocity, a_d, masses, kp, kd)
     f_g = gravity_force(masses, gravity_mps2)
     if formation.edges.shape[0]:
         edge_w = (
@@ -436,17 +493,20 @@ def _compiled_law(
     if inputs is None:
         return None
     r, v, mass, activity, release, integral = inputs
+    cols = chain_columns(r, v, obstacles, gains.flow_gains)
+    kc = cols.owner.shape[0]
     res = law_step(
         _f64(formation.slots_local_m, (n, 3)), packed_reference(reference), r, v, mass,
-        gains.freestream == "reference", _f64(obstacles.position, (k, 3)),
-        _f64(obstacles.velocity, (k, 3)), _f64(obstacles.bounding_radius, (k,)),
+        gains.freestream == "reference", _f64(cols.position, (kc, 3)),
+        _f64(cols.velocity, (kc, 3)), _f64(cols.bound, (kc,)), cols.buffer, cols.owner,
         gains._flow_params, activity, release, integral, graph[0], graph[1], float(dt_s),
-        float(gravity_mps2), gains._law_params,
+        float(gravity_mps2), gains._law_params, k,
     )  # fmt: skip
     (ok, r_d, v_d, a_d, v_h, f_h, active, inside, deflection, order,
      f_cmd, f_s, f_g, f_c, c, c_dot, edge_w, integral, act, rel) = res  # fmt: skip
     if not ok:
         return None
+    active, inside, order = obstacle_columns(active, inside, order, k)
     flow = FlowResult(v_h, f_h, active, inside, deflection, order)
     return LawOutput(
         f_cmd, f_h, f_s, f_g, f_c, r_d, v_d, a_d, flow, c, c_dot, edge_w,
