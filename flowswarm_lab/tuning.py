@@ -9,8 +9,9 @@ grid point with the best score, compared in this order:
 
 1. the joint success rate (no collision, no vehicle contact, no stall, the formation back within
    10 % on every edge in time; :func:`flowswarm_lab.batch_flight.joint_success`), higher first;
-2. the 1st-percentile clearance, higher first;
-3. the median time to re-form, shorter first.
+2. the 1st-percentile clearance to the centimetre (the campaign table's resolution), higher first;
+3. the median time to re-form, shorter first;
+4. the earlier grid point.
 
 It prints the table and the ``tuned:`` section to paste into the campaign file, which the
 campaign then flies (:func:`flowswarm_lab.batch_flight.law_gains`). ENU, SI.
@@ -27,10 +28,11 @@ from flowswarm_lab.campaign import run_campaign
 from flowswarm_lab.encounters import load_campaign
 
 
-def _score(m: dict[str, Any]) -> tuple[float, float, float]:
+def score(m: dict[str, Any]) -> tuple[float, float, float]:
+    """A law's score at one grid point from its campaign summary (higher is better)."""
     reform = m["reform_time_median_s"]
     reform = reform if reform is not None and math.isfinite(reform) else math.inf
-    return (m["success_rate"], m["min_clearance_p1_m"], -reform)
+    return (m["success_rate"], round(m["min_clearance_p1_m"], 2), -reform)
 
 
 def tune(config: str, laws: list[str] | None = None, workers: int = 2) -> dict[str, Any]:
@@ -43,16 +45,15 @@ def tune(config: str, laws: list[str] | None = None, workers: int = 2) -> dict[s
     rows: list[tuple[str, dict[str, Any], dict[str, Any]]] = []
     best: dict[str, tuple[tuple[float, float, float], dict[str, Any]]] = {}
     for k, point in enumerate(grid):
-        run_laws = laws
         res = run_campaign(
             {**raw, "tuned": {law: point for law in (laws or _all_laws())}},
             n_encounters=int(tu.get("encounters", 200)),
             workers=workers,
-            laws=run_laws,
+            laws=laws,
         )
         for law, m in res["summary"]["subsets"]["all"].items():
             rows.append((law, point, m))
-            sc = _score(m)
+            sc = score(m)
             if law not in best or sc > best[law][0]:
                 best[law] = (sc, point)
         sys.stderr.write(f"tuning: grid point {k + 1}/{len(grid)} done\n")
@@ -76,8 +77,9 @@ def main(argv: list[str] | None = None) -> int:
     print("|---|---|---|---|---|")
     for law, point, m in out["rows"]:
         pt = ", ".join(f"{k} {v}" for k, v in point.items())
+        reform = m["reform_time_median_s"]
         print(f"| {law} | {pt} | {m['success_rate']:.3f} | {m['min_clearance_p1_m']:.2f} | "
-              f"{m['reform_time_median_s'] if m['reform_time_median_s'] is not None else '-'} |")
+              f"{'-' if reform is None else f'{reform:.2f}'} |")
     print("\ntuned:")
     for law, point in out["tuned"].items():
         print(f"  {law}: {{{', '.join(f'{k}: {v}' for k, v in point.items())}}}")

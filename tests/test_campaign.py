@@ -384,3 +384,15 @@ def test_the_quadcopter_model_flies_the_campaign(cfg, setup):
     assert all(r["collided"] for r in out["none"])
     assert not any(r["collided"] for r in out["flowswarm"])
     assert all(r["min_clearance_m"] > 0.3 for r in out["flowswarm"])
+
+
+def test_the_tuning_score_orders_success_then_clearance_to_the_centimetre_then_reform():
+    from flowswarm_lab.tuning import score
+
+    def m(success, p1, reform):
+        return {"success_rate": success, "min_clearance_p1_m": p1, "reform_time_median_s": reform}
+
+    assert score(m(1.0, 0.5, 9.0)) > score(m(0.99, 0.9, 1.0))
+    assert score(m(1.0, 0.834, 3.0)) < score(m(1.0, 0.826, 2.0))  # 0.83 both: reform decides
+    assert score(m(1.0, 0.84, 3.0)) > score(m(1.0, 0.83, 2.0))
+    assert score(m(1.0, 0.8, float("nan"))) < score(m(1.0, 0.8, 9.0))

@@ -58,7 +58,7 @@ metrics:
 # The tuning procedure (python -m flowswarm_lab.tuning, the same for every law): each law flies
 # every grid point of Algorithm 1's shared tail gains on `encounters` drawn from `seed` (not the
 # reported master seed) and keeps the point of best joint success, then 1st-percentile
-# clearance, then median re-form time. Point 1 is the scenario's own gains.
+# clearance (to the centimetre), then median re-form time. Point 1 is the scenario's own gains.
 tuning:
   seed: 777
   encounters: 200
@@ -69,8 +69,17 @@ tuning:
     - {kp: 1.0, kd: 2.0, activity_decay_s: 1.0, avoid_kd: 4.0}
     - {kp: 2.0, kd: 2.8, activity_decay_s: 1.0, avoid_kd: 2.0}
     - {kp: 2.0, kd: 2.8, activity_decay_s: 1.0, avoid_kd: 4.0}
-# What the tuning chose per law (its output, pasted; a law not listed flies the scenario's gains).
-tuned: {}
+# What the tuning chose per law (its output, pasted; a law not listed flies the scenario's
+# gains). Tuning set: 200 encounters of seed 777 plus the named cases, 2026-12-22, on the 2-core
+# AMD EPYC VM (15 min); its table is docs/tuning.md.
+tuned:
+  flowswarm: {kp: 2.0, kd: 2.8, activity_decay_s: 1.0, avoid_kd: 4.0}
+  flow: {kp: 2.0, kd: 2.8, activity_decay_s: 1.0, avoid_kd: 4.0}
+  flow_sphere: {kp: 2.0, kd: 2.8, activity_decay_s: 1.0, avoid_kd: 2.0}
+  none: {kp: 0.5, kd: 1.2, activity_decay_s: 2.0, avoid_kd: 0.0}
+  apf: {kp: 2.0, kd: 2.8, activity_decay_s: 1.0, avoid_kd: 4.0}
+  orca: {kp: 2.0, kd: 2.8, activity_decay_s: 1.0, avoid_kd: 4.0}
+  cbf: {kp: 2.0, kd: 2.8, activity_decay_s: 1.0, avoid_kd: 4.0}
 # Which encounter's trajectories to plot per law: "formation" (first formation encounter with at
 # least two obstacles), "single", or an encounter index.
 example: formation

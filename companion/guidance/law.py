@@ -150,7 +150,7 @@ class LawGains:
 #: kp/kd, the hand-back time and the avoidance velocity gain.
 _FLOWSWARM: dict[str, float] = {
     "gate_width": 0.3, "miss_gate": 1.5, "side_offset": 0.3, "peer_radius_m": 0.44,
-    "peer_buffer_m": 0.3, "kp": 2.0, "kd": 2.8, "activity_decay_s": 1.0, "avoid_kd": 2.0,
+    "peer_buffer_m": 0.3, "kp": 2.0, "kd": 2.8, "activity_decay_s": 1.0, "avoid_kd": 4.0,
 }  # fmt: skip
 
 #: The law's presets: what each sets unless the scenario gives the value itself. ``paper`` is
