@@ -47,8 +47,8 @@ test-fast: venv lint
 bench: venv
 	$(PY) -m flowswarm_lab.bench
 
-# docs/results.md and its figures: the paper's cases, the avoidance-law campaign, the benchmarks
-# (10-15 minutes on 2 cores).
+# docs/results.md and its figures: the paper's cases, the three avoidance-law campaigns, the
+# benchmarks (27 minutes on the 2-core AMD EPYC VM).
 report: venv
 	MPLBACKEND=Agg $(PY) -m flowswarm_lab.report --out docs
 

@@ -111,8 +111,9 @@ MODEL_NOTES = {
 
 #: Each law in words, as the report first names it.
 LAW_NAMES = {
-    "flowswarm": "flowswarm's own law: the flow field with a smooth risk gate, a side choice on"
-    " the stagnation line, the peers as moving doublets and an avoidance velocity gain",
+    "flowswarm": "flowswarm's own law: the flow field with a smooth risk gate, a miss-distance"
+    " gate, a side choice on the stagnation line, the peers as moving doublets and an avoidance"
+    " velocity gain",
     "flow": "the paper's hydrodynamic flow field (doublets, exact Lamb ellipsoids)",
     "flow_sphere": "the same flow field on the obstacles' bounding spheres",
     "none": "no avoidance (the baseline)",

@@ -795,13 +795,19 @@ def _apply_chain(p, vinf, obstacles, cols, g, d, sensed, F, e, inside, relevant,
         u = v - vo
         uu = dot(u, u)
         act = act_s[j]
-        w = risk_gate(u, d_s[j], uu, g.gate_width, g.miss_gate, big_r_s[j])  # with the chain's U
+        cand = sensed_s[j] & relevant_s[j]
         if umin2 > 0.0:
-            w[uu < umin2] = 0.0
-        w[~(sensed_s[j] & relevant_s[j])] = 0.0
-        if any_inside[j]:
-            w[inside_s[j] & relevant_s[j]] = 1.0
+            cand &= uu >= umin2
+        ins = inside_s[j] & relevant_s[j] if any_inside[j] else None
+        if not (cand.any() or (ins is not None and ins.any())):
+            continue  # (peers flying their slots, a rank nobody has: nothing changes)
+        w = risk_gate(u, d_s[j], uu, g.gate_width, g.miss_gate, big_r_s[j])  # with the chain's U
+        w[~cand] = 0.0
+        if ins is not None:
+            w[ins] = 1.0
         np.greater(w, 0.0, out=act)
+        if not act.any():
+            continue
         vn = matvec(F_s[j], u)
         vn += vo
         if any_inside[j] and e_s is not None:
