@@ -39,6 +39,8 @@ def crossing_ball(positions, speed=30.0, r_ball=0.5, dz=0.3, x0=-9.0, **extra):
                 }
             ],
             "sensing": {"kalman_filter": False},
+            # the paper's law: the contact times below assume how far it has given way by then
+            "guidance": {"preset": "paper"},
             **extra,
         }
     )
