@@ -24,7 +24,7 @@ from companion.config import (
     load_yaml,
 )
 from companion.guidance.command import CommandLimits
-from companion.guidance.law import DEFAULT_PRESET, PRESETS, LawGains, preset_gains
+from companion.guidance.law import DEFAULT_PRESET, LawGains, preset_gains
 from companion.guidance.setpoints import SetpointMapping
 from companion.obstacle_sources import SOURCES, AdsbConfig, RangeConfig
 
@@ -320,9 +320,6 @@ def _guidance(d: dict, vehicle: VehicleParams, where: str) -> LawGains:
     """The ``guidance`` section: the law's gains, the sensing cylinder from the vehicle."""
     gd = dict(d.get("guidance") or {})
     preset = str(gd.pop("preset", DEFAULT_PRESET))
-    if preset not in PRESETS:
-        known = ", ".join(PRESETS)
-        raise ConfigError(f"{where}: guidance.preset {preset!r} unknown (known: {known})")
     unknown = set(gd) - (set(LawGains.__dataclass_fields__) - _SENSING_GAINS)
     if unknown:
         raise ConfigError(f"{where}: unknown guidance keys {sorted(unknown)}")

@@ -476,6 +476,7 @@ def _encounter_metrics(
     min_clearance_time_s: float,
     collision_time_s: float,
 ) -> dict[str, Any]:
+    final = np.linalg.norm(pos[-1] - ref[-1], axis=1)  # each vehicle from its slot at the end
     res: dict[str, Any] = {
         "index": enc.index,
         "collided": bool(math.isfinite(collision_time_s)),
@@ -484,8 +485,8 @@ def _encounter_metrics(
         "min_clearance_time_s": min_clearance_time_s,
         "path_ratio": path_length_ratio(pos, ref),
         "rms_jerk_mps3": rms_jerk(acc, cfg.dt_s),
-        "final_slot_error_m": float(np.linalg.norm(pos[-1] - ref[-1], axis=1).mean()),
-        "stalled": bool(np.linalg.norm(pos[-1] - ref[-1], axis=1).max() > cfg.stall_slot_error_m),
+        "final_slot_error_m": float(final.mean()),
+        "stalled": bool(final.max() > cfg.stall_slot_error_m),
         "max_slot_error_m": float(np.linalg.norm(pos - ref, axis=2).max()),
     }
     if enc.kind == "formation":

@@ -29,15 +29,20 @@ def rms_jerk(accelerations: np.ndarray, dt_s: float) -> float:
     return float(np.sqrt(np.mean(np.einsum("tnk,tnk->tn", j, j)))) if j.size else 0.0
 
 
+def _edge_errors(positions: np.ndarray, edges: np.ndarray, lengths: np.ndarray) -> np.ndarray:
+    """(T, m) the rigid-graph distance errors ``d - L`` at each sample ((T, 0) without edges)."""
+    e = as_edge_array(edges)
+    if e.shape[0] == 0:
+        return np.zeros((positions.shape[0], 0))
+    return np.linalg.norm(positions[:, e[:, 0]] - positions[:, e[:, 1]], axis=-1) - lengths
+
+
 def formation_rms_series(
     positions: np.ndarray, edges: np.ndarray, lengths: np.ndarray
 ) -> np.ndarray:
     """(T,) RMS of the rigid-graph distance errors at each sample (zeros without edges)."""
-    e = as_edge_array(edges)
-    if e.shape[0] == 0:
-        return np.zeros(positions.shape[0])
-    dist = np.linalg.norm(positions[:, e[:, 0]] - positions[:, e[:, 1]], axis=-1)
-    return np.sqrt(np.mean((dist - lengths) ** 2, axis=1))
+    err = _edge_errors(positions, edges, lengths)
+    return np.sqrt(np.mean(err**2, axis=1)) if err.shape[1] else np.zeros(err.shape[0])
 
 
 def edge_error_fraction_series(
@@ -45,11 +50,8 @@ def edge_error_fraction_series(
 ) -> np.ndarray:
     """(T,) the largest relative distance error over the rigid-graph edges, ``max |d - L| / L``,
     at each sample (zeros without edges): the formation is "within 10 %" where it is <= 0.1."""
-    e = as_edge_array(edges)
-    if e.shape[0] == 0:
-        return np.zeros(positions.shape[0])
-    dist = np.linalg.norm(positions[:, e[:, 0]] - positions[:, e[:, 1]], axis=-1)
-    return np.max(np.abs(dist - lengths) / lengths, axis=1)
+    err = _edge_errors(positions, edges, lengths)
+    return np.max(np.abs(err) / lengths, axis=1) if err.shape[1] else np.zeros(err.shape[0])
 
 
 def min_separation(positions: np.ndarray) -> float:

@@ -24,6 +24,7 @@ import math
 import sys
 from typing import Any
 
+from flowswarm_lab.batch_flight import campaign_laws
 from flowswarm_lab.campaign import run_campaign
 from flowswarm_lab.encounters import load_campaign
 
@@ -41,12 +42,12 @@ def tune(config: str, laws: list[str] | None = None, workers: int = 2) -> dict[s
     cfg = load_campaign(config)
     tu = cfg.raw.get("tuning") or {}
     grid = [dict(p) for p in tu.get("grid") or [{}]]
-    raw = {**cfg.raw, "seed": int(tu.get("seed", cfg.seed + 1)), "tuned": {}}
+    raw = {**cfg.raw, "seed": int(tu.get("seed", cfg.seed + 1))}
     rows: list[tuple[str, dict[str, Any], dict[str, Any]]] = []
     best: dict[str, tuple[tuple[float, float, float], dict[str, Any]]] = {}
     for k, point in enumerate(grid):
         res = run_campaign(
-            {**raw, "tuned": {law: point for law in (laws or _all_laws())}},
+            {**raw, "tuned": {law: point for law in (laws or campaign_laws())}},
             n_encounters=int(tu.get("encounters", 200)),
             workers=workers,
             laws=laws,
@@ -58,12 +59,6 @@ def tune(config: str, laws: list[str] | None = None, workers: int = 2) -> dict[s
                 best[law] = (sc, point)
         sys.stderr.write(f"tuning: grid point {k + 1}/{len(grid)} done\n")
     return {"rows": rows, "tuned": {law: p for law, (_, p) in best.items()}}
-
-
-def _all_laws() -> tuple[str, ...]:
-    from flowswarm_lab.batch_flight import campaign_laws
-
-    return campaign_laws()
 
 
 def main(argv: list[str] | None = None) -> int:

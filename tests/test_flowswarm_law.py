@@ -117,9 +117,8 @@ def test_avoid_kd_tracks_the_flow_faster_while_avoiding() -> None:
         g = LawGains(avoid_kd=akd)
         out = formation_command(ref(0.0), pos, vel, np.ones(1), form, obs, g, 9.81, None, 0.02)
         f[akd] = (out.f_s, out.flow.velocity, out.state.activity)
-    assert f[2.0][2][0] == 1.0
-    kp_term = 0.0  # kp (1 - activity) = 0 at activity 1
-    np.testing.assert_allclose(f[2.0][0], (1.2 + 2.0) * f[2.0][1] + kp_term, atol=1e-12)
+    assert f[2.0][2][0] == 1.0  # (so kp (1 - activity) = 0: only the velocity term is left)
+    np.testing.assert_allclose(f[2.0][0], (1.2 + 2.0) * f[2.0][1], atol=1e-12)
     np.testing.assert_allclose(f[0.0][0], 1.2 * f[0.0][1], atol=1e-12)
     far = ObstacleSet.spheres([[90.0, 0.0, 0.0]], [[0.0, 0.0, 0.0]], 0.5)
     a = formation_command(ref(0.0), pos, vel, np.ones(1), form, far, LawGains(), 9.81)
@@ -134,7 +133,9 @@ def test_presets() -> None:
     fs = preset_gains("flowswarm")
     assert fs.gate_width > 0 and fs.side_offset > 0 and fs.peer_radius_m > 0 and fs.avoid_kd > 0
     assert preset_gains("flowswarm", side_offset=0.0).side_offset == 0.0
-    assert set(PRESETS["paper"]) <= set(PRESETS["flowswarm"])
+    for key in PRESETS["flowswarm"]:  # switching to the paper preset resets every option
+        assert getattr(preset_gains("paper"), key) == getattr(LawGains(), key)
+        assert getattr(fs, key) == PRESETS["flowswarm"][key]
     with pytest.raises(ValueError, match="unknown guidance preset"):
         preset_gains("fastest")
     for name in ("gate_width", "side_offset"):

@@ -567,7 +567,8 @@ def induced_velocity(
     vinf = vi if freestreams is None else np.asarray(freestreams, dtype=float).reshape(-1, 3)
     n_veh = p.shape[0]
     m_obs = len(obstacles)
-    if (m_obs == 0 and not (g.peer_radius_m > 0.0 and n_veh > 1)) or n_veh == 0:
+    cols = chain_columns(p, vi, obstacles, g)
+    if cols.owner.shape[0] == 0 or n_veh == 0:
         v = vinf.copy()
         return FlowResult(
             velocity=v,
@@ -578,7 +579,6 @@ def induced_velocity(
             order=np.broadcast_to(np.arange(m_obs), (n_veh, m_obs)).copy(),
         )
 
-    cols = chain_columns(p, vi, obstacles, g)
     if compiled and bool(obstacles.is_sphere.all()):
         v, active, inside, deflection, order = _compiled_spheres(p, vi, vinf, cols, g)
         active, inside, order = obstacle_columns(active, inside, order, m_obs)
