@@ -197,7 +197,7 @@ class Companion(SharedSensing):
         self.vp = sc.vehicle
         self.timeline = MissionTimeline.from_dict(sc.raw.get("mission"), sc.duration_s)
         self.trajectory = trajectory_from_dict(sc.trajectory)
-        self.membership = Membership(sc.slots_local_m)
+        self.membership = Membership(sc.slots_local_m, sc.slot_priority)
         self.tick_s = sc.setpoints.period_s
         #: the state goes out on every ``share_every``-th tick of the mission's grid, the same
         #: ticks on every companion (Zenoh batches what leaves at one instant)
@@ -246,6 +246,8 @@ class Companion(SharedSensing):
         self._applied = np.zeros(3)
         self._activity = 0.0
         self._members_logged: tuple[int, ...] | None = None
+        #: whether each peer heard was in the air in its last state (its slot is kept for it)
+        self._last_in_air: dict[int, bool] = {}
         self._hold_position: np.ndarray | None = None  # guidance off: where the vehicle holds
         # the law's force -> the setpoint, with position_velocity's reference state (reset
         # whenever the vehicle (re-)enters OFFBOARD/GUIDED or guidance skipped a tick)
@@ -633,7 +635,11 @@ class Companion(SharedSensing):
         STATUSTEXT say which slot this vehicle flies to."""
         heard = self.bus.takeoff_points()
         slot_of = self.slots.allocate(
-            heard, self.membership.slots, self.trajectory(0.0), self.timeline.takeoff_altitude_m
+            heard,
+            self.membership.slots,
+            self.trajectory(0.0),
+            self.timeline.takeoff_altitude_m,
+            self.membership.priority,
         )
         self.membership.assign(slot_of)
         own = [self.vid] if self.slots.point is not None else []
@@ -642,6 +648,24 @@ class Companion(SharedSensing):
         self.link.send_statustext(
             f"flowswarm: slot {slot_of[self.vid]} of {len(slot_of)}"
             f" ({len(points)} take-off points)",
+            6,
+        )
+
+    def _refill_slots(self, members: tuple[int, ...], tau: float) -> None:
+        """From the trajectory's start on, the slots re-allocated over the members whenever
+        they change (:func:`companion.mission.refill_allocation`): an absent vehicle last heard
+        in the air keeps its slot; an event and a STATUSTEXT say this vehicle's new slot."""
+        if self.bus is None or tau < self.timeline.trajectory_at_s:
+            return
+        kept = frozenset(v for v, air in self._last_in_air.items() if air and v not in members)
+        if not self.membership.refill(members, kept):
+            return
+        slot_of = self.membership.slot_of
+        self.event("slots_reallocated", slot_of=list(slot_of), members=list(members),
+                   kept=sorted(kept))  # fmt: skip
+        self.link.send_statustext(
+            f"flowswarm: slot {slot_of[self.vid]} of {len(slot_of)}"
+            f" ({len(members)} members, {len(kept)} kept)",
             6,
         )
 
@@ -728,6 +752,7 @@ class Companion(SharedSensing):
             if vid not in alive:
                 continue
             health = int(s.health)  # (plain int bits: an IntFlag's operators cost microseconds)
+            self._last_in_air[vid] = bool(health & _IN_AIR)
             if not health & _IN_AIR:
                 continue
             if health & _OUTSIDER:
@@ -795,6 +820,7 @@ class Companion(SharedSensing):
             self._allocate_slots()
         peers = self._peers()
         members = tuple(sorted({self.vid, *peers}))
+        self._refill_slots(members, tau)
         formation = self.membership.formation_for(members)
         if members != self._members_logged:
             self._members_logged = members

@@ -22,14 +22,20 @@ same answer without negotiation:
   its own (:class:`companion.wire.TakeoffPoint`, latched on the ground and repeated), to the
   formation's slots at the trajectory's start. Every companion computes it from the same
   inputs: the same bytes of every take-off point, the scenario's slots and trajectory, the same
-  elementwise arithmetic and a deterministic assignment; the vehicles whose point it did not
-  hear (absent ones) get the slots left over, in id order. Before that, vehicle ``k`` owns slot
+  elementwise arithmetic and a deterministic assignment. Before that, vehicle ``k`` owns slot
   ``k``.
-* The allocation is kept for the rest of the flight: when peers leave, the remaining vehicles
-  keep their slots and the rigid graph is rebuilt over the remaining slots in id order; a
-  returning peer, or one that joins late, takes the slot it was given at form-up (every vehicle
-  of the scenario has one). Re-allocating in the air would send vehicles across the formation
-  to trade slots.
+* From the trajectory's start on, the slots are re-allocated whenever the members change, by
+  :func:`refill_allocation`, a pure function of the form-up allocation, the member set and the set
+  of slots kept for absent vehicles: every companion that heard the same members flies the same
+  allocation, and the form-up one again once everybody is back. The members fill the slots in the
+  scenario's priority order (``formation.slot_priority``, default the slots' order: the leader
+  first), by the assignment from their form-up slots of least total squared distance (straight
+  moves that do not cross: a chain of neighbours each moving one slot up, rather than one vehicle
+  flying across the formation). A vehicle that may still be in its slot keeps it: one last heard
+  in the air (a silent peer under its autopilot's failsafe, one that yielded to the pilot or the
+  GCS and hovers there) is avoided, not replaced. A slot is given to another vehicle only when its
+  own was last heard on the ground, or never heard. Before the trajectory's start (take-off and
+  form-up, when vehicles join one by one) nothing is re-allocated: the vacant slots stay vacant.
 """
 
 from __future__ import annotations
@@ -43,7 +49,7 @@ import numpy as np
 from companion.config import ConfigError
 from companion.guidance.law import Formation, LawState
 from companion.guidance.reference import FormationState, Trajectory
-from companion.guidance.slots import assign_slots_world
+from companion.guidance.slots import assign_slots, assign_slots_world
 
 
 class Phase(Enum):
@@ -127,6 +133,7 @@ def takeoff_allocation(
     slots_local_m: np.ndarray,
     reference: FormationState,
     lift_m: float,
+    priority: tuple[int, ...] | None = None,
 ) -> tuple[int, ...]:
     """The slot of each vehicle ``0..K-1`` (K slots), allocated from take-off points.
 
@@ -134,64 +141,117 @@ def takeoff_allocation(
     take-off altitude: where the vehicle starts to form up from) and the vehicles are assigned
     optimally to the slots placed at ``reference`` (the formation at the trajectory's start), as
     :meth:`Formation.allocate` does in a batch run, with the elementwise placement of
-    :func:`assign_slots_world` (bit-reproducible). The vehicles without a point get the slots
-    left over, both in ascending order."""
+    :func:`assign_slots_world` (bit-reproducible). The vehicles with a point fill the slots in
+    ``priority`` order (default: the slots' order), the first ``len(points)`` of them; the
+    vehicles without a point get the slots left over, both in ascending order."""
     slots = np.asarray(slots_local_m, dtype=float)
     k = slots.shape[0]
     if any(not 0 <= vid < k for vid in points):
         raise ValueError(f"take-off points of vehicles {sorted(points)} outside 0..{k - 1}")
-    slot_of = dict.fromkeys(range(k), -1)
-    if points:
-        ids = sorted(points)
+    ids = sorted(points)
+    open_ = list(range(k) if priority is None else priority)[: len(ids)]
+    slot_of: dict[int, int] = {}
+    if ids:
         pos = np.array([points[vid] for vid in ids], dtype=float) + np.array([0.0, 0.0, lift_m])
-        taken = assign_slots_world(pos, slots, reference.position, reference.rotation)
-        slot_of.update(zip(ids, (int(x) for x in taken), strict=True))
+        taken = assign_slots_world(pos, slots[open_], reference.position, reference.rotation)
+        slot_of.update((vid, open_[int(j)]) for vid, j in zip(ids, taken, strict=True))
+    return _with_leftovers(slot_of, k)
+
+
+def refill_allocation(
+    formup: tuple[int, ...],
+    members: tuple[int, ...],
+    kept: frozenset[int],
+    slots_local_m: np.ndarray,
+    priority: tuple[int, ...],
+) -> tuple[int, ...]:
+    """The slot of each vehicle ``0..K-1`` when only ``members`` fly in the formation.
+
+    ``formup``: the form-up allocation (vehicle id -> slot); ``kept``: absent vehicles whose
+    form-up slot nobody else takes (they may still be there); ``priority``: the order in which
+    slots are filled. The members take the first ``len(members)`` slots of ``priority`` that are
+    not kept, assigned optimally from their form-up slots in the formation frame
+    (:func:`assign_slots`, total squared distance: paths that do not cross); the kept keep
+    theirs; the other absent vehicles get the slots left over in ascending order. With every
+    vehicle a member it is ``formup`` itself."""
+    slots = np.asarray(slots_local_m, dtype=float)
+    k = len(formup)
+    if set(members) & set(kept) or not set(members) | set(kept) <= set(range(k)):
+        raise ValueError(f"members {members} and kept {sorted(kept)} must be disjoint ids < {k}")
+    held = {formup[v] for v in kept}
+    open_ = [s for s in priority if s not in held][: len(members)]
+    ids = sorted(members)
+    taken = assign_slots(slots[[formup[v] for v in ids]], slots[open_], squared=True)
+    slot_of = {v: formup[v] for v in kept}
+    slot_of.update((v, open_[int(j)]) for v, j in zip(ids, taken, strict=True))
+    return _with_leftovers(slot_of, k)
+
+
+def _with_leftovers(slot_of: dict[int, int], k: int) -> tuple[int, ...]:
+    """``slot_of`` for every id ``0..K-1``: the ids without a slot get the unused slots, both
+    in ascending order."""
     free = iter(sorted(set(range(k)) - set(slot_of.values())))
-    return tuple(s if s >= 0 else next(free) for _, s in sorted(slot_of.items()))
+    return tuple(slot_of[v] if v in slot_of else next(free) for v in range(k))
 
 
 class Membership:
     """The formation over whichever vehicles are present, decided from ids alone.
 
     ``slots_local_m`` (K, 3) are the scenario's slots; vehicle id ``k`` owns slot ``k`` until
-    :meth:`assign` gives the slots out (:func:`takeoff_allocation`). :meth:`formation_for`
-    returns the :class:`Formation` of a member set (cached) and the law state to use with it
-    (reset when the member set or the slots change: the edges change with them).
+    :meth:`assign` gives the slots out (:func:`takeoff_allocation`, the form-up allocation) and
+    :meth:`refill` re-allocates them over the members (:func:`refill_allocation`).
+    :meth:`formation_for` returns the :class:`Formation` of a member set (cached) and the law
+    state to use with it (reset when the member set or their slots change: the edges change
+    with them).
     """
 
-    def __init__(self, slots_local_m: np.ndarray):
+    #: formations kept for member sets seen before (a few: a peer that comes and goes)
+    CACHE_SIZE = 64
+
+    def __init__(self, slots_local_m: np.ndarray, priority: tuple[int, ...] | None = None):
         self.slots = np.asarray(slots_local_m, dtype=float)
+        k = self.slots.shape[0]
+        self.priority = tuple(range(k)) if priority is None else tuple(priority)
         self._cache: dict[tuple[int, ...], Formation] = {}
-        self._members: tuple[int, ...] = ()
+        self._key: tuple = ()
         self._state: LawState | None = None
         self.changes = 0
-        #: the slot of each vehicle id (a permutation of the slots' indices)
-        self.slot_of: tuple[int, ...] = tuple(range(self.slots.shape[0]))
+        #: the form-up allocation, and the slot of each vehicle id now (permutations of 0..K-1)
+        self.formup: tuple[int, ...] = tuple(range(k))
+        self.slot_of: tuple[int, ...] = self.formup
 
     @property
     def members(self) -> tuple[int, ...]:
-        return self._members
+        return self._key[0] if self._key else ()
 
     def assign(self, slot_of: tuple[int, ...]) -> None:
-        """Give vehicle ``i`` slot ``slot_of[i]`` (a permutation of ``0..K-1``)."""
+        """The form-up allocation: vehicle ``i`` takes slot ``slot_of[i]`` (a permutation of
+        ``0..K-1``)."""
         if sorted(slot_of) != list(range(self.slots.shape[0])):
             raise ValueError(f"{slot_of} is not a permutation of the {len(self.slots)} slots")
-        if tuple(slot_of) != self.slot_of:
-            self.slot_of = tuple(int(s) for s in slot_of)
-            self._cache.clear()
-            self._members = ()  # the next formation_for starts a new law state
+        self.formup = self.slot_of = tuple(int(s) for s in slot_of)
+
+    def refill(self, members: tuple[int, ...], kept: frozenset[int]) -> bool:
+        """Re-allocate the slots over ``members`` (``kept``: absent vehicles whose slots stay
+        theirs); whether the allocation changed."""
+        new = refill_allocation(self.formup, members, kept, self.slots, self.priority)
+        changed, self.slot_of = new != self.slot_of, new
+        return changed
 
     def formation_for(self, ids: tuple[int, ...] | list[int]) -> Formation:
-        key = tuple(sorted(int(i) for i in ids))
-        if any(i < 0 or i >= self.slots.shape[0] for i in key):
-            raise ValueError(f"vehicle ids {key} outside 0..{self.slots.shape[0] - 1}")
-        if key not in self._cache:
-            self._cache[key] = Formation.from_slots(self.slots[[self.slot_of[i] for i in key]])
-        if key != self._members:
-            self._members = key
+        members = tuple(sorted(int(i) for i in ids))
+        if any(i < 0 or i >= self.slots.shape[0] for i in members):
+            raise ValueError(f"vehicle ids {members} outside 0..{self.slots.shape[0] - 1}")
+        taken = tuple(self.slot_of[i] for i in members)
+        if taken not in self._cache:
+            if len(self._cache) >= self.CACHE_SIZE:
+                self._cache.clear()
+            self._cache[taken] = Formation.from_slots(self.slots[list(taken)])
+        if (members, taken) != self._key:
+            self._key = (members, taken)
             self._state = None
             self.changes += 1
-        return self._cache[key]
+        return self._cache[taken]
 
     @property
     def law_state(self) -> LawState | None:

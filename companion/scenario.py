@@ -127,6 +127,9 @@ class Scenario:
     dt_s: float
     slots_local_m: np.ndarray  # (N, 3) formation-frame slots, centroid at 0 (N = 1: [[0,0,0]])
     formation_shape: str | None
+    #: the slots in the order they are filled when vehicles are missing (formation.slot_priority,
+    #: default the slots' own order): :func:`companion.mission.refill_allocation`
+    slot_priority: tuple[int, ...]
     initial_positions_m: np.ndarray  # (N, 3)
     trajectory: dict[str, Any]
     guidance: LawGains  # the scenario's gains, sensing cylinder from the vehicle file
@@ -285,6 +288,7 @@ def scenario_from_dict(d: dict[str, Any], path: Path | None = None) -> Scenario:
         dt_s=float(d.get("dt_s", 0.01)),
         slots_local_m=slots,
         formation_shape=fd.get("shape"),
+        slot_priority=_slot_priority(fd, slots.shape[0], where),
         initial_positions_m=_initial_positions(vd, slots, trajectory, where),
         trajectory=trajectory,
         guidance=_guidance(d, vehicle, where),
@@ -314,6 +318,17 @@ def _slots(fd: dict, vd: dict, where: str) -> np.ndarray:
             f"{where}: vehicles.count = {vd['count']} but the formation has {slots.shape[0]} slots"
         )
     return slots
+
+
+def _slot_priority(fd: dict, k: int, where: str) -> tuple[int, ...]:
+    """``formation.slot_priority``: every slot index once, the first filled first."""
+    priority = tuple(int(s) for s in fd.get("slot_priority", range(k)))
+    if sorted(priority) != list(range(k)):
+        raise ConfigError(
+            f"{where}: formation.slot_priority must list each of the {k} slots once, "
+            f"got {list(priority)}"
+        )
+    return priority
 
 
 def _guidance(d: dict, vehicle: VehicleParams, where: str) -> LawGains:

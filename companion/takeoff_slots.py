@@ -76,6 +76,7 @@ class TakeoffSlots:
         slots_local_m: np.ndarray,
         reference: FormationState,
         lift_m: float,
+        priority: tuple[int, ...] | None = None,
     ) -> tuple[int, ...]:
         """Allocate the slots from the peers' take-off points and the own (when latched), keep
         and save the result. Points of ids beyond the slots are left out (no such vehicle)."""
@@ -83,6 +84,6 @@ class TakeoffSlots:
         points = {vid: np.array(p.position_enu_m) for vid, p in peers.items() if vid < k}
         if self.point is not None:
             points[self.vehicle_id] = np.array(self.point.position_enu_m)
-        self.slot_of = takeoff_allocation(points, slots_local_m, reference, lift_m)
+        self.slot_of = takeoff_allocation(points, slots_local_m, reference, lift_m, priority)
         self._save()
         return self.slot_of

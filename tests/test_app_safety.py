@@ -16,6 +16,7 @@ from scripted_autopilot import ScriptedAutopilot
 from companion import frames, wire
 from companion.app import Companion, CompanionConfig
 from companion.authority import Authority
+from companion.mission import refill_allocation
 from companion.scenario import load_scenario, scenario_from_dict
 from companion.shared_sensing import HOLD_BRAKE_MPS2, braking
 
@@ -37,12 +38,14 @@ class Rig:
         safety=None,
         sensing=None,
         epoch_after_boot_s=EPOCH_AFTER_BOOT_S,
+        base="single_figure_eight",
+        bus=None,
         **cfg,
     ):
         self.ap = ScriptedAutopilot(flavour, system_id=1, seed=cfg.pop("seed", 0))
         self.ap.drop_in = cfg.pop("drop_in", 0.0)
         self.ap.drop_out = cfg.pop("drop_out", 0.0)
-        base = load_scenario("single_figure_eight")
+        base = load_scenario(base)
         raw = dict(base.raw, mission=mission or MISSION, safety=safety or {})
         if sensing is not None:
             raw["sensing"] = sensing
@@ -60,7 +63,7 @@ class Rig:
                 vehicle_id=0,
                 fc=self.ap.connection,
                 epoch_s=self.epoch,
-                bus=None,
+                bus=bus,
                 out_dir=tmp_path,
                 clock=self.ap.clock,
                 **cfg,
@@ -449,3 +452,101 @@ def test_ten_thousand_anonymous_detections_in_one_tick_are_bounded(rig):
     assert len(tracker) <= tracker.config.max_anonymous_tracks
     assert tracker.rejected["overflow"] + tracker.rejected["track_limit"] > 0
     assert len(r.ap.setpoints) > n_sp and r.comp.authority.guiding  # still flying
+
+
+class FakeSwarm:
+    """The swarm as vehicle 0's bus hears it (in place of :class:`companion.bus.SwarmBus`):
+    the peers the test puts in ``air`` (alive, in the air, at their slots around the formation
+    reference) or ``ground`` (alive, landed), stamped now; a peer in neither is silent."""
+
+    def __init__(self, cfg, vehicle_id, *, clock, **_):
+        self.clock = clock
+        self.air: set[int] = set()
+        self.ground: set[int] = set()
+        self.where = None  # vid -> position now (set by the test)
+        self.rejected, self.received, self.detections_cpu_s = {}, {}, 0.0
+
+    def subscribe_states(self, *a, **k) -> None: ...
+    def subscribe_liveliness(self, *a, **k) -> None: ...
+    def subscribe_takeoffs(self, *a, **k) -> None: ...
+    def subscribe_detections(self, *a, **k) -> None: ...
+    def declare_alive(self, *a, **k) -> None: ...
+    def publish_state_values(self, **k) -> None: ...
+    def publish_takeoff(self, point) -> None: ...
+    def publish_detections(self, batch, perception=False) -> None: ...
+    def close(self) -> None: ...
+
+    def poll(self) -> int:
+        return 0
+
+    def takeoff_points(self) -> dict:
+        return {}
+
+    def alive_peers(self) -> set[int]:
+        return self.air | self.ground
+
+    def peers_snapshot(self) -> dict[int, wire.VehicleState]:
+        now, air = self.clock(), int(wire.Health.IN_AIR | wire.Health.POSITION_OK)
+        return {
+            v: wire.VehicleState(v, 1, now, tuple(self.where(v)), (0.0, 0.0, 0.0),
+                                 health=air if v in self.air else 0)  # fmt: skip
+            for v in self.air | self.ground
+        }
+
+
+def test_slots_are_refilled_over_the_members_and_kept_for_a_vehicle_maybe_still_there(
+    rig, monkeypatch
+):
+    """Slots re-allocated in the air (companion.mission.refill_allocation): from the
+    trajectory's start, when members leave or come back; a vehicle last heard in the air keeps
+    its slot, one heard on the ground gives it up."""
+    import companion.app
+    from companion.bus import BusConfig
+    from companion.guidance.reference import vehicle_references
+    from companion.mission import formation_reference
+
+    monkeypatch.setattr(companion.app, "SwarmBus", FakeSwarm)
+    # (obstacles from ADS-B: a source that is no sensor the swarm must hear a heartbeat of)
+    adsb = {"noise_std_m": 0.05, "rate_hz": 20.0, "kalman_filter": True, "sources": ["adsb"]}
+    r = rig("px4", base="paper_delta_obstacles", bus=BusConfig(swarm="t"), sensing=adsb)
+    comp, swarm = r.comp, r.comp.bus
+
+    def where(v: int) -> np.ndarray:
+        ref = formation_reference(comp.trajectory, comp.timeline, comp.tau())
+        return vehicle_references(ref, comp.sc.slots_local_m)[0][comp.membership.formup[v]]
+
+    swarm.where, swarm.air = where, set(range(1, 8))
+    formup = tuple(range(8))  # (only its own take-off point heard: it leads, the rest in order)
+    # given the delta forming up: vehicle 2 lands, and nothing is re-allocated before the
+    # trajectory (vehicles join one by one then)
+    r.fly_to(MISSION["offboard_at_s"] + 1.0)
+    assert comp.membership.formup == formup
+    swarm.air.discard(2), swarm.ground.add(2)
+    r.fly_to(MISSION["trajectory_at_s"] - 0.5)
+    assert comp.membership.slot_of == formup and not r.events("slots_reallocated")
+    # when the trajectory starts: the slots over the seven, vehicle 2's taken up by a chain
+    r.fly_to(MISSION["trajectory_at_s"] + 0.5)
+    [ev] = r.events("slots_reallocated")
+    want = refill_allocation(formup, (0, 1, 3, 4, 5, 6, 7), frozenset(), comp.sc.slots_local_m,
+                             comp.sc.slot_priority)  # fmt: skip
+    assert tuple(ev["slot_of"]) == want == comp.membership.slot_of and ev["kept"] == []
+    assert sorted(want[v] for v in ev["members"]) == list(range(7))
+    assert any("flowswarm: slot 0 of 8 (7 members, 0 kept)" in t for t in r.ap.statustexts)
+    # when vehicle 1 goes silent (last heard in the air: it may hover in its slot): it keeps
+    # its slot, nobody moves
+    swarm.air.discard(1)
+    r.fly(1.0)
+    assert len(r.events("slots_reallocated")) == 1 and comp.membership.slot_of == want
+    assert r.events("formation")[-1]["members"] == [0, 3, 4, 5, 6, 7]
+    # when it is heard again, on the ground: its slot is filled
+    swarm.ground.add(1)
+    r.fly(1.0)
+    ev = r.events("slots_reallocated")[-1]
+    assert ev["members"] == [0, 3, 4, 5, 6, 7] and ev["kept"] == []
+    assert sorted(ev["slot_of"][v] for v in ev["members"]) == [0, 1, 2, 3, 4, 5]
+    # then both back in the air: the form-up slots again
+    swarm.air |= {1, 2}
+    swarm.ground.clear()
+    r.fly(1.0)
+    assert r.events("slots_reallocated")[-1]["slot_of"] == list(formup)
+    assert comp.membership.slot_of == formup

@@ -9,7 +9,14 @@ from companion import wire
 from companion.config import ConfigError
 from companion.guidance.law import Formation
 from companion.guidance.reference import trajectory_from_dict
-from companion.mission import Membership, MissionTimeline, formation_reference, takeoff_allocation
+from companion.guidance.slots import assign_slots_world
+from companion.mission import (
+    Membership,
+    MissionTimeline,
+    formation_reference,
+    refill_allocation,
+    takeoff_allocation,
+)
 from companion.scenario import load_formation, load_scenario
 
 
@@ -131,18 +138,88 @@ def test_takeoff_allocation_is_the_batch_allocation_of_the_lifted_points():
     assert takeoff_allocation(shuffled, sc.slots_local_m, ref0, 2.5) == slot_of
 
 
-def test_vehicles_whose_points_were_not_heard_get_the_slots_left_over_in_id_order():
+def test_the_vehicles_heard_fill_the_first_slots_the_others_get_those_left_over():
     sc, ref0, ground = _formup()
     heard = {k: p for k, p in ground.items() if k not in (2, 5)}
     slot_of = takeoff_allocation(heard, sc.slots_local_m, ref0, 2.5)
+    # the six heard take the six first slots (the priority order: the leader first), as the
+    # optimal assignment of their lifted points to those slots
     lifted = np.array([heard[k] for k in sorted(heard)]) + [0.0, 0.0, 2.5]
-    batch = Formation.allocate(sc.slots_local_m, lifted, ref0).slots_local_m
-    np.testing.assert_array_equal(sc.slots_local_m[[slot_of[k] for k in sorted(heard)]], batch)
-    left = sorted(set(range(8)) - {slot_of[k] for k in heard})
-    assert [slot_of[2], slot_of[5]] == left
+    want = assign_slots_world(lifted, sc.slots_local_m[:6], ref0.position, ref0.rotation)
+    assert [slot_of[k] for k in sorted(heard)] == want.tolist()
+    assert [slot_of[2], slot_of[5]] == [6, 7]
+    # another priority order: the six heard fill its first six
+    order = (7, 6, 5, 4, 3, 2, 1, 0)
+    other = takeoff_allocation(heard, sc.slots_local_m, ref0, 2.5, order)
+    assert {other[k] for k in heard} == set(order[:6])
     assert takeoff_allocation({}, sc.slots_local_m, ref0, 2.5) == tuple(range(8))
     with pytest.raises(ValueError):
         takeoff_allocation({8: np.zeros(3)}, sc.slots_local_m, ref0, 2.5)
+
+
+DELTA_ORDER = tuple(range(8))
+
+
+def test_with_everybody_back_the_refill_is_the_form_up_allocation():
+    slots = load_formation("delta8")
+    formup = (3, 0, 7, 1, 6, 2, 5, 4)
+    assert refill_allocation(formup, tuple(range(8)), frozenset(), slots, DELTA_ORDER) == formup
+
+
+def test_a_vehicle_that_landed_is_replaced_one_last_heard_in_the_air_is_not():
+    slots = load_formation("delta8")
+    formup = tuple(range(8))
+    others = (1, 2, 3, 4, 5, 6, 7)
+    # given the leader (slot 0) landed: somebody flies to the leader's slot
+    landed = refill_allocation(formup, others, frozenset(), slots, DELTA_ORDER)
+    assert sorted(landed[v] for v in others) == list(range(7))  # the first seven slots
+    assert landed[0] == 7  # (the absent one holds what is left)
+    # ... by a chain of neighbours along an edge, each one slot up (2.7 m), not the wing tip
+    # flying 8.1 m across the formation (the least total squared distance)
+    moves = [np.linalg.norm(slots[landed[v]] - slots[v]) for v in others if landed[v] != v]
+    assert len(moves) == 3 and max(moves) < 2.8, moves
+    # given it was last heard in the air (its companion went silent; the vehicle may still
+    # hover there): its slot is kept, nobody moves
+    kept = refill_allocation(formup, others, frozenset({0}), slots, DELTA_ORDER)
+    assert kept == formup
+
+
+def test_every_companion_refills_alike_whatever_order_it_saw_the_members_in():
+    slots = load_formation("delta8")
+    formup = (5, 2, 0, 7, 1, 4, 6, 3)
+    rng = np.random.default_rng(3)
+    for _ in range(50):
+        n = int(rng.integers(1, 8))
+        members = tuple(int(v) for v in rng.permutation(8)[:n])
+        rest = [v for v in range(8) if v not in members]
+        kept = frozenset(v for v in rest if rng.random() < 0.5)
+        a = refill_allocation(formup, members, kept, slots, DELTA_ORDER)
+        b = refill_allocation(formup, tuple(reversed(members)), kept, slots, DELTA_ORDER)
+        assert a == b and sorted(a) == list(range(8))
+        assert all(a[v] == formup[v] for v in kept)
+        # the members fill the first slots of the priority order that are not kept
+        held = {formup[v] for v in kept}
+        want = [s for s in DELTA_ORDER if s not in held][: len(members)]
+        assert sorted(a[v] for v in members) == sorted(want)
+    with pytest.raises(ValueError):
+        refill_allocation(formup, (0, 1), frozenset({1}), slots, DELTA_ORDER)
+
+
+def test_membership_refills_and_gives_the_form_up_slots_back():
+    slots = load_formation("delta8")
+    m = Membership(slots, priority=DELTA_ORDER)
+    m.assign((1, 0, 2, 3, 4, 5, 6, 7))
+    full = m.formation_for(range(8))
+    # vehicle 1 (slot 0, the leader) landed: the seven re-allocated over the first seven slots
+    assert m.refill((0, 2, 3, 4, 5, 6, 7), frozenset())
+    seven = m.formation_for((0, 2, 3, 4, 5, 6, 7))
+    np.testing.assert_allclose(np.sort(seven.slots_local_m, axis=0),
+                               np.sort(slots[:7], axis=0))  # fmt: skip
+    assert m.law_state is None and not m.refill((0, 2, 3, 4, 5, 6, 7), frozenset())
+    # back: the form-up slots, the same formation as before
+    assert m.refill(tuple(range(8)), frozenset())
+    assert m.slot_of == m.formup == (1, 0, 2, 3, 4, 5, 6, 7)
+    np.testing.assert_array_equal(m.formation_for(range(8)).edges, full.edges)
 
 
 def test_membership_flies_the_assigned_slots_and_restarts_the_law_state():

@@ -131,3 +131,13 @@ def test_demo_writes_figures_and_results(tmp_path: Path, capsys):
         assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     out = capsys.readouterr().out
     assert "point_mass_doublet" in out and "min clearance" in out
+
+
+def test_the_slot_priority_is_the_slots_order_or_a_permutation_of_them():
+    raw = load_scenario("delta_formup").raw
+    assert load_scenario("delta_formup").slot_priority == tuple(range(8))
+    order = [4, 0, 1, 2, 3, 5, 6, 7]
+    sc = scenario_from_dict(dict(raw, formation={"shape": "delta8", "slot_priority": order}))
+    assert sc.slot_priority == tuple(order)
+    with pytest.raises(ConfigError, match="slot_priority"):
+        scenario_from_dict(dict(raw, formation={"shape": "delta8", "slot_priority": [0, 1]}))

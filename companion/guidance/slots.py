@@ -60,12 +60,16 @@ def distance_matrix(points_a: ArrayLike, points_b: ArrayLike) -> FloatArray:
     return np.sqrt(dx * dx + dy * dy + dz * dz)
 
 
-def assign_slots(positions: ArrayLike, slots: ArrayLike) -> IntArray:
+def assign_slots(positions: ArrayLike, slots: ArrayLike, squared: bool = False) -> IntArray:
     """Exact minimum-total-distance slot allocation (eq. total_min_slot_allocation).
 
     Args:
         positions: (N, 3) vehicle positions, m, in the same frame as ``slots``.
         slots: (K, 3) slot positions, m, K >= N.
+        squared: minimise the total *squared* distance instead (the re-allocation in the air:
+            vehicles flying straight from the old slots to the new ones at speeds that bring
+            them there together never cross each other's paths, Turpin et al.'s CAPT; a
+            chain of short moves along the formation's edge wins over one move across it).
 
     Returns:
         (N,) ``intp``: vehicle ``i`` takes slot ``result[i]``; all distinct, in ``[0, K)``.
@@ -86,7 +90,8 @@ def assign_slots(positions: ArrayLike, slots: ArrayLike) -> IntArray:
         raise ValueError("positions and slots must be finite")
     if n == 0:
         return np.zeros(0, dtype=np.intp)
-    rows, cols = linear_sum_assignment(distance_matrix(p, s))
+    cost = distance_matrix(p, s)
+    rows, cols = linear_sum_assignment(cost * cost if squared else cost)
     result = np.empty(n, dtype=np.intp)
     result[rows] = cols
     _canonicalise(p, result)
