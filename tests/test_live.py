@@ -260,16 +260,24 @@ def surface_clearance(out: Path) -> np.ndarray:
 KILL_SPEED = LIVE_SPEED * 8 / 5
 
 
-def test_the_delta_forms_up_live_from_scrambled_takeoff_points(tmp_path):
-    """Slots live: the eight vehicles of delta_formup take off from the scenario's scrambled
-    points (the simulator puts them on the ground there), every companion allocates the same
-    slots from the take-off points it heard, those a batch run starting from them allocates
-    (not vehicle k in slot k), and the delta forms without a contact."""
-    mission = {"takeoff_at_s": 1.0, "offboard_at_s": 5.0, "trajectory_at_s": 24.0}
-    # the scenario's trajectory 12 m lower (a shorter climb); it hovers for 35 s anyway
-    hold = yaml.safe_load((CONFIG_DIR / "delta_formup.yaml").read_text())["trajectory"]
-    hold["waypoints_m"] = [[0.0, 0.0, 8.0], [0.0, 15.0, 8.0]]
-    path = scenario(tmp_path, "delta_formup", mission=mission, duration_s=2.0, trajectory=hold)
+#: Table 3 with the delta scrambled on the ground below its start (delta_formup's random
+#: points, seed 7, about the trajectory's start).
+SCRAMBLED = {"count": 8, "random_start": {"seed": 7, "centre_m": [14.0, 3.0, 20.0],
+                                          "half_extent_m": [8.0, 8.0, 2.0]}}  # fmt: skip
+
+
+def test_the_delta_forms_up_from_scrambled_points_then_flies_table_3_as_the_batch_run(tmp_path):
+    """Slots live and batch equals live, in flowswarm's law (the shipped default). The eight
+    vehicles of Table 3 take off from scrambled points (the simulator puts them on the ground
+    there); every companion allocates the same slots from the take-off points it heard, those a
+    batch run starting from them allocates (not vehicle k in slot k); the delta forms without a
+    contact and flies Table 3's encounter. Each vehicle's clearance and separation then agree
+    with those of its slot in the batch run of the same file (quadcopters under the same flight
+    stack, no sockets), which starts formed at the trajectory's start."""
+    mission = {"takeoff_at_s": 1.0, "offboard_at_s": 5.0, "trajectory_at_s": 20.0}
+    law = {"preset": "flowswarm"}
+    path = scenario(tmp_path, "paper_delta_obstacles", mission=mission, duration_s=BATCH_TWIN_S,
+                    vehicles=SCRAMBLED, guidance=law)  # fmt: skip
     out = tmp_path / "run"
     res, launch = fly(path, out)
     sc = launch.sc
@@ -280,18 +288,62 @@ def test_the_delta_forms_up_live_from_scrambled_takeoff_points(tmp_path):
     for k in range(8):
         [ev] = [e for e in events(out, k) if e["event"] == "slots"]
         assert tuple(ev["slot_of"]) == want and ev["from_takeoff_points"] == list(range(8)), k
+        assert not [e for e in events(out, k) if e["event"] == "slots_reallocated"], k
     assert res["slots_agree"] and tuple(res["slot_of"]) == want
+    assert res["mission_completed"], res
     assert res["collisions"] == 0, res["collision_events"]
     # formed: every companion's own view of the rigid graph in the last second of form-up
-    # (measured on the 2-core VM at speed 0.6: 0.0001 m in every view; the simulator's truth
-    # 0.003 m, formed about 10 s after OFFBOARD; the allocation flies 58 m in all, slot k for
-    # vehicle k would fly 75 m)
+    # (measured on the 2-core VM at speed 0.6, two runs: 0.0005 m in every view)
     for k in range(8):
         rec = read_ticks(out / f"vehicle_{k}")
         end = (rec["tau"] > mission["trajectory_at_s"] - 1.0) & (
             rec["tau"] < mission["trajectory_at_s"]
         )
         assert end.any() and rec["formation_rms"][end].max() < 0.1, k
+    _every_vehicle_flies_as_its_slot_in_the_batch_run(path, out, want, mission["trajectory_at_s"])
+
+
+#: The trajectory phase of the batch-twin flight: both obstacles met and passed (in the batch
+#: run every vehicle's smallest clearance and separation come by 16.3 s).
+BATCH_TWIN_S = 20.0
+#: How far each vehicle's clearance and separation in the live flight may be from its slot's in
+#: the batch run. Measured on the 2-core AMD EPYC VM at speed 0.6, two runs: clearance within
+#: 0.019-0.033 m for every vehicle (the batch run: 0.90-3.53 m), separation within 0.014-0.015 m
+#: (1.11-2.62 m); the live loop adds MAVLink and Zenoh latency, telemetry up to a tick old and
+#: other sensing-noise draws.
+BATCH_TWIN_TOL_M = 0.15
+
+
+def _every_vehicle_flies_as_its_slot_in_the_batch_run(path, out, slot_of, trajectory_at_s):
+    from companion.scenario import load_scenario, scenario_from_dict
+    from sim_bridge.batch import run_batch
+
+    raw = load_scenario(path).raw
+    formed = scenario_from_dict(dict(raw, vehicles={"count": 8, "start": "formed"}), path=path)
+    batch = run_batch(formed, "quadcopter")  # vehicle j in slot j
+    radii = np.array([o.semi_axes_m[0] for o in formed.obstacles])
+    b_clear, b_sep = per_vehicle_margins(batch.position_m, batch.obstacle_position_m, radii)
+    z = np.load(out / "sim_run.npz")
+    tau = z["t_s"] - (z["obstacle_t0_s"] - trajectory_at_s)
+    fly = (tau >= trajectory_at_s) & (tau < trajectory_at_s + BATCH_TWIN_S)
+    clear, sep = per_vehicle_margins(
+        z["position_enu_m"][fly], z["obstacle_position_enu_m"][fly], z["obstacle_semi_axes_m"][:, 0]
+    )
+    slot = list(slot_of)
+    d_clear, d_sep = clear - b_clear[slot], sep - b_sep[slot]
+    assert np.abs(d_clear).max() < BATCH_TWIN_TOL_M, (clear, b_clear[slot])
+    assert np.abs(d_sep).max() < BATCH_TWIN_TOL_M, (sep, b_sep[slot])
+
+
+def per_vehicle_margins(pos, obstacles, radii) -> tuple[np.ndarray, np.ndarray]:
+    """Each vehicle's smallest clearance to an obstacle's surface and smallest distance to
+    another vehicle (N,), m, over the samples: ``pos`` (T, N, 3), ``obstacles`` (T, M, 3)
+    spheres of ``radii`` (M,)."""
+    d = np.linalg.norm(pos[:, :, None, :] - obstacles[:, None, :, :], axis=-1) - radii
+    gap = np.linalg.norm(pos[:, :, None, :] - pos[:, None, :, :], axis=-1)
+    n = pos.shape[1]
+    gap[:, np.arange(n), np.arange(n)] = np.inf
+    return d.min(axis=(0, 2)), gap.min(axis=(0, 2))
 
 
 def test_kill_one_companion_then_restart_it(tmp_path):
