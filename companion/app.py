@@ -64,7 +64,7 @@ from companion.mavconst import (
     mode_name,
 )
 from companion.mission import Membership, MissionTimeline, Phase, formation_reference
-from companion.records import TickRecorder
+from companion.records import SampledCpu, TickRecorder
 from companion.scenario import Scenario
 from companion.shared_sensing import DETECTION_QUEUE, SharedSensing
 from companion.takeoff_slots import TAKEOFF_REPEAT_S, TakeoffSlots
@@ -233,7 +233,7 @@ class Companion(SharedSensing):
         self._last_peers: dict[int, wire.VehicleState] = {}
         self._tracker_updates = 0
         self._near_sensors: frozenset[int] = frozenset()  # peers whose detections are decoded
-        self._sensing_cpu_s = 0.0  # fusing detections into the tracker (thread CPU time)
+        self._sensing_cpu = SampledCpu()  # fusing detections into the tracker (CPU time)
         self._lock = threading.Lock()
         self._stop = threading.Event()
         self._seq = 0
@@ -542,7 +542,9 @@ class Companion(SharedSensing):
             tracker_rejected=self.tracker.rejected,
             # detections: decoding the batches (bus) and fusing them into the tracker
             sensing_cpu_s=round(
-                self._sensing_cpu_s + (0.0 if self.bus is None else self.bus.detections_cpu_s), 3
+                self._sensing_cpu.seconds
+                + (0.0 if self.bus is None else self.bus.detections_cpu_s),
+                3,
             ),
             tracker_updates=self._tracker_updates,
             sources=list(self.sc.sensing.sources),
@@ -832,9 +834,8 @@ class Companion(SharedSensing):
         pos, vel = self._flown_forward(rows, now)
         positions = dict(zip(members, pos, strict=True))
         self._note_near_sensors(st.position_m, positions)
-        t_sense = time.thread_time()
-        self._drain_detections(positions)
-        self._sensing_cpu_s += time.thread_time() - t_sense
+        with self._sensing_cpu:
+            self._drain_detections(positions)
         ref = formation_reference(self.trajectory, self.timeline, tau)
         masses = self._masses.get(len(members))
         if masses is None:  # (the same array every tick: nothing writes to it)

@@ -36,6 +36,7 @@ from typing import Any
 import zenoh
 
 from companion import wire
+from companion.records import SampledCpu
 from companion.wire import DetectionBatch, VehicleState, WireError
 
 __all__ = [
@@ -355,8 +356,8 @@ class SwarmBus:
             "takeoff": 0,
         }
         self._takeoffs: dict[int, wire.TakeoffPoint] = {}
-        #: CPU time (s, this thread's) spent taking detection batches: parse, check, callback.
-        self.detections_cpu_s = 0.0
+        #: CPU time (s, estimated) spent taking detection batches: parse, check, callback
+        self._detections_cpu = SampledCpu()
         self._publishers: dict[str, zenoh.Publisher] = {}
         self._subscribers: list[Any] = []  # kept referenced: undeclared when collected
         self._tokens: dict[int, zenoh.LivelinessToken] = {}
@@ -400,6 +401,12 @@ class SwarmBus:
             raise RuntimeError("SwarmBus is closed")
 
     # ------------------------------------------------------------------ counters
+    @property
+    def detections_cpu_s(self) -> float:
+        """CPU time (s, estimated from a sample: :class:`companion.records.SampledCpu`) spent
+        taking detection batches: parse, check, callback."""
+        return self._detections_cpu.seconds
+
     @property
     def rejected(self) -> dict[str, int]:
         """Dropped incoming messages by reason (a copy; keys: :data:`BUS_REJECT_REASONS`)."""
@@ -641,13 +648,12 @@ class SwarmBus:
             parse = wire.parse_detections_key
 
         def on_sample(sample: zenoh.Sample) -> None:
-            t0 = time.thread_time()
-            try:
-                self._on_detections(sample, callback, wanted, check_time, parse, empty_wanted)
-            except Exception:
-                self._reject("callback_error", "detections handler")
-                log.exception("bus detections handler")
-            self.detections_cpu_s += time.thread_time() - t0
+            with self._detections_cpu:
+                try:
+                    self._on_detections(sample, callback, wanted, check_time, parse, empty_wanted)
+                except Exception:
+                    self._reject("callback_error", "detections handler")
+                    log.exception("bus detections handler")
 
         origin = zenoh.Locality.ANY if include_local else zenoh.Locality.REMOTE
         self._declare(key, on_sample, origin)

@@ -219,6 +219,7 @@ class Membership:
         #: the form-up allocation, and the slot of each vehicle id now (permutations of 0..K-1)
         self.formup: tuple[int, ...] = tuple(range(k))
         self.slot_of: tuple[int, ...] = self.formup
+        self._refilled: tuple | None = None  # the last refill's question
 
     @property
     def members(self) -> tuple[int, ...]:
@@ -234,6 +235,10 @@ class Membership:
     def refill(self, members: tuple[int, ...], kept: frozenset[int]) -> bool:
         """Re-allocate the slots over ``members`` (``kept``: absent vehicles whose slots stay
         theirs); whether the allocation changed."""
+        key = (tuple(members), kept, self.formup)
+        if key == self._refilled:
+            return False  # (the same question: the same answer, and no tick pays for it)
+        self._refilled = key
         new = refill_allocation(self.formup, members, kept, self.slots, self.priority)
         changed, self.slot_of = new != self.slot_of, new
         return changed

@@ -7,6 +7,8 @@
   chunk; a SIGKILL loses at most the last ``chunk_s``; a restarted process goes on numbering
   after the chunks already there, so nothing is overwritten.
 - :func:`read_ticks`: the chunks of a vehicle joined column by column, in order.
+- :class:`SampledCpu`: the thread CPU time a section of code costs, estimated from a random
+  sample of its runs.
 """
 
 from __future__ import annotations
@@ -14,13 +16,38 @@ from __future__ import annotations
 import collections
 import io
 import os
+import random
 import re
+import time
 from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
 
 CHUNK_S = 10.0
+
+
+class SampledCpu:
+    """The thread CPU time (s) spent in a section that runs often (``with meter: ...``): each
+    run is timed with probability ``1 / every`` and counted ``every`` times, an unbiased
+    estimate that costs little. ``time.thread_time`` is a system call (2 us hot on the 2-core
+    VM, far more after a sleep), too dear to pay twice per tick and per detection batch; the
+    sample is random, not every n-th run, so a periodic workload (eight sensors in turn) is not
+    aliased. ``seconds`` is the estimate so far."""
+
+    def __init__(self, every: int = 16, seed: int = 0) -> None:
+        self.every = int(every)
+        self.seconds = 0.0
+        self._draw = random.Random(seed).random
+        self._t0: float | None = None
+
+    def __enter__(self) -> SampledCpu:
+        self._t0 = time.thread_time() if self._draw() * self.every < 1.0 else None
+        return self
+
+    def __exit__(self, *exc) -> None:
+        if self._t0 is not None:
+            self.seconds += (time.thread_time() - self._t0) * self.every
 
 
 def write_atomic(path: Path, data: str | bytes) -> None:

@@ -30,6 +30,7 @@ from zenoh_helpers import (
 from companion import bus as bus_mod
 from companion import wire
 from companion.bus import BusConfig, SwarmBus
+from companion.records import SampledCpu
 from companion.wire import DetectionBatch, Health, Mode, VehicleState, WireError
 
 SWARM = "test"
@@ -313,6 +314,7 @@ def test_unwanted_sensors_are_skipped_before_decoding(bus_factory):
     payload is not even a valid batch), then only 1's batches arrive, 2's are counted as
     skipped, none as rejected, and the decoding CPU is accounted."""
     vehicle = bus_factory.bus(1)
+    vehicle._detections_cpu = SampledCpu(every=1)  # (every batch timed: a few batches here)
     sim = bus_factory.bus(None, connect=[vehicle.endpoint])
     got: list[DetectionBatch] = []
     vehicle.subscribe_detections(got.append, wanted=lambda vid: vid == 1)

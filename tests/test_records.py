@@ -3,7 +3,9 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 
+from companion import records
 from companion.records import TickRecorder, read_ticks, write_atomic
 
 
@@ -65,3 +67,23 @@ def test_a_new_run_clears_the_previous_runs_records_and_nothing_else(tmp_path):
     rec.flush()
     clear_run(tmp_path)
     assert [p.name for p in tmp_path.iterdir()] == ["mine.txt"]
+
+
+def test_sampled_cpu_counts_a_random_sixteenth_of_the_runs_sixteen_times(monkeypatch):
+    # given a section that costs exactly 1 ms of thread CPU time per run (a scripted clock)
+    clock = iter(x * 1e-3 for x in range(10**6))
+    monkeypatch.setattr(records.time, "thread_time", lambda: next(clock))
+    meter = records.SampledCpu(every=16, seed=3)
+    for _ in range(8000):
+        with meter:
+            pass
+    # then the estimate is the 8 s it cost, within the sampling error (500 runs timed)
+    assert 8.0 * 0.85 < meter.seconds < 8.0 * 1.15
+    # and the clock was read for about one run in sixteen only
+    assert next(clock) < 2 * 8000 / 16 * 1.2
+    # and a meter that times every run is exact
+    every = records.SampledCpu(every=1)
+    for _ in range(10):
+        with every:
+            pass
+    assert every.seconds == pytest.approx(10 * 1e-3)

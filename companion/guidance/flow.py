@@ -246,6 +246,9 @@ def sphere_operator(
 # ------------------------------------------------------------------------------------------------
 
 
+_EMPTY_SET: ObstacleSet | None = None  # (ObstacleSet.empty)
+
+
 @dataclass(frozen=True, eq=False)
 class ObstacleSet:
     """M obstacles as arrays (inertial frame, SI). Spheres and ellipsoids may be mixed.
@@ -362,14 +365,18 @@ class ObstacleSet:
 
     @classmethod
     def empty(cls) -> ObstacleSet:
-        """No obstacles (M = 0)."""
-        return cls(
-            position=np.zeros((0, 3)),
-            velocity=np.zeros((0, 3)),
-            semi_axes=np.zeros((0, 3)),
-            rotation=np.zeros((0, 3, 3)),
-            is_sphere=np.zeros(0, dtype=bool),
-        )
+        """No obstacles (M = 0): one instance, built once (it has no element to change; a
+        companion asks for it on every tick without obstacles)."""
+        global _EMPTY_SET
+        if _EMPTY_SET is None:
+            _EMPTY_SET = cls(
+                position=np.zeros((0, 3)),
+                velocity=np.zeros((0, 3)),
+                semi_axes=np.zeros((0, 3)),
+                rotation=np.zeros((0, 3, 3)),
+                is_sphere=np.zeros(0, dtype=bool),
+            )
+        return _EMPTY_SET
 
     @classmethod
     def concat(cls, *sets: ObstacleSet) -> ObstacleSet:
