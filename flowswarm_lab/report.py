@@ -210,7 +210,38 @@ def campaign_section(
                                      workers, seed if first is None else None)  # fmt: skip
         parts.append(text)
         first = first or result
+    parts.append(WHY_LOSSES)
     return "\n".join(parts), first
+
+
+#: Why flowswarm's law loses where the generated verdicts say it does: the mechanisms, with the
+#: measurements behind them (the tuning set of configs/campaign.yaml, 200 encounters of seed 777,
+#: flowswarm alone with one value changed; 2-core AMD EPYC VM).
+WHY_LOSSES = """### Why flowswarm loses where it loses
+
+* **Clearance.** The flow's body is the obstacle plus the 1 m buffer, and a vehicle that followed
+  its streamline exactly would keep the whole buffer. What the 1st percentile loses (0.26 m of it
+  on point masses, 0.74 m behind the quadcopter's position loop) is tracking lag: near the body
+  the streamlines turn at up to 1.5 |U|, and a vehicle limited in acceleration, tracking the
+  flow's velocity through a finite gain, cuts inside them, most with fast obstacles met late.
+  ORCA plans over a 3 s horizon and gives way before the buffer is reached. More buffer buys
+  clearance with the formation: on the tuning set a 1.4 m buffer gives a p1 clearance of 1.14 m
+  instead of 0.83 m and a median re-form of 3.26 s instead of 2.57 s.
+* **Re-forming.** The doublet bends the streamlines well before and after the body and deflects
+  every vehicle whose relative path comes within 1.5 R of its centre (the miss gate), so vehicles
+  leave their slots earlier, go further and come back later than under ORCA, which changes a
+  velocity only as much as its horizon needs. The hand-back time is most of the rest: the tuning
+  grid offers 1 and 2 s and every law takes 1 s; on the tuning set 0.5 s re-forms flowswarm in
+  a median 1.91 s and 0.25 s in 1.53 s at the same clearance. The rivals fly the same tail, so a
+  finer grid would shorten theirs too; it is not in this report's tuning.
+* **Compute.** In the campaign's batches flowswarm's chain runs in numpy over every pair of
+  vehicles (peers are doublets: quadratic in the batch's vehicles) and over ellipsoids; a
+  companion's tick past a handful of spheres runs in the compiled kernel.
+* **The quadcopter collision.** Four obstacles, two of them at 2.4-2.7 m/s, reach one vehicle
+  within a second: the chain applies them one after another (nearest last), and the vehicle,
+  already lagging behind its position loop, is 0.12 m inside an obstacle. The paper's flow field
+  and the sphere-only variant hit it too.
+"""
 
 
 def _one_campaign(out: Path, name: str, what: str, n_encounters: int | None, workers: int,
