@@ -232,8 +232,9 @@ WHY_LOSSES = """### Why flowswarm loses where it loses
   leave their slots earlier, go further and come back later than under ORCA, which changes a
   velocity only as much as its horizon needs. The hand-back time is most of the rest: the tuning
   grid offers 1 and 2 s and every law takes 1 s; on the tuning set 0.5 s re-forms flowswarm in
-  a median 1.91 s and 0.25 s in 1.53 s at the same clearance. The rivals fly the same tail, so a
-  finer grid would shorten theirs too; it is not in this report's tuning.
+  a median 1.91 s and 0.25 s in 1.53 s at the same clearance. The rivals fly the same tail and
+  gain as much (ORCA: 1.37 s at 1 s, 0.91 s at 0.5 s, 0.69 s at 0.25 s), so a finer grid would
+  not change the verdict; it is not in this report's tuning.
 * **Compute.** In the campaign's batches flowswarm's chain runs in numpy over every pair of
   vehicles (peers are doublets: quadratic in the batch's vehicles) and over ellipsoids; a
   companion's tick past a handful of spheres runs in the compiled kernel.
