@@ -11,6 +11,7 @@ simulator's sensors (peer mode, explicit endpoints, no multicast).
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import math
 import os
@@ -31,12 +32,13 @@ from companion.guidance.setpoints import SETPOINT_MODES
 from companion.mavsign import read_key
 from companion.mission import MissionTimeline
 from companion.records import read_ticks, write_atomic
-from companion.scenario import Scenario, load_scenario, with_sources
+from companion.scenario import Scenario, load_scenario, scenario_from_dict, with_sources
 from flowswarm_lab.metrics import (
     REFORM_THRESHOLD_M,
     encounter_reach_m,
     encounter_window,
     formation_windows,
+    vehicle_margins,
 )
 from flowswarm_lab.ports import free_tcp_port, free_udp_block
 
@@ -501,12 +503,24 @@ class Launch:
         self.stop()
 
     # --- results -------------------------------------------------------------------------------
-    def results(self) -> dict:
-        return evaluate_run(self.sc, self.out, self.epoch or 0.0, self.timeline)
+    def results(self, twin: bool = False) -> dict:
+        """The run's results (:func:`evaluate_run`); ``twin``: with its batch twin's."""
+        modes = set(self.setpoint_modes.values())
+        mode = modes.pop() if len(modes) == 1 and len(self.setpoint_modes) == self.n else None
+        return evaluate_run(self.sc, self.out, self.epoch or 0.0, self.timeline,
+                            twin_mode=mode if twin else False)  # fmt: skip
 
 
-def evaluate_run(sc: Scenario, out: Path, epoch: float, timeline: MissionTimeline) -> dict:
-    """Read the simulator's ground truth and the companions' records; compute the results."""
+def evaluate_run(
+    sc: Scenario,
+    out: Path,
+    epoch: float,
+    timeline: MissionTimeline,
+    twin_mode: str | None | bool = False,
+) -> dict:
+    """Read the simulator's ground truth and the companions' records; compute the results;
+    unless ``twin_mode`` is False, beside the batch run of the same file (:func:`batch_twin`,
+    in that setpoint mode; None: the scenario's)."""
     run = np.load(out / "sim_run.npz")
     tau = _mission_time(run, epoch)
     pos = run["position_enu_m"]
@@ -539,8 +553,57 @@ def evaluate_run(sc: Scenario, out: Path, epoch: float, timeline: MissionTimelin
         **_companion_timing(out, n),
         "encounter_s": [enc0, enc1],
     }
+    if twin_mode is not False:
+        results["batch_twin"] = batch_twin(sc, clearance[traj], pos[traj], slot_of, twin_mode)
     _figures(sc, out, tau, pos, run, clearance, separation, edges, lengths, dist, rms)
     return results
+
+
+def batch_twin(sc: Scenario, clearance: np.ndarray, pos: np.ndarray, slot_of, mode: str | None
+               ) -> dict:  # fmt: skip
+    """The live flight's trajectory phase (``clearance`` (T, N, M), ``pos`` (T, N, 3)) beside
+    its batch twin: the batch run of the same scenario file (quadcopters under the same flight
+    stack, the same law and sensing noise model, no sockets or processes), started formed at
+    the trajectory's start with vehicle k in slot ``slot_of[k]``, in setpoint mode ``mode``
+    (None: the scenario's). Each obstacle's smallest clearance, each vehicle's smallest
+    clearance and separation, live and in its slot in the batch run, and the largest
+    differences (m). Where the live vehicles took their
+    obstacles from ADS-B or a range sensor, or flew mixed setpoint modes, the twin still flies
+    the scenario's sensing and one mode: the differences then include that."""
+    from sim_bridge.batch import run_batch
+
+    n = pos.shape[1]
+    formed = scenario_from_dict(dict(sc.raw, vehicles={"count": n, "start": "formed"}),
+                                path=sc.path)  # fmt: skip
+    if mode is not None:
+        setpoints = dataclasses.replace(formed.setpoints, mode=mode)
+        formed = dataclasses.replace(formed, setpoints=setpoints)
+    rec = run_batch(formed, "quadcopter")  # vehicle j in slot j
+    slot = list(slot_of)
+    b_clear, b_sep = (x[slot] for x in vehicle_margins(rec.clearance_m, rec.position_m))
+    clear, sep = vehicle_margins(clearance, pos)
+
+    def listed(x: np.ndarray) -> list:
+        return [round(float(v), 3) if np.isfinite(v) else None for v in x]
+
+    def largest(a: np.ndarray, b: np.ndarray) -> float | None:
+        d = np.abs(a - b)[np.isfinite(a) & np.isfinite(b)]
+        return round(float(d.max()), 3) if d.size else None
+
+    per_obstacle = clearance.min(axis=(0, 1)) if clearance.size else np.zeros(0)
+    b_obstacle = rec.min_clearance_m
+    return {
+        "setpoint_mode": formed.setpoints.mode,
+        "obstacle_clearance_live_m": listed(per_obstacle),
+        "obstacle_clearance_batch_m": listed(b_obstacle),
+        "obstacle_clearance_max_diff_m": largest(per_obstacle, b_obstacle),
+        "clearance_live_m": listed(clear),
+        "clearance_batch_m": listed(b_clear),
+        "separation_live_m": listed(sep),
+        "separation_batch_m": listed(b_sep),
+        "clearance_max_diff_m": largest(clear, b_clear),
+        "separation_max_diff_m": largest(sep, b_sep),
+    }
 
 
 def _mission_time(run, epoch: float) -> np.ndarray:
@@ -762,6 +825,7 @@ def print_results(r: dict, out=sys.stdout) -> None:
             f"{r.get('peer_latency_p50_ms')} / {r.get('peer_latency_p99_ms')}",
         ),
         ("setpoint stream rate achieved (Hz of mission time)", r["setpoint_rate_hz"]),
+        *_twin_rows(r.get("batch_twin")),
         ("all companions' CPU (% of one core)", r["companions_cpu_pct_of_one_core"]),
         (
             "shared sensing, per companion (% of one core)",
@@ -776,6 +840,17 @@ def print_results(r: dict, out=sys.stdout) -> None:
     w = max(len(k) for k, _ in rows) + 2
     for k, v in rows:
         print(f"  {k:<{w}}{'-' if v is None else v}", file=out)
+
+
+def _twin_rows(twin: dict | None) -> list[tuple[str, object]]:
+    """The batch twin's rows of the results table (none without it)."""
+    if twin is None:
+        return []
+    sep = twin["separation_max_diff_m"]
+    return [(
+        "batch run of the same file: each vehicle within (m), clearance / separation",
+        f"{twin['clearance_max_diff_m']} / {'-' if sep is None else sep}",
+    )]  # fmt: skip
 
 
 def up(args: argparse.Namespace) -> int:
@@ -825,7 +900,7 @@ def up(args: argparse.Namespace) -> int:
     finally:
         launch.stop()
     try:
-        r = launch.results()
+        r = launch.results(twin=True)
     except FileNotFoundError as exc:
         print(f"no results: {exc}", file=sys.stderr)
         return 2

@@ -16,6 +16,19 @@ REFORM_THRESHOLD_M = 0.15
 AFTER_WINDOW_S = 5.0
 
 
+def vehicle_margins(clearance: np.ndarray, pos: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Each vehicle's smallest clearance to an obstacle's surface and smallest distance to
+    another vehicle over the samples, (N,) each, m (inf: no obstacle, no other vehicle), from
+    ``clearance`` (T, N, M) and ``pos`` (T, N, 3)."""
+    n = pos.shape[1]
+    clear = clearance.min(axis=(0, 2)) if clearance.size else np.full(n, np.inf)
+    if n < 2 or pos.shape[0] == 0:
+        return clear, np.full(n, np.inf)
+    gap = np.linalg.norm(pos[:, :, None, :] - pos[:, None, :, :], axis=-1)
+    gap[:, np.arange(n), np.arange(n)] = np.inf
+    return clear, gap.min(axis=(0, 2))
+
+
 def encounter_reach_m(buffer_m: float) -> float:
     """The encounter: any vehicle within this of an obstacle's surface (``2 (buffer + 1)``)."""
     return 2.0 * (buffer_m + 1.0)

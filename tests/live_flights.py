@@ -71,8 +71,10 @@ def fly(
     vehicle_args: dict[int, tuple[str, ...]] | None = None,
     signing_key_file: Path | None = None,
     secure: bool = False,
+    twin: bool = False,
 ) -> tuple[dict, Launch]:
-    """One live run: ``during(launch)`` runs while it flies; every process has ended after."""
+    """One live run: ``during(launch)`` runs while it flies; every process has ended after.
+    ``twin``: the results with the batch twin's (:func:`flowswarm_lab.launcher.batch_twin`)."""
     with Launch(
         path,
         out,
@@ -95,7 +97,7 @@ def fly(
     for pid in pids:
         with pytest.raises(ProcessLookupError):
             os.kill(pid, 0)
-    res = launch.results()
+    res = launch.results(twin=twin)
     res["mission_completed"] = ok
     return res, launch
 

@@ -66,7 +66,7 @@ def test_single_vehicle_figure_eight(tmp_path, autopilot, speed):
     path = scenario(tmp_path, "single_figure_eight", duration_s=42.0, mission=FAST_SINGLE)
     key = tmp_path / "swarm.key"
     mavsign.write_new_key(key)
-    res, _ = fly(path, tmp_path / "run", autopilot, speed=speed, signing_key_file=key)
+    res, _ = fly(path, tmp_path / "run", autopilot, speed=speed, signing_key_file=key, twin=True)
     assert res["mission_completed"], res
     assert res["collisions"] == 0, res["collision_events"]
     # both obstacles met (the moving one at t ~ 37.5 s of the trajectory), both cleared;
@@ -104,28 +104,17 @@ def test_single_vehicle_figure_eight(tmp_path, autopilot, speed):
     ticks = read_ticks(run / "vehicle_0")
     assert ticks["position"].shape[1] == 3 and np.isfinite(ticks["compute_ms"]).all()
     assert (run / "trajectories.png").stat().st_size > 10_000
-    _batch_agrees_with_live(path, res)
+    # the fast batch mode (same guidance code, same simulated vehicle and flight stack, no
+    # sockets or processes) flies the same scenario file to the same outcome as the live system
+    twin = res["batch_twin"]
+    assert len(twin["obstacle_clearance_batch_m"]) == 2, twin
+    assert twin["obstacle_clearance_max_diff_m"] < BATCH_LIVE_CLEARANCE_TOL_M, twin
 
 
-#: How far a live run's minimum clearance may be from the batch run's of the same scenario file
-#: (measured: 0.03 m in real time on a loaded machine, 1.064 / 0.883 m against 1.031 / 0.908 m;
-#: the live loop adds MAVLink/Zenoh latency and telemetry up to a tick old).
+#: How far a live run's minimum clearance to each obstacle may be from the batch run's of the
+#: same scenario file (measured: 0.03 m in real time on a loaded machine, 1.064 / 0.883 m against
+#: 1.031 / 0.908 m; the live loop adds MAVLink/Zenoh latency and telemetry up to a tick old).
 BATCH_LIVE_CLEARANCE_TOL_M = 0.15
-
-
-def _batch_agrees_with_live(path: Path, live: dict) -> None:
-    """The fast batch mode (same guidance code, same simulated vehicle and flight stack, no
-    sockets or processes) flies the same scenario file to the same outcome as the live system."""
-    from companion.scenario import load_scenario
-    from sim_bridge.batch import run_batch
-
-    rec = run_batch(load_scenario(path), "quadcopter")
-    assert rec.collisions == live["collisions"]
-    batch_clearance = rec.min_clearance_m
-    assert batch_clearance.shape == (len(live["min_clearance_m"]),)
-    np.testing.assert_allclose(
-        live["min_clearance_m"], batch_clearance, atol=BATCH_LIVE_CLEARANCE_TOL_M
-    )
 
 
 #: The four setpoint modes, two vehicles each, fly Table 3 together in one live run.
@@ -279,7 +268,7 @@ def test_the_delta_forms_up_from_scrambled_points_then_flies_table_3_as_the_batc
     path = scenario(tmp_path, "paper_delta_obstacles", mission=mission, duration_s=BATCH_TWIN_S,
                     vehicles=SCRAMBLED, guidance=law)  # fmt: skip
     out = tmp_path / "run"
-    res, launch = fly(path, out)
+    res, launch = fly(path, out, twin=True)
     sc = launch.sc
     ground = {k: p * [1.0, 1.0, 0.0] for k, p in enumerate(sc.initial_positions_m)}
     ref0 = trajectory_from_dict(sc.trajectory)(0.0)
@@ -300,7 +289,9 @@ def test_the_delta_forms_up_from_scrambled_points_then_flies_table_3_as_the_batc
             rec["tau"] < mission["trajectory_at_s"]
         )
         assert end.any() and rec["formation_rms"][end].max() < 0.1, k
-    _every_vehicle_flies_as_its_slot_in_the_batch_run(path, out, want, mission["trajectory_at_s"])
+    twin = res["batch_twin"]  # each vehicle against its slot in the batch run
+    assert twin["clearance_max_diff_m"] < BATCH_TWIN_TOL_M, twin
+    assert twin["separation_max_diff_m"] < BATCH_TWIN_TOL_M, twin
 
 
 #: The trajectory phase of the batch-twin flight: both obstacles met and passed (in the batch
@@ -312,38 +303,6 @@ BATCH_TWIN_S = 20.0
 #: (1.11-2.62 m); the live loop adds MAVLink and Zenoh latency, telemetry up to a tick old and
 #: other sensing-noise draws.
 BATCH_TWIN_TOL_M = 0.15
-
-
-def _every_vehicle_flies_as_its_slot_in_the_batch_run(path, out, slot_of, trajectory_at_s):
-    from companion.scenario import load_scenario, scenario_from_dict
-    from sim_bridge.batch import run_batch
-
-    raw = load_scenario(path).raw
-    formed = scenario_from_dict(dict(raw, vehicles={"count": 8, "start": "formed"}), path=path)
-    batch = run_batch(formed, "quadcopter")  # vehicle j in slot j
-    radii = np.array([o.semi_axes_m[0] for o in formed.obstacles])
-    b_clear, b_sep = per_vehicle_margins(batch.position_m, batch.obstacle_position_m, radii)
-    z = np.load(out / "sim_run.npz")
-    tau = z["t_s"] - (z["obstacle_t0_s"] - trajectory_at_s)
-    fly = (tau >= trajectory_at_s) & (tau < trajectory_at_s + BATCH_TWIN_S)
-    clear, sep = per_vehicle_margins(
-        z["position_enu_m"][fly], z["obstacle_position_enu_m"][fly], z["obstacle_semi_axes_m"][:, 0]
-    )
-    slot = list(slot_of)
-    d_clear, d_sep = clear - b_clear[slot], sep - b_sep[slot]
-    assert np.abs(d_clear).max() < BATCH_TWIN_TOL_M, (clear, b_clear[slot])
-    assert np.abs(d_sep).max() < BATCH_TWIN_TOL_M, (sep, b_sep[slot])
-
-
-def per_vehicle_margins(pos, obstacles, radii) -> tuple[np.ndarray, np.ndarray]:
-    """Each vehicle's smallest clearance to an obstacle's surface and smallest distance to
-    another vehicle (N,), m, over the samples: ``pos`` (T, N, 3), ``obstacles`` (T, M, 3)
-    spheres of ``radii`` (M,)."""
-    d = np.linalg.norm(pos[:, :, None, :] - obstacles[:, None, :, :], axis=-1) - radii
-    gap = np.linalg.norm(pos[:, :, None, :] - pos[:, None, :, :], axis=-1)
-    n = pos.shape[1]
-    gap[:, np.arange(n), np.arange(n)] = np.inf
-    return d.min(axis=(0, 2)), gap.min(axis=(0, 2))
 
 
 def test_kill_one_companion_then_restart_it(tmp_path):
