@@ -569,7 +569,8 @@ def batch_twin(sc: Scenario, clearance: np.ndarray, pos: np.ndarray, slot_of, mo
     clearance and separation, live and in its slot in the batch run, and the largest
     differences (m). Where the live vehicles took their
     obstacles from ADS-B or a range sensor, or flew mixed setpoint modes, the twin still flies
-    the scenario's sensing and one mode: the differences then include that."""
+    the scenario's sensing and one mode, and a flight whose members changed (a peer lost, slots
+    re-allocated) has no twin: the differences then include that."""
     from sim_bridge.batch import run_batch
 
     n = pos.shape[1]
@@ -587,8 +588,8 @@ def batch_twin(sc: Scenario, clearance: np.ndarray, pos: np.ndarray, slot_of, mo
         return [round(float(v), 3) if np.isfinite(v) else None for v in x]
 
     def largest(a: np.ndarray, b: np.ndarray) -> float | None:
-        d = np.abs(a - b)[np.isfinite(a) & np.isfinite(b)]
-        return round(float(d.max()), 3) if d.size else None
+        both = np.isfinite(a) & np.isfinite(b)  # (one vehicle: no separation)
+        return round(float(np.abs(a[both] - b[both]).max()), 3) if both.any() else None
 
     per_obstacle = clearance.min(axis=(0, 1)) if clearance.size else np.zeros(0)
     b_obstacle = rec.min_clearance_m

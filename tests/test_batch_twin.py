@@ -37,3 +37,12 @@ def test_vehicle_margins_of_one_vehicle_and_of_no_obstacle_are_infinite():
     pos = np.zeros((4, 1, 3))
     clear, sep = vehicle_margins(np.zeros((4, 1, 0)), pos)
     assert np.isinf(clear).all() and np.isinf(sep).all()
+
+
+def test_one_vehicle_has_no_separation_to_compare():
+    sc = load_scenario("single_figure_eight")
+    sc = scenario_from_dict(dict(sc.raw, duration_s=5.0), path=sc.path)
+    rec = run_batch(sc, "quadcopter")
+    twin = batch_twin(sc, rec.clearance_m, rec.position_m, (0,), None)
+    assert twin["separation_max_diff_m"] is None and twin["separation_live_m"] == [None]
+    assert twin["clearance_max_diff_m"] == 0.0
