@@ -9,7 +9,7 @@ starts them. The 8-vehicle flight runs at 0.6 of real time (``LIVE_SPEED``): at 
 whole stack needs about 1.6 of the 2 cores of the CI machine, at 0.6 about 0.95, which leaves
 headroom for the test runner and whatever else the machine does; the 5-vehicle flight runs at
 the same load (0.96). A single vehicle needs about a quarter of a core in real time: those
-flights run at half and at twice real time.
+flights run in real time and at twice real time.
 """
 
 from __future__ import annotations
@@ -56,13 +56,13 @@ pytestmark = pytest.mark.live
 SETPOINT_MESSAGES = ["SET_ATTITUDE_TARGET", "SET_POSITION_TARGET_LOCAL_NED"]
 
 
-@pytest.mark.parametrize(("autopilot", "speed"), [("px4", 0.5), ("ardupilot", 2.0)])
+@pytest.mark.parametrize(("autopilot", "speed"), [("px4", 1.0), ("ardupilot", 2.0)])
 def test_single_vehicle_figure_eight(tmp_path, autopilot, speed):
-    """The paper's single quadcopter live: behind PX4 at half of real time, behind ArduPilot
-    at twice real time. Both agree with the batch run of the same file (the trajectory phase,
-    where the obstacles are met, does not depend on the flavour), so with each other: the
-    companion flies on the simulator's clock whatever its speed, a factor of 4 apart here.
-    The autopilot link is MAVLink 2 signed, both ways."""
+    """The paper's single quadcopter live: behind PX4 in real time, behind ArduPilot at twice
+    real time. Both agree with the batch run of the same file (the trajectory phase, where the
+    obstacles are met, does not depend on the flavour), so with each other: the companion flies
+    on the simulator's clock whatever its speed (the 8-vehicle flights, at 0.6, agree with
+    their batch runs too). The autopilot link is MAVLink 2 signed, both ways."""
     path = scenario(tmp_path, "single_figure_eight", duration_s=42.0, mission=FAST_SINGLE)
     key = tmp_path / "swarm.key"
     mavsign.write_new_key(key)
@@ -74,9 +74,9 @@ def test_single_vehicle_figure_eight(tmp_path, autopilot, speed):
     assert len(res["min_clearance_m"]) == 2 and min(res["min_clearance_m"]) > 0.6, res
     # ticks on the mission's grid of the simulator's clock: 50 Hz of mission time while the
     # machine keeps up, less when a tick is more than one period late and skipped (measured:
-    # 50.0 at half speed and at twice real time; 47.4 in real time on the 2-core machine while
-    # it also flew a 32-vehicle run, when the clearances still agreed with the batch run's
-    # within 0.03 m)
+    # 50.0 at half speed, in real time and at twice real time; 47.4 in real time on the 2-core
+    # machine while it also flew a 32-vehicle run, when the clearances still agreed with the
+    # batch run's within 0.03 m)
     assert res["setpoint_rate_hz"] > 45.0, res
     run = tmp_path / "run"
     # the MAVLink log reads back with pymavlink, as mavlogdump.py and MAVExplorer read it
