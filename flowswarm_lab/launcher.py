@@ -567,10 +567,10 @@ def batch_twin(sc: Scenario, clearance: np.ndarray, pos: np.ndarray, slot_of, mo
     the trajectory's start with vehicle k in slot ``slot_of[k]``, in setpoint mode ``mode``
     (None: the scenario's). Each obstacle's smallest clearance, each vehicle's smallest
     clearance and separation, live and in its slot in the batch run, and the largest
-    differences (m). Where the live vehicles took their
-    obstacles from ADS-B or a range sensor, or flew mixed setpoint modes, the twin still flies
-    the scenario's sensing and one mode, and a flight whose members changed (a peer lost, slots
-    re-allocated) has no twin: the differences then include that."""
+    differences (m). Where the live vehicles took their obstacles from ADS-B or a range sensor,
+    or flew mixed setpoint modes, the twin still flies the scenario's sensing and one mode, and
+    a flight whose members changed (a peer lost, slots re-allocated) has no twin: the
+    differences then include that."""
     from sim_bridge.batch import run_batch
 
     n = pos.shape[1]
@@ -847,10 +847,10 @@ def _twin_rows(twin: dict | None) -> list[tuple[str, object]]:
     """The batch twin's rows of the results table (none without it)."""
     if twin is None:
         return []
-    sep = twin["separation_max_diff_m"]
+    clear, sep = (twin[k] for k in ("clearance_max_diff_m", "separation_max_diff_m"))
     return [(
         "batch run of the same file: each vehicle within (m), clearance / separation",
-        f"{twin['clearance_max_diff_m']} / {'-' if sep is None else sep}",
+        f"{'-' if clear is None else clear} / {'-' if sep is None else sep}",
     )]  # fmt: skip
 
 
