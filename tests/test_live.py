@@ -108,13 +108,17 @@ def test_single_vehicle_figure_eight(tmp_path, autopilot, speed):
     # sockets or processes) flies the same scenario file to the same outcome as the live system
     twin = res["batch_twin"]
     assert len(twin["obstacle_clearance_batch_m"]) == 2, twin
-    assert twin["obstacle_clearance_max_diff_m"] < BATCH_LIVE_CLEARANCE_TOL_M, twin
+    assert twin["obstacle_clearance_max_diff_m"] < BATCH_TWIN_TOL_M, twin
 
 
-#: How far a live run's minimum clearance to each obstacle may be from the batch run's of the
-#: same scenario file (measured: 0.03 m in real time on a loaded machine, 1.064 / 0.883 m against
-#: 1.031 / 0.908 m; the live loop adds MAVLink/Zenoh latency and telemetry up to a tick old).
-BATCH_LIVE_CLEARANCE_TOL_M = 0.15
+#: How far a live flight's clearances and separations may be from its batch twin's (the batch
+#: run of the same scenario file, flowswarm_lab.launcher.batch_twin). Measured on the 2-core AMD
+#: EPYC VM: the single figure-eight, each obstacle within 0.03 m (1.064 / 0.883 m live against
+#: 1.031 / 0.908 m); Table 3 from scrambled points at speed 0.6, two runs, every vehicle's
+#: clearance within 0.019-0.033 m (batch 0.90-3.53 m) and separation within 0.014-0.015 m
+#: (1.11-2.62 m). The live loop adds MAVLink and Zenoh latency, telemetry up to a tick old and
+#: other sensing-noise draws.
+BATCH_TWIN_TOL_M = 0.15
 
 
 #: The four setpoint modes, two vehicles each, fly Table 3 together in one live run.
@@ -297,12 +301,6 @@ def test_the_delta_forms_up_from_scrambled_points_then_flies_table_3_as_the_batc
 #: The trajectory phase of the batch-twin flight: both obstacles met and passed (in the batch
 #: run every vehicle's smallest clearance and separation come by 16.3 s).
 BATCH_TWIN_S = 20.0
-#: How far each vehicle's clearance and separation in the live flight may be from its slot's in
-#: the batch run. Measured on the 2-core AMD EPYC VM at speed 0.6, two runs: clearance within
-#: 0.019-0.033 m for every vehicle (the batch run: 0.90-3.53 m), separation within 0.014-0.015 m
-#: (1.11-2.62 m); the live loop adds MAVLink and Zenoh latency, telemetry up to a tick old and
-#: other sensing-noise draws.
-BATCH_TWIN_TOL_M = 0.15
 
 
 def test_kill_one_companion_then_restart_it(tmp_path):
